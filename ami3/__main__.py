@@ -1,0 +1,5 @@
+import sys
+
+from ami3.cli import main
+
+sys.exit(main())

@@ -1,0 +1,78 @@
+"""``ami3 demo``: the default pipeline end to end on real or simulated data.
+
+With the program-1093 commissioning data at hand (``../shared/data/jwst-1093`` or
+``$AMI3_DEMO_DATA``) it calibrates AB Dor by HD 37093 in F480M, F430M and F380M; otherwise
+it first simulates a binary and a calibrator of one visit and runs on those.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from ami3.cli import add_verbose
+
+REAL_SCIENCE = "corr_jw01093012001_0310[234]_00001_nis_calints.fits"
+REAL_CALIBRATORS = "corr_jw01093015001_0310[234]_00001_nis_calints.fits"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="run the default pipeline end to end on demo data",
+                       description=__doc__.split("\n\n")[1] if __doc__ else None)
+    p.add_argument("--output-dir", default="demo-output", help="where products go")
+    p.add_argument("--simulated", action="store_true",
+                   help="use simulated data even when the real commissioning data are present")
+    add_verbose(p)
+
+
+def find_real_data() -> Path | None:
+    """The commissioning data folder, if present."""
+    for cand in (os.environ.get("AMI3_DEMO_DATA"), "../shared/data/jwst-1093",
+                 Path(__file__).resolve().parents[3] / "shared/data/jwst-1093"):
+        if cand and Path(cand, REAL_SCIENCE.replace("0310[234]", "03102")).is_file():
+            return Path(cand).resolve()
+    return None
+
+
+def simulate_inputs(folder: Path) -> tuple[list[Path], list[Path]]:
+    """A binary (150 mas, dmag 3) and a point-source calibrator of one visit, F480M."""
+    from ami3.simulate import SimParams, simulate_exposure
+
+    folder.mkdir(parents=True, exist_ok=True)
+    common = dict(filter="F480M", nints=20, photons=1e7, visit_seed=7, piston_rms_nm=10.0,
+                  roll_deg=120.0)
+    sci = folder / "jw09999001001_01101_00001_nis_calints.fits"
+    cal = folder / "jw09999002001_01101_00001_nis_calints.fits"
+    if not sci.exists():
+        simulate_exposure(SimParams(scene="binary", sep_mas=150.0, pa_deg=45.0, dmag=3.0,
+                                    seed=1, target="DEMO-BINARY", **common)).write(sci)
+    if not cal.exists():
+        simulate_exposure(SimParams(scene="point", seed=2, target="DEMO-CAL", is_psf=True,
+                                    **common)).write(cal)
+    return [sci], [cal]
+
+
+def run(args: argparse.Namespace) -> int:
+    from ami3.cli.run import summary_table
+    from ami3.pipeline import build_pipeline, default_config_text
+    from ami3.stpipe.config import load_toml  # noqa: F401  (validated below)
+
+    out = Path(args.output_dir).resolve()
+    real = None if args.simulated else find_real_data()
+    if real is not None:
+        science = sorted(real.glob(REAL_SCIENCE))
+        calibrators = sorted(real.glob(REAL_CALIBRATORS))
+        print(f"ami3 demo: AB Dor calibrated by HD 37093 from {real}")
+    else:
+        science, calibrators = simulate_inputs(out / "simulated-inputs")
+        print(f"ami3 demo: no commissioning data found; simulated inputs in {out}")
+    import tomllib
+
+    cfg = tomllib.loads(default_config_text("ami3"))
+    pipe = build_pipeline({**cfg.get("pipeline", {}), "output_dir": str(out),
+                           "steps": cfg.get("steps", {})})
+    result = pipe.run_inputs(science, calibrators, progress=False)
+    print(summary_table(result))
+    print(f"ami3 demo: products are in {out}")
+    return 1 if result.failed else 0

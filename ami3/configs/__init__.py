@@ -1,0 +1,1 @@
+"""Default TOML configurations shipped with ami3."""

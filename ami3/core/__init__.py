@@ -1,0 +1,1 @@
+"""Pure science functions on arrays (numpy or torch): no files, no framework."""

@@ -1,0 +1,127 @@
+"""The NRM modulation transfer function on the detector's Fourier grid.
+
+The optical transfer function is the autocorrelation of the pupil evaluated at the
+pupil-plane lag ``lambda * f``. We draw the detector-frame pupil (point-reflected holes,
+``ami3.instrument.detector_hole_centres``) on a fine metric grid, autocorrelate it by FFT
+once, and interpolate at the lags of each detector Fourier pixel, averaging over the band.
+
+Fourier-grid convention (numpy ``fft2`` order): for an image of shape (ny, nx) with pixel
+scales (sx, sy) rad/pixel, Fourier pixel (ky, kx) is the spatial frequency
+(kx / (nx sx), ky / (ny sy)) cycles/rad, and baseline (m, n) of the mask sits at
+(x_n - x_m, y_n - y_m) / lambda in the detector frame.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from scipy.ndimage import map_coordinates
+from skimage.draw import polygon
+
+from ami3.instrument import Mask, detector_hole_centres, get_filter
+
+MAS = np.pi / 180 / 3.6e6
+#: Pupil-plane grid used for autocorrelations: samples and spacing (metres).
+_PUPIL_N = 512
+_PUPIL_DX = 16.0 / _PUPIL_N
+
+
+def hexagon_vertices(centre: tuple[float, float], flat_to_flat: float) -> np.ndarray:
+    """Vertices (6, 2) metres of a hexagon with flat sides top and bottom."""
+    r = flat_to_flat / np.sqrt(3.0)  # centre-to-vertex
+    ang = np.deg2rad(np.arange(6) * 60.0)
+    return np.stack([centre[0] + r * np.cos(ang), centre[1] + r * np.sin(ang)], axis=1)
+
+
+def draw_pupil(hole_centres: np.ndarray, flat_to_flat: float,
+               n: int = _PUPIL_N, dx: float = _PUPIL_DX) -> np.ndarray:
+    """Binary pupil (n, n) on a grid of spacing ``dx`` metres, centred on pixel n // 2."""
+    pupil = np.zeros((n, n))
+    for c in hole_centres:
+        v = hexagon_vertices(c, flat_to_flat) / dx + n // 2
+        rr, cc = polygon(v[:, 1], v[:, 0], shape=pupil.shape)
+        pupil[rr, cc] = 1.0
+    return pupil
+
+
+def autocorrelation(pupil: np.ndarray) -> np.ndarray:
+    """Autocorrelation (n, n) of a pupil, zero lag at pixel n // 2, normalised to 1 there."""
+    f = np.fft.fft2(pupil)
+    ac = np.fft.fftshift(np.fft.ifft2(np.abs(f) ** 2).real)
+    return ac / ac[pupil.shape[0] // 2, pupil.shape[1] // 2]
+
+
+def fourier_lags(shape: tuple[int, int], pixel_scale_mas: tuple[float, float],
+                 wavelength: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pupil-plane lags (ny, nx) metres (x, y) of each Fourier pixel in fft2 order."""
+    ny, nx = shape
+    fx = np.fft.fftfreq(nx) / (pixel_scale_mas[0] * MAS)
+    fy = np.fft.fftfreq(ny) / (pixel_scale_mas[1] * MAS)
+    return np.meshgrid(wavelength * fx, wavelength * fy)
+
+
+def _sample(ac: np.ndarray, lx: np.ndarray, ly: np.ndarray) -> np.ndarray:
+    n = ac.shape[0]
+    coords = np.stack([ly / _PUPIL_DX + n // 2, lx / _PUPIL_DX + n // 2])
+    return map_coordinates(ac, coords, order=1, mode="constant", cval=0.0)
+
+
+@lru_cache(maxsize=32)
+def _mtf_cached(shape, pixel_scale_mas, filter_name, n_wavelengths, flat_to_flat,
+                rotation_deg, scale) -> np.ndarray:
+    holes = detector_hole_centres(Mask().hole_centres, rotation_deg=rotation_deg, scale=scale)
+    ac = autocorrelation(draw_pupil(holes, flat_to_flat))
+    wl, w = get_filter(filter_name).transmission(n_wavelengths)
+    mtf = sum(wk * _sample(ac, *fourier_lags(shape, pixel_scale_mas, lk)) for lk, wk in zip(wl, w))
+    mtf = np.asarray(mtf) / mtf[0, 0]
+    mtf.setflags(write=False)
+    return mtf
+
+
+def nrm_mtf(shape: tuple[int, int], pixel_scale_mas: tuple[float, float], filter_name: str,
+            *, n_wavelengths: int = 3, flat_to_flat: float = 0.82, rotation_deg: float = 0.0,
+            scale: float = 1.0) -> np.ndarray:
+    """Band-averaged |OTF| (ny, nx) in fft2 order, 1 at zero frequency (read-only, cached).
+
+    ``n_wavelengths = 3`` samples the band edges and centre (Ireland 2013).
+    """
+    return _mtf_cached(tuple(shape), tuple(float(s) for s in pixel_scale_mas),
+                       str(filter_name).upper(), int(n_wavelengths), float(flat_to_flat),
+                       float(rotation_deg), float(scale))
+
+
+def mtf_support(shape: tuple[int, int], pixel_scale_mas: tuple[float, float], filter_name: str,
+                *, threshold: float = 1e-3, dilate: int = 0, **kwargs) -> np.ndarray:
+    """Boolean support (ny, nx), fft2 order, where the band-averaged MTF exceeds ``threshold``.
+
+    ``dilate`` grows the support by that many Fourier pixels (periodic edges respected).
+    """
+    support = nrm_mtf(shape, pixel_scale_mas, filter_name, **kwargs) > threshold
+    if dilate:
+        from skimage.morphology import dilation, disk
+
+        shifted = np.fft.fftshift(support)
+        support = np.fft.ifftshift(dilation(shifted, disk(dilate)))
+    return support
+
+
+@lru_cache(maxsize=8)
+def _hole_ac(flat_to_flat: float) -> np.ndarray:
+    return autocorrelation(draw_pupil(np.zeros((1, 2)), flat_to_flat))
+
+
+def splodge_mtf(shape: tuple[int, int], pixel_scale_mas: tuple[float, float],
+                baseline_m: tuple[float, float], wavelengths: np.ndarray, weights: np.ndarray,
+                *, flat_to_flat: float = 0.82) -> np.ndarray:
+    """Band-averaged MTF (ny, nx), fft2 order, of one baseline's splodge at +baseline only.
+
+    The single-hole autocorrelation centred on ``baseline_m`` (detector frame, metres),
+    normalised so the central value of a monochromatic splodge is 1.
+    """
+    ac = _hole_ac(float(flat_to_flat))
+    out = np.zeros(shape)
+    for lk, wk in zip(wavelengths, weights):
+        lx, ly = fourier_lags(shape, pixel_scale_mas, lk)
+        out += wk * _sample(ac, lx - baseline_m[0], ly - baseline_m[1])
+    return out

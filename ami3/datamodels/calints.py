@@ -1,0 +1,250 @@
+"""Reading NIRISS AMI ``*_calints.fits`` (and ami3's own image products) into an Exposure.
+
+Two layouts are accepted (ami-facts):
+
+- ``extensions``: the jwst standard, an empty PRIMARY plus SCI, ERR, DQ (and more);
+- ``single-hdu``: the cube (nints, 80, 80) in the PRIMARY HDU with the primary and SCI
+  headers merged and no ERR/DQ (the commissioning files of program 1093).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from astropy.io import fits
+from astropy.table import Table
+from astropy.time import Time
+
+from ami3.datamodels.io import atomic_write_hdulist
+from ami3.errors import InputDataError
+from ami3.instrument import DQ, NIRISS_V3I_YANG_DEG, NIRISS_VPARITY, PIXEL_SCALE_MAS, aperture_pa
+from ami3.instrument.orientation import pixel_scale_from_cd
+
+log = logging.getLogger(__name__)
+
+AMI_EXP_TYPES = ("NIS_AMI",)
+
+
+@dataclass
+class ExposureMeta:
+    """What ami3 needs from the headers of one exposure."""
+
+    filename: str
+    layout: str
+    instrument: str
+    exp_type: str
+    pupil: str
+    filter: str
+    subarray: str
+    target: str
+    is_psf: bool
+    date_obs: str
+    mjd: float
+    nints: int
+    ngroups: int
+    tframe: float
+    roll_ref: float
+    v3i_yang: float
+    vparity: int
+    pixel_scale: tuple[float, float]
+    pixel_scale_source: str
+    cd: np.ndarray | None
+    ra: float
+    dec: float
+    program: str = ""
+    observation: str = ""
+    header: fits.Header = field(default_factory=fits.Header, repr=False)
+    sci_header: fits.Header = field(default_factory=fits.Header, repr=False)
+
+    @property
+    def pa_aper(self) -> float:
+        """Aperture position angle ROLL_REF + V3I_YANG, degrees."""
+        return aperture_pa(self.roll_ref, self.v3i_yang)
+
+
+@dataclass
+class Exposure:
+    """Images of one exposure and their metadata.
+
+    sci : (nints, ny, nx) float32 array, DN/s (NaN where unusable)
+    err : (nints, ny, nx) float32 array or None, DN/s
+    dq : (nints, ny, nx) uint32 array of JWST DQ bits
+    origin : (x0, y0) position of pixel [0, 0] in the original SUB80 frame
+    tables : extra binary tables (e.g. per-integration centres) by EXTNAME
+    """
+
+    sci: np.ndarray
+    err: np.ndarray | None
+    dq: np.ndarray
+    meta: ExposureMeta
+    origin: tuple[int, int] = (0, 0)
+    tables: dict[str, Table] = field(default_factory=dict)
+
+    @property
+    def nints(self) -> int:
+        return int(self.sci.shape[0])
+
+    def replace(self, **changes) -> "Exposure":
+        """A copy with some fields replaced (arrays are not copied)."""
+        return replace(self, **changes)
+
+    def to_hdulist(self) -> fits.HDUList:
+        """Standard layout: PRIMARY (headers) + SCI + ERR + DQ + extra tables."""
+        primary = fits.PrimaryHDU(header=self.meta.header.copy())
+        sci_header = self.meta.sci_header.copy()
+        sci_header["ORIGINX"] = (self.origin[0], "x of pixel 0 in the SUB80 frame")
+        sci_header["ORIGINY"] = (self.origin[1], "y of pixel 0 in the SUB80 frame")
+        hdus = [primary, fits.ImageHDU(self.sci.astype(np.float32), sci_header, name="SCI")]
+        if self.err is not None:
+            hdus.append(fits.ImageHDU(self.err.astype(np.float32), name="ERR"))
+        hdus.append(fits.ImageHDU(self.dq.astype(np.uint32), name="DQ"))
+        for name, table in self.tables.items():
+            hdus.append(fits.BinTableHDU(table, name=name))
+        return fits.HDUList(hdus)
+
+    def write(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+        """Write atomically in the standard layout."""
+        return atomic_write_hdulist(self.to_hdulist(), path, overwrite=overwrite)
+
+
+def _open(path: Path) -> fits.HDUList:
+    if not path.is_file():
+        raise InputDataError(f"{path}: no such file")
+    hdul = None
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            hdul = fits.open(path, memmap=False)
+            hdul.verify("silentfix")
+            for hdu in hdul:
+                _ = hdu.data  # force reading now so truncation shows here
+        truncated = [w for w in caught if "truncated" in str(w.message)]
+        if truncated:
+            raise OSError(str(truncated[0].message))
+    except (OSError, ValueError, TypeError, IndexError) as exc:
+        if hdul is not None:
+            hdul.close()
+        raise InputDataError(f"{path}: not a readable FITS file ({exc})") from None
+    return hdul
+
+
+def _cube_hdu(hdul: fits.HDUList, path: Path) -> tuple[str, fits.Header, fits.Header, np.ndarray]:
+    if "SCI" in hdul and hdul["SCI"].data is not None and hdul.index_of("SCI") > 0:
+        return "extensions", hdul[0].header, hdul["SCI"].header, hdul["SCI"].data
+    if hdul[0].data is not None:
+        return "single-hdu", hdul[0].header, hdul[0].header, hdul[0].data
+    raise InputDataError(f"{path}: no SCI image found (neither a SCI extension nor a primary cube)")
+
+
+def _mjd(header: fits.Header) -> float:
+    for key in ("EXPMID", "EXPSTART"):
+        if key in header:
+            return float(header[key])
+    date, time = header.get("DATE-OBS"), header.get("TIME-OBS", "00:00:00")
+    if date:
+        try:
+            return float(Time(f"{date}T{time}" if "T" not in date else date, scale="utc").mjd)
+        except ValueError:
+            pass
+    return float("nan")
+
+
+def _cd_matrix(h: fits.Header) -> np.ndarray | None:
+    if all(k in h for k in ("CD1_1", "CD1_2", "CD2_1", "CD2_2")):
+        return np.array([[h["CD1_1"], h["CD1_2"]], [h["CD2_1"], h["CD2_2"]]], dtype=float)
+    if all(k in h for k in ("PC1_1", "PC1_2", "PC2_1", "PC2_2", "CDELT1", "CDELT2")):
+        pc = np.array([[h["PC1_1"], h["PC1_2"]], [h["PC2_1"], h["PC2_2"]]], dtype=float)
+        return pc * np.array([h["CDELT1"], h["CDELT2"]])[None, :]
+    return None
+
+
+def _orientation(sci_h: fits.Header, primary: fits.Header, path: Path) -> tuple[float, int]:
+    def get(key: str):
+        return sci_h.get(key, primary.get(key))
+
+    v3i_yang, vparity = get("V3I_YANG"), get("VPARITY")
+    if v3i_yang is None or vparity is None:
+        log.warning("%s: V3I_YANG/VPARITY absent; using V3I_YANG = %.4f deg, VPARITY = %d",
+                    path.name, NIRISS_V3I_YANG_DEG, NIRISS_VPARITY)
+    return (float(NIRISS_V3I_YANG_DEG if v3i_yang is None else v3i_yang),
+            int(NIRISS_VPARITY if vparity is None else vparity))
+
+
+def _meta(path: Path, layout: str, primary: fits.Header, sci_h: fits.Header,
+          nints: int) -> ExposureMeta:
+    merged = primary.copy()
+    merged.extend(sci_h, unique=True, update=True)
+    get = merged.get
+    instrument = str(get("INSTRUME", "")).strip()
+    if instrument != "NIRISS":
+        raise InputDataError(f"{path}: INSTRUME is {instrument or 'absent'!r}, not NIRISS")
+    exp_type = str(get("EXP_TYPE", "")).strip()
+    if exp_type not in AMI_EXP_TYPES:
+        raise InputDataError(f"{path}: EXP_TYPE is {exp_type or 'absent'!r}, not an AMI "
+                             f"exposure ({', '.join(AMI_EXP_TYPES)})")
+    pupil = str(get("PUPIL", "")).strip()
+    if pupil != "NRM":
+        raise InputDataError(f"{path}: PUPIL is {pupil or 'absent'!r}; ami3 needs the NRM")
+    cd = _cd_matrix(merged)
+    if cd is not None:
+        scale, source = pixel_scale_from_cd(cd), "CD matrix"
+    else:
+        scale, source = PIXEL_SCALE_MAS, "default (no CD matrix)"
+    v3i_yang, vparity = _orientation(sci_h, primary, path)
+    roll = get("ROLL_REF")
+    if roll is None:
+        log.warning("%s: ROLL_REF absent; sky position angles will be wrong (using 0)", path.name)
+    return ExposureMeta(
+        filename=path.name, layout=layout, instrument=instrument, exp_type=exp_type,
+        pupil=pupil, filter=str(get("FILTER", "")).strip(),
+        subarray=str(get("SUBARRAY", "")).strip(),
+        target=str(get("TARGPROP", get("TARGNAME", ""))).strip(),
+        is_psf=bool(get("IS_PSF", False)), date_obs=str(get("DATE-OBS", "")),
+        mjd=_mjd(merged), nints=nints,
+        ngroups=int(get("NGROUPS", 1)), tframe=float(get("TFRAME", 0.07544)),
+        roll_ref=float(roll or 0.0), v3i_yang=v3i_yang, vparity=vparity,
+        pixel_scale=scale, pixel_scale_source=source, cd=cd,
+        ra=float(get("TARG_RA", np.nan)), dec=float(get("TARG_DEC", np.nan)),
+        program=str(get("PROGRAM", "")).strip(), observation=str(get("OBSERVTN", "")).strip(),
+        header=primary.copy(), sci_header=sci_h.copy(),
+    )
+
+
+def read_calints(path: str | os.PathLike) -> Exposure:
+    """Read a NIRISS AMI calints file (either layout) or an ami3 image product.
+
+    Raises InputDataError (one line naming the file) for anything that is not a usable
+    NIRISS AMI cube: unreadable or truncated FITS, wrong instrument/mode, a cube that is
+    not 3-D, all-NaN data.
+    """
+    path = Path(path)
+    with _open(path) as hdul:
+        layout, primary, sci_h, sci = _cube_hdu(hdul, path)
+        if sci.ndim != 3:
+            raise InputDataError(f"{path}: SCI has {sci.ndim} dimensions; expected a 3-D "
+                                 "(nints, ny, nx) cube")
+        sci = np.array(sci, dtype=np.float32)
+        if not np.isfinite(sci).any():
+            raise InputDataError(f"{path}: SCI is entirely NaN/inf")
+        meta = _meta(path, layout, primary, sci_h, sci.shape[0])
+        err = np.array(hdul["ERR"].data, dtype=np.float32) if layout == "extensions" and \
+            "ERR" in hdul else None
+        if layout == "extensions" and "DQ" in hdul:
+            dq = np.array(hdul["DQ"].data, dtype=np.uint32)
+            dq = np.broadcast_to(dq, sci.shape).copy()
+        else:
+            dq = np.zeros(sci.shape, dtype=np.uint32)
+        dq[~np.isfinite(sci)] |= np.uint32(DQ.DO_NOT_USE)
+        tables = {h.name: Table.read(h) for h in hdul[1:] if isinstance(h, fits.BinTableHDU)}
+        origin = (int(sci_h.get("ORIGINX", 0)), int(sci_h.get("ORIGINY", 0)))
+    for arr, name in ((err, "ERR"), (dq, "DQ")):
+        if arr is not None and arr.shape != sci.shape:
+            raise InputDataError(f"{path}: {name} shape {arr.shape} differs from SCI {sci.shape}")
+    log.info("%s: %s layout, %s %s, %d integrations%s", path.name, layout, meta.target,
+             meta.filter, meta.nints, "" if err is not None else ", no ERR extension")
+    return Exposure(sci=sci, err=err, dq=dq, meta=meta, origin=origin, tables=tables)

@@ -1,0 +1,46 @@
+"""NIRISS AMI instrument model: the one place for mask, filter, detector and sky facts.
+
+Everything here depends on numpy only.
+"""
+
+from ami3.instrument.detector import (
+    DQ,
+    GAIN,
+    PIXEL_SCALE_MAS,
+    READ_NOISE_E,
+    SUB80_SHAPE,
+    SUB80_REFERENCE_ROWS,
+    TFRAME_SUB80,
+)
+from ami3.instrument.filters import FILTERS, Filter, get_filter
+from ami3.instrument.mask import (
+    HOLE_CENTRES_M,
+    HOLE_SEGMENTS,
+    JWST_DIAMETER_M,
+    NRM_CIRCUMSCRIBED_DIAMETER_M,
+    Mask,
+    baseline_pairs,
+    closure_quads,
+    closure_triangles,
+    detector_hole_centres,
+    independent_quads,
+    independent_triangles,
+)
+from ami3.instrument.orientation import (
+    NIRISS_V3I_YANG_DEG,
+    NIRISS_VPARITY,
+    aperture_pa,
+    cd_matrix,
+    detector_to_sky,
+    pa_from_cd,
+    sky_to_detector,
+)
+
+__all__ = [
+    "DQ", "GAIN", "PIXEL_SCALE_MAS", "READ_NOISE_E", "SUB80_SHAPE", "SUB80_REFERENCE_ROWS",
+    "TFRAME_SUB80", "FILTERS", "Filter", "get_filter", "HOLE_CENTRES_M", "HOLE_SEGMENTS",
+    "JWST_DIAMETER_M", "NRM_CIRCUMSCRIBED_DIAMETER_M", "Mask", "baseline_pairs",
+    "closure_quads", "closure_triangles", "detector_hole_centres", "independent_quads",
+    "independent_triangles", "NIRISS_V3I_YANG_DEG", "NIRISS_VPARITY", "aperture_pa",
+    "cd_matrix", "detector_to_sky", "pa_from_cd", "sky_to_detector",
+]

@@ -1,0 +1,178 @@
+"""The ami3 stage-3 pipeline: badpix -> crop -> extract -> clip per exposure, then calibrate.
+
+Every science exposure is calibrated against the calibrators of its own filter and pupil;
+``fit`` (off by default) models the calibrated product. One bad exposure does not stop the
+run: it is reported and the rest go on; the run's status says whether anything failed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ami3.datamodels.calints import read_calints
+from ami3.errors import Ami3Error
+from ami3.runconfig import load_run_config
+from ami3.steps.badpix import BadPixStep
+from ami3.steps.calibrate import CalibrateStep
+from ami3.steps.clip import ClipStep
+from ami3.steps.crop import CropStep
+from ami3.steps.extract import ExtractStep
+from ami3.steps.fit import FitStep
+from ami3.stpipe import Pipeline
+
+log = logging.getLogger(__name__)
+
+EXPOSURE_STEPS = ("badpix", "crop", "extract", "clip")
+
+
+@dataclass
+class ExposureOutcome:
+    """What happened to one input exposure."""
+
+    path: Path
+    role: str  # "science" or "calibrator"
+    product: Any = None  # MeanObservables (or RawObservables when clip is skipped)
+    error: str | None = None
+    seconds: float = 0.0
+
+
+@dataclass
+class ScienceOutcome:
+    """One calibrated science product."""
+
+    path: Path
+    filter: str
+    frames: str
+    cp_rms_deg: float
+    calibrators: list[str]
+    product_path: Path | None
+    error: str | None = None
+    fit: Any = None
+
+
+@dataclass
+class RunResult:
+    exposures: list[ExposureOutcome] = field(default_factory=list)
+    science: list[ScienceOutcome] = field(default_factory=list)
+
+    @property
+    def failed(self) -> list[str]:
+        return [f"{o.path.name}: {o.error}" for o in self.exposures + self.science if o.error]
+
+
+class Ami3Pipeline(Pipeline):
+    """NIRISS AMI stage 3: calints to calibrated OIFITS v2 (and an optional binary fit)."""
+
+    class_alias = "pipeline"
+    step_defs = {"badpix": BadPixStep, "crop": CropStep, "extract": ExtractStep,
+                 "clip": ClipStep, "calibrate": CalibrateStep, "fit": FitStep}
+
+    def process_exposure(self, path: Path) -> Any:
+        """calints -> per-exposure observables through the four exposure steps."""
+        product: Any = read_calints(path)
+        for alias in EXPOSURE_STEPS:
+            product = self.steps[alias].run(product)
+        return product
+
+    def run_exposures(self, science: list[Path], calibrators: list[Path],
+                      progress: bool = True) -> list[ExposureOutcome]:
+        """Process every exposure once (a file listed twice is processed once)."""
+        from tqdm import tqdm
+
+        roles = {p: "calibrator" for p in calibrators}
+        roles.update({p: "science" for p in science})
+        outcomes = []
+        for path in tqdm(list(roles), desc="exposures", unit="file", disable=not progress):
+            t0 = time.perf_counter()
+            outcome = ExposureOutcome(path=path, role=roles[path])
+            try:
+                outcome.product = self.process_exposure(path)
+            except Ami3Error as exc:
+                outcome.error = str(exc)
+                log.error("%s", exc)
+            outcome.seconds = time.perf_counter() - t0
+            outcomes.append(outcome)
+        return outcomes
+
+    def calibrate_all(self, outcomes: list[ExposureOutcome]) -> list[ScienceOutcome]:
+        """Calibrate each science exposure by the calibrators of its filter and pupil."""
+        cals = [o for o in outcomes if o.role == "calibrator" and o.product is not None]
+        results = []
+        for sci in (o for o in outcomes if o.role == "science"):
+            if sci.product is None:
+                continue
+            f = sci.product.info.filter
+            matching = [c for c in cals if c.product.info.filter == f]
+            try:
+                caloi = self.steps["calibrate"].run((sci.product, [c.product for c in matching]))
+                fit = None if self.steps["fit"].skip else self.steps["fit"].run(caloi)
+                results.append(ScienceOutcome(
+                    path=sci.path, filter=f, frames=_frames(sci.product),
+                    cp_rms_deg=float(np.sqrt(np.nanmean(np.asarray(caloi.cp) ** 2))),
+                    calibrators=[c.path.name for c in matching],
+                    product_path=self.steps["calibrate"].output_path(caloi)
+                    if self.steps["calibrate"].save_results else None, fit=fit))
+            except Ami3Error as exc:
+                log.error("%s", exc)
+                results.append(ScienceOutcome(sci.path, f, _frames(sci.product), float("nan"),
+                                              [], None, error=str(exc)))
+        return results
+
+    def run_inputs(self, science: list[Path], calibrators: list[Path],
+                   progress: bool = True) -> RunResult:
+        outcomes = self.run_exposures(science, calibrators, progress)
+        return RunResult(exposures=outcomes, science=self.calibrate_all(outcomes))
+
+
+def _frames(product: Any) -> str:
+    keep = getattr(product, "keep", None)
+    n = getattr(product, "n_frames", None)
+    total = len(keep) if keep is not None else getattr(product, "nints", n)
+    return f"{n}/{total}"
+
+
+def default_config_text(name: str = "ami3") -> str:
+    """The shipped default configuration ``ami3/configs/<name>.toml``."""
+    try:
+        return resources.files("ami3.configs").joinpath(f"{name}.toml").read_text()
+    except FileNotFoundError:
+        from ami3.errors import ConfigError
+
+        known = sorted(p.name[:-5] for p in resources.files("ami3.configs").iterdir()
+                       if p.name.endswith(".toml"))
+        raise ConfigError(f"no default configuration {name!r}; known: {', '.join(known)}") \
+            from None
+
+
+def render_default_config() -> str:
+    """The default configuration generated from the step specs (what configs/ami3.toml holds)."""
+    header = (
+        "# ami3 default configuration: badpix -> crop -> extract -> clip -> calibrate (-> fit)\n"
+        "# Run with: ami3 run THIS.toml   (relative paths resolve against this file)\n\n"
+        "[inputs]\n"
+        "# science calints files or globs (or a folder of *_calints.fits)\n"
+        "science = []\n"
+        "# point-source calibrator calints files or globs\n"
+        "calibrators = []\n"
+        "# a jwst association JSON instead of the lists above (\"\" for none)\n"
+        "association = \"\"\n"
+    )
+    return Ami3Pipeline.render_defaults(header)
+
+
+def build_pipeline(pipeline_config: dict[str, Any]) -> Ami3Pipeline:
+    """The pipeline from a ``[pipeline]`` + ``steps`` mapping (validated; ConfigError)."""
+    return Ami3Pipeline(pipeline_config)
+
+
+def validate_config(path: str | Path) -> None:
+    """Raise ConfigError listing every problem of a run configuration."""
+    cfg = load_run_config(path)
+    build_pipeline(cfg.pipeline)

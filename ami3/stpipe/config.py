@@ -1,0 +1,112 @@
+"""TOML configuration: load, merge, validate (every problem at once) and render."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from ami3.errors import ConfigError
+from ami3.stpipe.params import Param
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; ConfigError with the file name and the parser's message."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def merge(base: Mapping[str, Any], *overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """Deep merge of nested dicts; later mappings win."""
+    out = {k: (merge(v) if isinstance(v, Mapping) else v) for k, v in base.items()}
+    for over in overrides:
+        for key, value in over.items():
+            if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+                out[key] = merge(out[key], value)
+            else:
+                out[key] = merge(value) if isinstance(value, Mapping) else value
+    return out
+
+
+def parse_assignment(text: str) -> dict[str, Any]:
+    """``steps.extract.window=30`` -> {"steps": {"extract": {"window": 30}}} (TOML value)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. steps.extract.window=30")
+    key, raw = (s.strip() for s in text.split("=", 1))
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word is taken as a string
+    out: dict[str, Any] = {}
+    node = out
+    parts = key.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
+    return out
+
+
+def validate_params(values: Mapping[str, Any], spec: Iterable[Param], where: str
+                    ) -> tuple[dict[str, Any], list[str]]:
+    """Coerce ``values`` against ``spec``: (values with defaults filled, problems)."""
+    spec = {p.name: p for p in spec}
+    problems = []
+    out = {name: p.default for name, p in spec.items()}
+    for key, value in values.items():
+        if key not in spec:
+            problems.append(f"{where}: unknown parameter {key!r}; valid: {', '.join(spec)}")
+            continue
+        coerced, problem = spec[key].check(value)
+        if problem:
+            problems.append(f"{where}.{key}: {problem}")
+        else:
+            out[key] = coerced
+    return out, problems
+
+
+def raise_problems(problems: list[str], source: str | None = None) -> None:
+    """Raise one ConfigError listing every problem (no-op when there are none)."""
+    if problems:
+        head = f"{source}: " if source else ""
+        if len(problems) == 1:
+            raise ConfigError(head + problems[0])
+        raise ConfigError(head + f"{len(problems)} problems: " + "; ".join(problems))
+
+
+def toml_value(value: Any) -> str:
+    """A TOML literal for a simple value (None is written as "")."""
+    if value is None:
+        return '""'
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def render_section(title: str, spec: Iterable[Param], values: Mapping[str, Any] | None = None,
+                   doc: str = "") -> str:
+    """A TOML section with each parameter's help and rule as comments."""
+    lines = [f"[{title}]"]
+    if doc:
+        lines.insert(0, f"# {doc}")
+    for p in spec:
+        lines.append(f"# {p.help} ({p.rule()})")
+        lines.append(f"{p.name} = {toml_value((values or {}).get(p.name, p.default))}")
+    return "\n".join(lines) + "\n"
