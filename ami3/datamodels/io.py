@@ -17,7 +17,9 @@ def atomic_write_hdulist(
     """Write ``hdul`` to ``path`` through a temporary file in the same folder and a rename.
 
     Never replaces an existing file unless ``overwrite``; never replaces any path in
-    ``protect`` (the step's inputs), whatever ``overwrite`` says.
+    ``protect`` (the step's inputs), whatever ``overwrite`` says. The primary header's DATE
+    and the CHECKSUM/DATASUM comments carry :func:`file_date`, so with SOURCE_DATE_EPOCH
+    set repeated writes are byte-identical.
     """
     path = Path(path)
     for p in protect:
@@ -25,11 +27,18 @@ def atomic_write_hdulist(
             raise ProcessingError(f"{path}: refusing to overwrite an input file")
     if path.exists() and not overwrite:
         raise ProcessingError(f"{path}: exists; refusing to overwrite (use overwrite/--force)")
+    stamp = file_date()
+    hdul[0].header["DATE"] = (stamp, "UTC date this file was written")
+    for hdu in hdul:
+        hdu.add_checksum(when=f"HDU checksum updated {stamp}")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        hdul.writeto(tmp, overwrite=True, checksum=True)
+        hdul.writeto(tmp, overwrite=True, checksum=False)
+        umask = os.umask(0o022)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual file mode
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

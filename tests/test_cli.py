@@ -1,0 +1,63 @@
+"""The ami3 command line: stable forms, exit codes and one-line errors."""
+
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from ami3 import __version__
+from ami3.cli import main
+from ami3.pipeline import render_default_config
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0 and __version__ in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    assert "--output-dir" in capsys.readouterr().out
+
+
+def test_entry_point_exit_code_for_missing_config(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "ami3", "run", str(tmp_path / "no.toml")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no.toml" in lines[0] and "no such configuration" in lines[0]
+
+
+def test_config_show_is_complete_toml_and_matches_shipped(capsys):
+    assert main(["config", "show"]) == 0
+    text = capsys.readouterr().out
+    data = tomllib.loads(text)
+    assert set(data["steps"]) == {"badpix", "crop", "extract", "clip", "calibrate", "fit"}
+    assert text == render_default_config(), "ami3/configs/ami3.toml is out of date"
+
+
+def test_config_validate_lists_every_problem(tmp_path, capsys):
+    good = tmp_path / "good.toml"
+    assert main(["config", "show"]) == 0
+    good.write_text(capsys.readouterr().out)
+    assert main(["config", "validate", str(good)]) == 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text(good.read_text().replace("[steps.crop]", "[steps.crop]\nsizee = 3", 1)
+                   + "\n[stepz]\n")
+    assert main(["config", "validate", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "sizee" in err and "stepz" in err and len(err.strip().splitlines()) == 1
+
+
+def test_run_without_science_is_a_usage_error(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[inputs]\nscience = []\n")
+    assert main(["run", str(cfg)]) == 2
+    assert "no science exposures" in capsys.readouterr().err
+
+
+def test_run_glob_matching_nothing_is_named(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[inputs]\nscience = ['nothing_*.fits']\n")
+    assert main(["run", str(cfg)]) == 2
+    assert "nothing_*.fits" in capsys.readouterr().err
