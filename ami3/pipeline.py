@@ -164,12 +164,26 @@ def render_default_config() -> str:
         "# a jwst association JSON instead of the lists above (\"\" for none)\n"
         "association = \"\"\n"
     )
-    return Ami3Pipeline.render_defaults(header)
+    saved = {alias: {"save_results": True} for alias in Ami3Pipeline.step_defs}
+    return Ami3Pipeline.render_defaults(header, saved)
+
+
+def shipped_defaults() -> dict[str, Any]:
+    """``[pipeline]`` + ``steps`` of the shipped ``configs/ami3.toml``."""
+    import tomllib
+
+    data = tomllib.loads(default_config_text("ami3"))
+    return {**data.get("pipeline", {}), "steps": data.get("steps", {})}
 
 
 def build_pipeline(pipeline_config: dict[str, Any]) -> Ami3Pipeline:
-    """The pipeline from a ``[pipeline]`` + ``steps`` mapping (validated; ConfigError)."""
-    return Ami3Pipeline(pipeline_config)
+    """The pipeline from ``[pipeline]`` + ``steps`` laid over the shipped defaults.
+
+    Raises ConfigError listing every bad, unknown or mistyped key.
+    """
+    from ami3.stpipe import merge
+
+    return Ami3Pipeline(merge(shipped_defaults(), pipeline_config))
 
 
 def validate_config(path: str | Path) -> None:

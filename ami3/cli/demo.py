@@ -40,23 +40,22 @@ def simulate_inputs(folder: Path) -> tuple[list[Path], list[Path]]:
     from ami3.simulate import SimParams, simulate_exposure
 
     folder.mkdir(parents=True, exist_ok=True)
-    common = dict(filter="F480M", nints=20, photons=1e7, visit_seed=7, piston_rms_nm=10.0,
+    common = dict(filter="F480M", nints=30, photons=2e6, visit_seed=7, piston_rms_nm=10.0,
                   roll_deg=120.0)
     sci = folder / "jw09999001001_01101_00001_nis_calints.fits"
     cal = folder / "jw09999002001_01101_00001_nis_calints.fits"
     if not sci.exists():
         simulate_exposure(SimParams(scene="binary", sep_mas=150.0, pa_deg=45.0, dmag=3.0,
-                                    seed=1, target="DEMO-BINARY", **common)).write(sci)
+                                    seed=1, target_name="DEMO-BINARY", **common)).write(sci)
     if not cal.exists():
-        simulate_exposure(SimParams(scene="point", seed=2, target="DEMO-CAL", is_psf=True,
+        simulate_exposure(SimParams(scene="point", seed=2, target_name="DEMO-CAL", is_psf=True,
                                     **common)).write(cal)
     return [sci], [cal]
 
 
 def run(args: argparse.Namespace) -> int:
     from ami3.cli.run import summary_table
-    from ami3.pipeline import build_pipeline, default_config_text
-    from ami3.stpipe.config import load_toml  # noqa: F401  (validated below)
+    from ami3.pipeline import build_pipeline
 
     out = Path(args.output_dir).resolve()
     real = None if args.simulated else find_real_data()
@@ -67,11 +66,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         science, calibrators = simulate_inputs(out / "simulated-inputs")
         print(f"ami3 demo: no commissioning data found; simulated inputs in {out}")
-    import tomllib
-
-    cfg = tomllib.loads(default_config_text("ami3"))
-    pipe = build_pipeline({**cfg.get("pipeline", {}), "output_dir": str(out),
-                           "steps": cfg.get("steps", {})})
+    pipe = build_pipeline({"output_dir": str(out)})
     result = pipe.run_inputs(science, calibrators, progress=False)
     print(summary_table(result))
     print(f"ami3 demo: products are in {out}")

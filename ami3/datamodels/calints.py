@@ -89,6 +89,16 @@ class Exposure:
     def nints(self) -> int:
         return int(self.sci.shape[0])
 
+    @property
+    def header(self) -> fits.Header:
+        """The primary header (where the framework stamps provenance)."""
+        return self.meta.header
+
+    @property
+    def filename(self) -> str:
+        """The original input file name (products are named after it)."""
+        return self.meta.filename
+
     def replace(self, **changes) -> "Exposure":
         """A copy with some fields replaced (arrays are not copied)."""
         return replace(self, **changes)

@@ -10,6 +10,10 @@ from ami3.stpipe.params import Param
 from ami3.stpipe.step import Step
 
 
+#: Common parameters that mean nothing for a whole pipeline (not shown in its section).
+PIPELINE_HIDDEN = ("skip", "save_results", "suffix", "output_file")
+
+
 class Pipeline(Step):
     """Runs its ``step_defs`` in order; a skipped step passes its input through."""
 
@@ -43,14 +47,20 @@ class Pipeline(Step):
         return product
 
     @classmethod
-    def render_defaults(cls, header: str = "") -> str:
-        """The complete default configuration as TOML, every parameter with its help."""
+    def render_defaults(cls, header: str = "",
+                        values: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+        """The complete default configuration as TOML, every parameter with its help.
+
+        ``values`` maps a step alias to defaults that differ from the step class's own.
+        """
+        values = values or {}
         parts = [header] if header else []
-        own = [p for p in cls.full_spec() if p.name not in ("suffix", "output_file")]
+        own = [p for p in cls.full_spec() if p.name not in PIPELINE_HIDDEN]
         parts.append(render_section(cls.class_alias, own, doc="pipeline-wide settings"))
         for alias, step_cls in cls.step_defs.items():
             doc = (step_cls.__doc__ or alias).strip().splitlines()[0]
-            parts.append(render_section(f"steps.{alias}", step_cls.full_spec(), doc=doc))
+            parts.append(render_section(f"steps.{alias}", step_cls.full_spec(),
+                                        values.get(alias), doc=doc))
         return "\n".join(parts)
 
 

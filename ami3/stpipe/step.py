@@ -91,8 +91,8 @@ class Step:
             self.log.info("%s: skipped", self.class_alias)
             self._stamp(obj, "SKIPPED")
             return obj
-        shown = {k: v for k, v in self.params.items() if k not in ("skip",)}
-        self.log.info("%s on %s with %s", self.class_alias, self.input_name, shown)
+        self.log.info("%s on %s", self.class_alias, self.input_name)
+        self.log.debug("%s parameters: %s", self.class_alias, self.params)
         t0 = time.perf_counter()
         product = self.process(obj)
         self.log.info("%s done in %.2f s", self.class_alias, time.perf_counter() - t0)

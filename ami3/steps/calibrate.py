@@ -1,0 +1,246 @@
+"""The ``calibrate`` step: target observables calibrated by point-source calibrators.
+
+How to call it (the target and the calibrators travel together through ``run()``, so the
+framework still logs, stamps provenance and saves ``<science stem>_caloi.fits``):
+
+    CalibrateStep(cfg, parent=pipe).run_with(target, [cal1, cal2])
+    CalibrateStep(cfg).run((target, [cal1, cal2]))            # the same
+    CalibrateStep(cfg).run(CalibrationInput(target, (cal1,)))  # the same
+    CalibrateStep.call("sci_oi.fits", calibrators=["cal_oi.fits"], save_results=True)
+
+Targets and calibrators are ``MeanObservables``, ``RawObservables`` (averaged first with
+the extraction's :func:`ami3.core.averaging.mean_observables`, usable frames only) or
+paths of ``*_oi.fits`` / ``*_rawoi.fits`` files. Calibrators given to ``run_with`` (or in
+the tuple) win over the ``calibrators`` parameter; with none at all the product is the
+*uncalibrated* target, flagged ``AMI3CAL = F``, ``CALSTAT = 'UNCALIBRATED'`` and a
+WARNING is logged. The arithmetic is in :mod:`ami3.core.calibration`.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from astropy.io import fits
+
+from ami3.core.calibration import (
+    SCATTER_MODES,
+    CalibrationResult,
+    Measured,
+    ObservableSet,
+    calibrate,
+)
+from ami3.datamodels.observables import MeanObservables, RawObservables
+from ami3.errors import InputDataError
+from ami3.stpipe import Param, Step
+from ami3.stpipe.provenance import file_checksum
+
+_CAL_CARD = re.compile(r"^(CALNAME|CALFILE|CALUSED|CALSUM|CALZ|CALNA|CALFI|CALUS|CALSU)\d+$")
+
+
+@dataclass(frozen=True)
+class CalibrationInput:
+    """What ``CalibrateStep.run`` takes: the target and its calibrators (objects or paths)."""
+
+    target: Any
+    calibrators: tuple[Any, ...] = ()
+
+    @property
+    def filename(self) -> str:
+        return getattr(self.target, "filename", "") or ""
+
+    @property
+    def header(self) -> fits.Header | None:
+        return getattr(self.target, "header", None)
+
+
+def load_observables(source: Any) -> MeanObservables:
+    """A MeanObservables from a MeanObservables, a RawObservables or an OIFITS path."""
+    if isinstance(source, (str, os.PathLike)):
+        from ami3.datamodels.oifits import read_oifits
+
+        oi = read_oifits(source)
+        kind = RawObservables if "AMI3_FRAMES" in oi.extra else MeanObservables
+        source = kind.from_oifits(oi)
+        source.filename = Path(source.filename).name
+    if isinstance(source, RawObservables):
+        from ami3.core.averaging import mean_observables
+
+        if not source.usable.any():
+            raise InputDataError(f"{source.filename}: no usable integration to average")
+        means = mean_observables(source.vis, source.v2, source.bispectrum, keep=source.usable)
+        return MeanObservables.from_raw(source, means)
+    if not isinstance(source, MeanObservables):
+        raise InputDataError(f"calibrate: cannot use a {type(source).__name__} as observables")
+    return source
+
+
+def _name(obs: MeanObservables) -> str:
+    return Path(obs.filename).name if obs.filename else (obs.info.target or "?")
+
+
+def _mode(obs: MeanObservables) -> tuple[str, str]:
+    """(FILTER, PUPIL) of an exposure; PUPIL from the header, else INSMODE's prefix."""
+    filt = str(obs.info.filter or obs.header.get("FILTER", "")).strip().upper()
+    pupil = str(obs.header.get("PUPIL", "")).strip().upper()
+    if not pupil:
+        pupil = str(obs.header.get("INSMODE", "")).split("_")[0].strip().upper()
+    return filt, pupil
+
+
+def check_compatible(target: MeanObservables, cal: MeanObservables) -> None:
+    """InputDataError naming both files when a calibrator's filter, pupil or size differ."""
+    (tf, tp), (cf, cp) = _mode(target), _mode(cal)
+    if tf != cf or (tp and cp and tp != cp):
+        raise InputDataError(f"calibrator {_name(cal)} ({cf}/{cp or '?'}) does not match "
+                             f"target {_name(target)} ({tf}/{tp or '?'}): filter and pupil "
+                             "must be the same")
+    if np.shape(cal.v2) != np.shape(target.v2) or np.shape(cal.cp) != np.shape(target.cp):
+        raise InputDataError(f"calibrator {_name(cal)} has {np.size(cal.v2)} baselines and "
+                             f"{np.size(cal.cp)} triangles, target {_name(target)} "
+                             f"{np.size(target.v2)} and {np.size(target.cp)}")
+
+
+def observable_set(obs: MeanObservables) -> ObservableSet:
+    """The core's view of a MeanObservables (phases in radians)."""
+    rad = np.deg2rad
+    cov = np.asarray(obs.cp_cov, dtype=float)
+    cov = cov * rad(1.0) ** 2 if np.all(np.isfinite(cov)) else None
+    return ObservableSet(
+        v2=Measured(obs.v2, obs.v2_err), cp=Measured(rad(obs.cp), rad(obs.cp_err), cov),
+        visamp=Measured(obs.vis_amp, obs.vis_amp_err),
+        visphi=Measured(rad(obs.vis_phi), rad(obs.vis_phi_err)),
+        t3amp=Measured(obs.t3amp, obs.t3amp_err), ca=Measured(obs.ca, obs.ca_err))
+
+
+def calibrated_product(target: MeanObservables, cal: ObservableSet) -> MeanObservables:
+    """The target with its observables replaced by the calibrated ones (degrees again)."""
+    deg = np.rad2deg
+    cp = cal.cp
+    cov = cp.cov * deg(1.0) ** 2 if cp.cov is not None else np.diag(deg(cp.err) ** 2)
+    return replace(
+        target, v2=cal.v2.value, v2_err=cal.v2.err, cp=deg(cp.value), cp_err=deg(cp.err),
+        cp_cov=cov, vis_amp=cal.visamp.value, vis_amp_err=cal.visamp.err,
+        vis_phi=deg(cal.visphi.value), vis_phi_err=deg(cal.visphi.err),
+        t3amp=cal.t3amp.value, t3amp_err=cal.t3amp.err, ca=cal.ca.value, ca_err=cal.ca.err,
+        info=replace(target.info, is_psf=False), header=target.header.copy())
+
+
+def _card(stem: str, n: int) -> str:
+    """``CALNAME1`` .. ``CALNAME9``, then ``CALNA010`` (8-character FITS keywords)."""
+    return f"{stem}{n}" if len(stem) + len(str(n)) <= 8 else f"{stem[:5]}{n:03d}"
+
+
+def _fitting_comment(value: str, comment: str) -> str | None:
+    """``comment``, shortened so that the card stays on one 80-character line."""
+    return comment[: max(0, 44 - len(value))] or None
+
+
+def _checksum(source: Any) -> str | None:
+    """First 16 hex digits of a calibrator file's SHA-256 (None for in-memory objects)."""
+    return file_checksum(source)[:16] if isinstance(source, (str, os.PathLike)) else None
+
+
+def record_calibration(header: fits.Header, target: MeanObservables,
+                       cals: list[MeanObservables], result: CalibrationResult | None,
+                       *, scatter: str, clip: bool, checksums: list[str | None]) -> None:
+    """Write AMI3CAL, CALSTAT, NCALIB, NCALUSED and, per calibrator n, CALNAMEn (target),
+    CALFILEn (file), CALUSEDn (kept), CALSUMn (SHA-256 prefix, when read from a file) and
+    CALZn (leave-one-out z-score, when clipping tested it)."""
+    for key in [k for k in header if _CAL_CARD.match(k)]:
+        header.remove(key, remove_all=True)
+    ok = result is not None
+    header["AMI3CAL"] = (ok, "calibrated by point-source calibrators")
+    header["CALSTAT"] = ("CALIBRATED" if ok else "UNCALIBRATED", "calibration status")
+    header["CALTPSF"] = (bool(target.info.is_psf), "target is itself a PSF star (IS_PSF)")
+    header["NCALIB"] = (len(cals), "calibrator exposures given")
+    header["NCALUSED"] = (len(result.decision.kept) if ok else 0, "calibrators used")
+    if not ok:
+        return
+    header["CALSCAT"] = (scatter, "calibrator-to-calibrator scatter term")
+    header["CALCLIP"] = (clip, "discrepant calibrators clipped")
+    if len(result.decision.kept) > 1 and "cp" in result.combined:
+        tau = np.sqrt(np.nanmedian(result.combined["cp"].tau2))
+        header["CALCPSYS"] = (round(float(np.rad2deg(tau)), 6),
+                              "[deg] CP excess scatter of calibrators")
+    for n, cal in enumerate(cals, start=1):
+        header[_card("CALNAME", n)] = (cal.info.target or "UNKNOWN", f"calibrator {n} target")
+        header[_card("CALFILE", n)] = (_name(cal), _fitting_comment(_name(cal),
+                                                                    f"calibrator {n} file"))
+        header[_card("CALUSED", n)] = (n - 1 in result.decision.kept, f"calibrator {n} used")
+        if checksums[n - 1]:
+            header[_card("CALSUM", n)] = (checksums[n - 1], f"calibrator {n} file SHA-256[:16]")
+        z = result.decision.z[n - 1] if result.decision.z.size else np.nan
+        if np.isfinite(z):
+            header[_card("CALZ", n)] = (round(float(z), 3), f"calibrator {n} leave-one-out z")
+
+
+class CalibrateStep(Step):
+    """Calibrate a target's observables by point-source calibrators of the same filter.
+
+    V2, visibility amplitudes, T3 amplitudes and closure amplitudes are divided by the
+    inverse-variance weighted calibrators, closure and visibility phases subtracted;
+    errors and the closure-phase covariance (OI_CORR) add target, calibrator and
+    calibrator-to-calibrator scatter terms (see ami3.core.calibration).
+    """
+
+    class_alias = "calibrate"
+    default_suffix = "caloi"
+    input_loader = staticmethod(load_observables)
+    spec = (
+        Param("calibrators", list, [], "calibrator *_oi.fits files, used when the step is "
+              "given only the target", item=str),
+        Param("clip_calibrators", bool, False, "reject calibrators that the others reject "
+              "(leave-one-out chi-square test; needs >= 3 calibrators)"),
+        Param("clip_sigma", float, 5.0, "z-score above which a calibrator is rejected",
+              bounds=(1.0, None)),
+        Param("scatter", str, "pooled", "calibrator-to-calibrator scatter term: one excess "
+              "variance per observable (pooled), per element, or none",
+              choices=tuple(sorted(SCATTER_MODES))),
+    )
+
+    def run_with(self, target: Any, calibrators: Any) -> MeanObservables:
+        """Run on ``target`` with these ``calibrators`` (a sequence; may be empty)."""
+        return self.run(CalibrationInput(target, tuple(calibrators)))
+
+    def run(self, input: Any) -> Any:
+        product = super().run(input)
+        return product.target if isinstance(product, CalibrationInput) else product
+
+    def _resolve(self, input: Any) -> CalibrationInput:
+        if isinstance(input, tuple) and len(input) == 2 and isinstance(input[1], (list, tuple)):
+            input = CalibrationInput(input[0], tuple(input[1]))
+        if not isinstance(input, CalibrationInput):
+            input = CalibrationInput(input, tuple(self.calibrators))
+        target = super()._resolve(input.target)
+        return CalibrationInput(target, tuple(input.calibrators))
+
+    def process(self, bundle: CalibrationInput) -> MeanObservables:
+        target = load_observables(bundle.target)
+        cals = [load_observables(c) for c in bundle.calibrators]
+        for cal in cals:
+            check_compatible(target, cal)
+        if not cals:
+            self.log.warning("%s: NO CALIBRATOR given: the product holds the UNCALIBRATED "
+                             "observables (AMI3CAL = F, CALSTAT = 'UNCALIBRATED')", _name(target))
+            product = replace(target, info=replace(target.info, is_psf=False),
+                              header=target.header.copy())
+            record_calibration(product.header, target, cals, None, scatter=self.scatter,
+                               clip=self.clip_calibrators, checksums=[])
+            return product
+        self.log.info("%s calibrated by %s", _name(target), ", ".join(_name(c) for c in cals))
+        result = calibrate(observable_set(target), [observable_set(c) for c in cals],
+                           clip=self.clip_calibrators, clip_sigma=self.clip_sigma,
+                           scatter=self.scatter)
+        for j in result.decision.rejected:
+            self.log.warning("calibrator %s rejected as discrepant (z = %.1f)",
+                             _name(cals[j]), result.decision.z[j])
+        product = calibrated_product(target, result.observables)
+        record_calibration(product.header, target, cals, result, scatter=self.scatter,
+                           clip=self.clip_calibrators,
+                           checksums=[_checksum(c) for c in bundle.calibrators])
+        return product

@@ -1,0 +1,172 @@
+"""The ``clip`` step: frame selection and sigma clipping, then the per-exposure mean again.
+
+Takes the extraction's per-integration ``RawObservables`` (or a ``*_rawoi.fits`` path),
+selects frames with :func:`ami3.core.clipping.select_frames` and re-averages the kept ones
+with the extraction's own :func:`ami3.core.averaging.mean_observables`. The product is a
+``MeanObservables`` (suffix ``oi``, so it replaces the extraction's first average) that
+also carries the table ``AMI3_CLIP``: one row per integration with KEEP, REASON and the
+metrics and z-scores the decision used.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from astropy.table import Table
+
+from ami3.core.averaging import mean_observables
+from ami3.core.clipping import (
+    OBSERVABLES,
+    ClipOptions,
+    FrameMetrics,
+    FrameSelection,
+    select_frames,
+)
+from ami3.datamodels.observables import MeanObservables, RawObservables
+from ami3.errors import ConfigError, InputDataError, ProcessingError
+from ami3.stpipe import Param, Step
+
+CLIP_EXTNAME = "AMI3_CLIP"
+
+
+@dataclass
+class ClippedObservables(MeanObservables):
+    """A MeanObservables that also writes the frame-selection table (EXTNAME AMI3_CLIP).
+
+    (Kept here until MeanObservables grows a general ``tables`` field.)
+    """
+
+    clip_table: Table = field(default_factory=Table)
+
+    def to_oifits(self):
+        from ami3.datamodels.oifits import make_extra_table
+
+        oi = super().to_oifits()
+        t = self.clip_table
+        oi.extra[CLIP_EXTNAME] = make_extra_table(
+            CLIP_EXTNAME, {name: np.asarray(t[name]) for name in t.colnames},
+            units={name: str(t[name].unit) for name in t.colnames if t[name].unit},
+            comment="ami3 clip step: integrations kept and rejected (REASON)")
+        return oi
+
+
+def load_raw(source) -> RawObservables:
+    """A RawObservables from itself or from a ``*_rawoi.fits`` path."""
+    if isinstance(source, (str, os.PathLike)):
+        from ami3.datamodels.oifits import read_oifits
+
+        oi = read_oifits(source)
+        if "AMI3_FRAMES" not in oi.extra:
+            raise InputDataError(f"{Path(source).name}: no per-integration observables "
+                                 "(AMI3_FRAMES); clip needs the extract step's *_rawoi.fits")
+        source = RawObservables.from_oifits(oi)
+        source.filename = Path(source.filename or Path(str(oi.filename))).name
+    if not isinstance(source, RawObservables):
+        raise InputDataError(f"clip: needs per-integration RawObservables, got "
+                             f"{type(source).__name__}")
+    return source
+
+
+def frame_metrics(raw: RawObservables) -> FrameMetrics:
+    """The clipper's metrics from the extraction's frames table."""
+    f = raw.frames
+    return FrameMetrics(flux=np.asarray(f["FLUX"], float),
+                        fringe_power=np.asarray(f["FRINGE_POWER"], float),
+                        dx=np.asarray(f["DX"], float), dy=np.asarray(f["DY"], float),
+                        bad_fraction=np.asarray(f["BADFRAC"], float),
+                        usable=np.asarray(f["USABLE"], bool))
+
+
+def clip_table(sel: FrameSelection, ints: np.ndarray) -> Table:
+    """One row per integration: KEEP, REASON, the metrics and their robust z-scores."""
+    m = sel.metrics
+    t = Table()
+    t["INT"] = np.asarray(ints, dtype=np.int32)
+    t["KEEP"] = sel.keep
+    t["REASON"] = np.array(sel.reasons(), dtype=str) if len(ints) else np.array([], dtype="U1")
+    t["FLUX"], t["FLUX_Z"] = np.asarray(m.flux, float), sel.flux_z
+    t["FRINGE_POWER"], t["POWER_Z"] = np.asarray(m.fringe_power, float), sel.power_z
+    t["OFFSET"], t["OFFSET_Z"] = sel.offset, sel.offset_z
+    t["BADFRAC"] = np.asarray(m.bad_fraction, float)
+    t["MAX_OBS_Z"], t["N_OUTLIERS"] = sel.max_obs_z, sel.n_outliers.astype(np.int32)
+    t["FLUX"].unit = "DN/s"
+    t["OFFSET"].unit = "pixel"
+    return t
+
+
+class ClipStep(Step):
+    """Reject bad integrations (metrics and sigma clipping), then average the rest again."""
+
+    class_alias = "clip"
+    default_suffix = "oi"
+    input_loader = staticmethod(load_raw)
+    spec = (
+        Param("flux_sigma", float, 5.0, "reject |flux - median| beyond this many sigmas "
+              "(Gaussian-equivalent: t-matched for few integrations)", bounds=(0.5, None)),
+        Param("flux_floor", float, 0.01, "smallest flux sigma, fraction of the median",
+              bounds=(0.0, 1.0)),
+        Param("power_sigma", float, 5.0, "reject fringe power below the median by this "
+              "many sigmas", bounds=(0.5, None)),
+        Param("power_floor", float, 0.01, "smallest fringe-power sigma, fraction of the "
+              "median", bounds=(0.0, 1.0)),
+        Param("offset_sigma", float, 5.0, "reject centring offsets from the median "
+              "position beyond this many sigmas", bounds=(0.5, None)),
+        Param("offset_floor", float, 0.02, "smallest centring sigma, pixels",
+              bounds=(0.0, 10.0)),
+        Param("max_bad_fraction", float, 0.05, "reject frames with a larger fraction of "
+              "bad pixels", bounds=(0.0, 1.0)),
+        Param("clip_sigma", float, 4.5, "clip each observable across integrations at this "
+              "many sigmas (the whole frame goes)", bounds=(1.0, None)),
+        Param("observables", list, ["cp", "v2"], "observables to clip", item=str),
+        Param("max_iter", int, 10, "rounds of the iterated selection", bounds=(1, 100)),
+        Param("keep_fraction", float, None, 'keep at most this fraction of the '
+              'integrations, best fringe power first ("" = no limit)', bounds=(0.01, 1.0),
+              nullable=True),
+        Param("save_plots", bool, False, "write a PNG of the metrics per integration, "
+              "rejected ones marked"),
+    )
+
+    def _options(self) -> ClipOptions:
+        try:
+            return ClipOptions(
+                flux_sigma=self.flux_sigma, flux_floor=self.flux_floor,
+                power_sigma=self.power_sigma, power_floor=self.power_floor,
+                offset_sigma=self.offset_sigma, offset_floor_px=self.offset_floor,
+                max_bad_fraction=self.max_bad_fraction, clip_sigma=self.clip_sigma,
+                observables=tuple(self.observables), max_iter=self.max_iter,
+                keep_fraction=self.keep_fraction)
+        except ValueError as exc:
+            raise ConfigError(f"steps.clip: {exc} (valid observables: "
+                              f"{', '.join(OBSERVABLES)})") from None
+
+    def process(self, raw: RawObservables) -> ClippedObservables:
+        name = raw.filename or "input"
+        opts = self._options()
+        try:
+            sel = select_frames(frame_metrics(raw), cp=raw.cp, v2=raw.v2, ca=raw.ca,
+                                options=opts)
+        except ValueError as exc:
+            raise InputDataError(f"{name}: {exc}") from None
+        if sel.n_kept < 2:
+            raise ProcessingError(f"{name}: only {sel.n_kept} of {raw.nints} integrations "
+                                  f"survive clipping ({sel.counts()}); loosen steps.clip")
+        means = mean_observables(raw.vis, raw.v2, raw.bispectrum, keep=sel.keep)
+        mean = MeanObservables.from_raw(raw, means)
+        table = clip_table(sel, np.asarray(raw.frames["INT"]))
+        product = ClippedObservables(**{k: getattr(mean, k) for k in mean.__dataclass_fields__},
+                                     clip_table=table)
+        product.header["AMI3NREJ"] = (raw.nints - sel.n_kept, "integrations rejected by clip")
+        product.header["AMI3CLPS"] = (opts.clip_sigma, "clip: observable threshold, sigma")
+        self.log.info("%s: kept %d of %d integrations in %d rounds; rejected %s; CP rms %.3f "
+                      "deg, median CP err %.3f deg", name, sel.n_kept, raw.nints, sel.n_iter,
+                      sel.counts() or "none", float(np.sqrt(np.mean(mean.cp ** 2))),
+                      float(np.median(mean.cp_err)))
+        if self.save_plots:
+            from ami3.plotting.clip import plot_clip
+
+            path = plot_clip(sel, self.plot_path("clip"), title=f"{name}: frame selection")
+            self.log.info("wrote %s", path)
+        return product
