@@ -1,0 +1,547 @@
+"""Per-integration NRM observables: complex visibilities, V2, bispectra, CP, CA.
+
+For every integration (batched in torch, streamed in chunks so memory stays flat):
+
+1. find the PSF centre c to sub-pixel precision from the phase slope of the image's
+   transform at the lowest frequencies (inside the zero-baseline peak, where the OTF is
+   real and positive, so hole pistons do not enter); start from the crop step's centres
+   when given. The window is re-centred on c at each iteration, so a centrosymmetric
+   PSF stays centrosymmetric and no integer-pixel centring floor remains;
+2. window the image at c and take its transform at the splodges (matrix DFT at the exact
+   frequencies, or a full FFT and matched-filter weights for the grid methods), with the
+   phase referenced to c (the residual tip/tilt removed);
+3. V = S / S(0) / T, with T the same filter's response to a model point source, so a
+   point source gives |V| ~ 1 and closure amplitudes ~ 1;
+4. V2 = |V|^2 - bias, the bias from the mean power at frequencies outside the MTF support;
+5. bispectrum V_ij V_jk conj(V_ik), closure phase, closure amplitudes.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from ami3.core.averaging import closure_amplitudes
+from ami3.core.splodges import (
+    GRID_METHODS,
+    METHODS,
+    SplodgeGeometry,
+    grid_weights,
+    model_point_source,
+    noise_frequencies,
+    splodge_geometry,
+)
+from ami3.core.windows import WINDOW_KINDS, centred_windows, pixel_coordinates
+from ami3.instrument.mask import triangle_baselines
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ExtractOptions:
+    """How to extract; every field hashable (plans are cached on it).
+
+    method : one of METHODS; window : one of WINDOW_KINDS; window_radius : pixels;
+    window_order : super-Gaussian exponent; rotation_deg, scale : mask rotation and
+    magnification; flat_to_flat : hole size, m; n_noise : noise-bias frequencies;
+    pixel_mtf : include the pixel-box transfer in the point-source model;
+    n_iter : centring iterations (None: 2 with given centres, 4 without).
+    """
+
+    method: str = "dft"
+    window: str = "supergauss"
+    window_radius: float = 24.0
+    window_order: float = 4.0
+    rotation_deg: float = 0.0
+    scale: float = 1.0
+    flat_to_flat: float = 0.82
+    n_noise: int = 16
+    pixel_mtf: bool = True
+    n_iter: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; use one of {', '.join(METHODS)}")
+        if self.window not in WINDOW_KINDS:
+            raise ValueError(f"unknown window {self.window!r}; use one of "
+                             f"{', '.join(WINDOW_KINDS)}")
+
+
+@dataclass(frozen=True)
+class ExtractionPlan:
+    """Everything precomputed for one (shape, pixel scale, filter, options).
+
+    freq : (ncol, 2) cycles/pixel of the DFT columns: DC, tilt x, tilt y, [21 splodges for
+    ``dft``], then ``n_noise`` noise frequencies. transfer : (21,) point-source response.
+    bias_factor : (21,) noise power of each splodge estimate relative to one frequency's.
+    """
+
+    geom: SplodgeGeometry
+    options: ExtractOptions
+    freq: np.ndarray
+    grid_index: np.ndarray | None
+    grid_weight: np.ndarray | None
+    transfer: np.ndarray
+    bias_factor: np.ndarray
+    _kernels: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def n_splodge_cols(self) -> int:
+        return 21 if self.options.method == "dft" else 0
+
+    def kernel(self, device, dtype, window_centre: tuple[float, float] | None = None
+               ) -> torch.Tensor:
+        """Real DFT kernel (npix, 2 ncol) [cos | -sin] on ``device`` (cached).
+
+        With ``window_centre`` (cx, cy) the window centred there is folded in.
+        """
+        if window_centre is not None:
+            key = (str(device), dtype, round(float(window_centre[0]), 6),
+                   round(float(window_centre[1]), 6))
+            if key not in self._kernels:
+                if len(self._kernels) > 8:
+                    self._kernels.clear()
+                o = self.options
+                c = torch.as_tensor([window_centre], dtype=torch.float64)
+                w = centred_windows(self.geom.shape, c, o.window, o.window_radius,
+                                    o.window_order).reshape(-1, 1)
+                k = w * self.kernel("cpu", torch.float64)
+                self._kernels[key] = k.to(device=device, dtype=dtype)
+            return self._kernels[key]
+        key = (str(device), dtype)
+        if key not in self._kernels:
+            x, y = pixel_coordinates(self.geom.shape)
+            xx = x.numpy()[None, :] + 0.0 * y.numpy()[:, None]
+            yy = y.numpy()[:, None] + 0.0 * x.numpy()[None, :]
+            arg = 2 * np.pi * (np.outer(xx.ravel(), self.freq[:, 0]) +
+                               np.outer(yy.ravel(), self.freq[:, 1]))
+            k = np.concatenate([np.cos(arg), -np.sin(arg)], axis=1)
+            self._kernels[key] = torch.as_tensor(k, dtype=dtype, device=device)
+        return self._kernels[key]
+
+    def grid_tensors(self, device, dtype):
+        """(index (21, P) long, weight (21, P), k (21, P, 2) signed cycles/pixel) on device."""
+        key = ("grid", str(device), dtype)
+        if key not in self._kernels:
+            ny, nx = self.geom.shape
+            idx = self.grid_index
+            kx = np.fft.fftfreq(nx)[idx % nx]
+            ky = np.fft.fftfreq(ny)[idx // nx]
+            self._kernels[key] = (torch.as_tensor(idx, device=device),
+                                  torch.as_tensor(self.grid_weight, dtype=dtype, device=device),
+                                  torch.as_tensor(np.stack([kx, ky], -1), dtype=dtype,
+                                                  device=device))
+        return self._kernels[key]
+
+
+TILT_COLS = slice(1, 3)
+
+
+def _build_freq(geom: SplodgeGeometry, opts: ExtractOptions) -> np.ndarray:
+    ny, nx = geom.shape
+    base = [np.array([[0.0, 0.0], [1.0 / nx, 0.0], [0.0, 1.0 / ny]])]
+    if opts.method == "dft":
+        base.append(geom.freq)
+    base.append(noise_frequencies(geom.shape, geom.pixel_scale, geom.filter_name,
+                                  opts.n_noise, opts.flat_to_flat))
+    return np.concatenate(base, axis=0)
+
+
+@lru_cache(maxsize=16)
+def make_plan(shape: tuple[int, int], pixel_scale: tuple[float, float], filter_name: str,
+              options: ExtractOptions = ExtractOptions()) -> ExtractionPlan:
+    """The cached extraction plan (kernels, noise frequencies, point-source transfer)."""
+    geom = splodge_geometry(shape, pixel_scale, filter_name, rotation_deg=options.rotation_deg,
+                            scale=options.scale, flat_to_flat=options.flat_to_flat)
+    index = weight = None
+    bias = np.ones(21)
+    if options.method in GRID_METHODS:
+        index, weight = grid_weights(geom, options.method)
+        bias = np.sum(weight**2, axis=1)
+    plan = ExtractionPlan(geom, options, _build_freq(geom, options), index, weight,
+                          np.ones(21), bias)
+    psf = torch.as_tensor(model_point_source(geom, pixel_mtf=options.pixel_mtf)[None])
+    zero = torch.zeros((1, 2), dtype=torch.float64)
+    raw = measure_chunk(psf, zero, plan, n_iter=0)
+    transfer = (raw.splodges.abs() / raw.dc[:, None]).numpy()[0]
+    log.debug("point-source transfer of %s: %s", options.method, np.round(transfer, 4))
+    return ExtractionPlan(geom, options, plan.freq, index, weight, transfer, bias)
+
+
+@dataclass
+class ChunkResult:
+    """Raw transforms of a chunk: dc (B,), splodges (B, 21) complex referenced to the
+    centre, noise_power (B,), centres (B, 2) pixels from the cut centre."""
+
+    dc: torch.Tensor
+    splodges: torch.Tensor
+    noise_power: torch.Tensor
+    centres: torch.Tensor
+
+
+def _dft(g: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    """Complex transform (B, ncol) of windowed images (B, ny, nx)."""
+    z = g.reshape(g.shape[0], -1) @ kernel
+    n = kernel.shape[1] // 2
+    return torch.complex(z[:, :n], z[:, n:])
+
+
+def _recentre(images, centres, plan: ExtractionPlan, kernel, n_iter: int) -> torch.Tensor:
+    o = plan.options
+    f = torch.as_tensor(plan.freq[TILT_COLS], dtype=images.dtype, device=images.device)
+    ktilt = torch.cat([kernel[:, :3], kernel[:, plan.freq.shape[0]:plan.freq.shape[0] + 3]], 1)
+    c = centres.to(images.dtype)
+    for _ in range(n_iter):
+        g = images * centred_windows(plan.geom.shape, c, o.window, o.window_radius, o.window_order)
+        z = _dft(g, ktilt)[:, 1:3]
+        ref = torch.exp(2j * math.pi * (c[:, 0:1] * f[:, 0] + c[:, 1:2] * f[:, 1]))
+        phi = torch.angle(z * ref)
+        c = c - torch.stack([phi[:, 0] / (2 * math.pi * f[0, 0]),
+                             phi[:, 1] / (2 * math.pi * f[1, 1])], dim=1)
+    return c
+
+
+def _reference(z: torch.Tensor, freq: np.ndarray, c: torch.Tensor) -> torch.Tensor:
+    """Move the phase reference of transforms z (B, n) at ``freq`` (n, 2) to centres c."""
+    f = torch.as_tensor(freq, dtype=c.dtype, device=c.device)
+    return z * torch.exp(2j * math.pi * (c[:, 0:1] * f[:, 0] + c[:, 1:2] * f[:, 1]))
+
+
+def _finish(z: torch.Tensor, g: torch.Tensor | None, c: torch.Tensor,
+            plan: ExtractionPlan) -> ChunkResult:
+    ns = plan.n_splodge_cols
+    if plan.options.method == "dft":
+        spl = _reference(z[:, 3:3 + ns], plan.freq[3:3 + ns], c)
+    else:
+        spl = _grid_splodges(g, c, plan)
+    noise = z[:, 3 + ns:]
+    return ChunkResult(dc=z[:, 0].real, splodges=spl,
+                       noise_power=(noise.abs() ** 2).mean(dim=1), centres=c)
+
+
+def measure_chunk(images: torch.Tensor, centres: torch.Tensor, plan: ExtractionPlan,
+                  n_iter: int = 2) -> ChunkResult:
+    """Raw splodge transforms of a chunk of images (B, ny, nx) (NaN-free), one window
+    per integration re-centred ``n_iter`` times from ``centres`` (B, 2) (cx, cy), pixels
+    from the cut centre. Exact for any spread of centres; see :func:`measure_chunk_fixed`.
+    """
+    o = plan.options
+    kernel = plan.kernel(images.device, images.dtype)
+    c = _recentre(images, centres, plan, kernel, n_iter)
+    g = images * centred_windows(plan.geom.shape, c, o.window, o.window_radius, o.window_order)
+    return _finish(_dft(g, kernel), g, c, plan)
+
+
+def measure_chunk_fixed(images: torch.Tensor, window_centre: tuple[float, float],
+                        plan: ExtractionPlan) -> ChunkResult:
+    """As :func:`measure_chunk` with one window at ``window_centre`` for every image.
+
+    The window is folded into the DFT kernel, so an integration costs one small matrix
+    product. Each image's centre comes from its lowest-frequency phase slope and the
+    splodge phases are referenced to it; the window offset from a PSF centre enters the
+    closure phases only at second order, so use this when the centres spread by
+    <~0.1 pixel (the crop step's single cut).
+    """
+    kernel = plan.kernel(images.device, images.dtype, window_centre)
+    z = _dft(images, kernel)
+    cm = torch.as_tensor(window_centre, dtype=images.dtype, device=images.device)[None]
+    ft = plan.freq[TILT_COLS]
+    phi = torch.angle(_reference(z[:, TILT_COLS], ft, cm.expand(z.shape[0], 2)))
+    c = cm - torch.stack([phi[:, 0] / (2 * math.pi * ft[0, 0]),
+                          phi[:, 1] / (2 * math.pi * ft[1, 1])], dim=1)
+    g = None
+    if plan.options.method in GRID_METHODS:
+        o = plan.options
+        g = images * centred_windows(plan.geom.shape, cm, o.window, o.window_radius,
+                                     o.window_order)
+    return _finish(z, g, c, plan)
+
+
+def _grid_splodges(g: torch.Tensor, c: torch.Tensor, plan: ExtractionPlan) -> torch.Tensor:
+    idx, w, k = plan.grid_tensors(g.device, g.dtype)
+    spec = torch.fft.fft2(g).reshape(g.shape[0], -1)
+    vals = spec[:, idx]  # (B, 21, P)
+    ny, nx = plan.geom.shape
+    cx = c[:, None, None, 0] + (nx - 1) / 2.0
+    cy = c[:, None, None, 1] + (ny - 1) / 2.0
+    phase = 2 * math.pi * (k[None, ..., 0] * cx + k[None, ..., 1] * cy)
+    return (vals * torch.exp(1j * phase) * w[None]).sum(dim=-1)
+
+
+def rough_centres(images: torch.Tensor) -> torch.Tensor:
+    """Integer-pixel first guesses (B, 2): the brightest pixel, from the cut centre."""
+    b, ny, nx = images.shape
+    flat = torch.nan_to_num(images, nan=-np.inf).reshape(b, -1).argmax(dim=1)
+    x, y = pixel_coordinates((ny, nx), dtype=images.dtype, device=images.device)
+    return torch.stack([x[flat % nx], y[flat // nx]], dim=1)
+
+
+@dataclass
+class RawMeasurement:
+    """Per-integration observables of one exposure (numpy), before any metadata.
+
+    vis : (nints, 21) complex; v2 : (nints, 21); v2_bias : (nints,)
+    bispectrum : (nints, 35) complex; cp : (nints, 35) deg; ca : (nints, 35)
+    flux : (nints,) windowed zero-frequency flux (image units)
+    centres : (nints, 2) PSF centre (cx, cy), pixels from the cut centre
+    badfrac : (nints,) fraction of non-finite pixels (set to 0 before the transform)
+    usable : (nints,) bool; plan : the ExtractionPlan used
+    """
+
+    vis: np.ndarray
+    v2: np.ndarray
+    v2_bias: np.ndarray
+    bispectrum: np.ndarray
+    cp: np.ndarray
+    ca: np.ndarray
+    flux: np.ndarray
+    centres: np.ndarray
+    badfrac: np.ndarray
+    usable: np.ndarray
+    plan: ExtractionPlan
+
+
+def observables_from_chunk(raw: ChunkResult, plan: ExtractionPlan):
+    """(vis, v2, v2_bias, bispectrum) tensors of a chunk's raw transforms."""
+    t = torch.as_tensor(plan.transfer, dtype=raw.dc.dtype, device=raw.dc.device)
+    bf = torch.as_tensor(plan.bias_factor, dtype=raw.dc.dtype, device=raw.dc.device)
+    dc = raw.dc[:, None]
+    vis = raw.splodges / (dc * t)
+    bias = raw.noise_power[:, None] * bf / (dc * t) ** 2
+    v2 = vis.abs() ** 2 - bias
+    index, sign = triangle_baselines(7)
+    i = torch.as_tensor(index, device=vis.device)
+    bis = vis[:, i[:, 0]] * vis[:, i[:, 1]] * vis[:, i[:, 2]].conj()
+    return vis, v2, bias.mean(dim=1), bis
+
+
+def _as_tensor(x, device, dtype) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.to(device=device, dtype=dtype)
+    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+
+#: Spread (pixels, 2nd-98th percentile) of the centres above which windows follow each frame.
+FIXED_WINDOW_MAX_SPREAD = 0.1
+
+
+def _clean(x, device, dtype) -> tuple[torch.Tensor, np.ndarray]:
+    """Tensor of a chunk with non-finite pixels set to 0, and their fraction per image."""
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x)
+    finite = np.isfinite(x)
+    bad = 1.0 - finite.mean(axis=(1, 2))
+    if bad.any():
+        x = np.where(finite, x, 0.0)
+    return _as_tensor(x, device, dtype), bad
+
+
+def _window_centre(images, centres, plan, device) -> tuple[float, float]:
+    """One window centre for the exposure: median of the centres, else measured on the
+    mean of the first (up to 64) integrations."""
+    if centres is not None:
+        return tuple(float(v) for v in np.median(np.asarray(centres, dtype=float), axis=0))
+    img, _ = _clean(np.nanmean(np.asarray(images[:64], dtype=float), axis=0)[None], device,
+                    torch.float64)
+    c = _recentre(img, rough_centres(img), plan, plan.kernel(img.device, img.dtype), 5)
+    return tuple(float(v) for v in c[0].cpu().numpy())
+
+
+def _spread(c: np.ndarray) -> float:
+    lo, hi = np.percentile(c, [2, 98], axis=0)
+    return float(np.max(hi - lo))
+
+
+def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n_iter):
+    out = {k: [] for k in ("vis", "v2", "bias", "bis", "dc", "c", "bad")}
+    for lo in range(0, np.shape(images)[0], max(int(chunk), 1)):
+        sl = slice(lo, lo + max(int(chunk), 1))
+        img, bad = _clean(images[sl], device, dtype)
+        if window_centre is not None:
+            raw = measure_chunk_fixed(img, window_centre, plan)
+        else:
+            raw = measure_chunk(img, _as_tensor(centres[sl], device, dtype), plan, n_iter=n_iter)
+        vis, v2, bias, bis = observables_from_chunk(raw, plan)
+        out["bad"].append(bad)
+        for key, val in (("vis", vis), ("v2", v2), ("bias", bias), ("bis", bis),
+                         ("dc", raw.dc), ("c", raw.centres)):
+            out[key].append(val.detach().cpu().numpy())
+    return {k: np.concatenate(v, axis=0) for k, v in out.items()}
+
+
+@contextmanager
+def torch_threads(n: int | None):
+    """Run the block with ``n`` torch intra-op threads (None: leave as is), then restore.
+
+    The per-chunk work is many small tensor operations; on a shared or small machine one
+    thread per process is fastest (several threads spin against each other).
+    """
+    old = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        if n:
+            torch.set_num_threads(old)
+
+
+def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
+                centres=None, options: ExtractOptions = ExtractOptions(),
+                device: str = "cpu", chunk: int = 256,
+                dtype: torch.dtype = torch.float32,
+                fixed_window: bool | None = None, threads: int | None = 1) -> RawMeasurement:
+    """Per-integration observables of a cube of cut images.
+
+    Parameters
+    ----------
+    images : (nints, ny, nx) float array or tensor, any flux unit (NaN = missing)
+    pixel_scale : (x, y) mas/pixel; filter_name : NIRISS filter
+    centres : (nints, 2) float, optional; PSF centre (cx, cy) guesses, pixels from the cut
+        centre ((nx - 1) / 2, (ny - 1) / 2); measured when absent
+    options : ExtractOptions; device : "cpu" or "cuda"; chunk : integrations per batch
+    dtype : torch.float32 (fast) or torch.float64
+    fixed_window : one window for all integrations (fast path) or one re-centred window
+        per integration; None: fixed unless the centres spread by more than
+        FIXED_WINDOW_MAX_SPREAD pixels
+    threads : torch CPU threads while extracting (None: torch's setting)
+    """
+    with torch_threads(threads if str(device) == "cpu" else None):
+        return _extract_raw(images, pixel_scale, filter_name, centres=centres, options=options,
+                            device=device, chunk=chunk, dtype=dtype, fixed_window=fixed_window)
+
+
+def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, chunk, dtype,
+                 fixed_window) -> RawMeasurement:
+    nints, ny, nx = np.shape(images)
+    plan = make_plan((ny, nx), tuple(float(s) for s in pixel_scale), filter_name, options)
+    n_iter = options.n_iter if options.n_iter is not None else (2 if centres is not None else 4)
+    kw = dict(device=device, dtype=dtype, chunk=chunk)
+    spread = None if centres is None else _spread(np.asarray(centres, dtype=float))
+    use_fixed = fixed_window if fixed_window is not None else (
+        spread is None or spread <= FIXED_WINDOW_MAX_SPREAD)
+    if use_fixed:
+        wc = _window_centre(images, centres, plan, device)
+        cat = _run_chunks(images, plan, centres=None, window_centre=wc, n_iter=0, **kw)
+        if fixed_window is None and _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:
+            log.info("centres spread by %.3f pixels: re-centring the window on every "
+                     "integration", _spread(cat["c"]))
+            use_fixed, centres, n_iter = False, cat["c"], 2
+    if not use_fixed:
+        if centres is None:
+            centres = np.zeros((nints, 2))
+            n_iter = max(n_iter, 4)
+        cat = _run_chunks(images, plan, centres=centres, window_centre=None, n_iter=n_iter, **kw)
+    vis = cat["vis"].astype(np.complex128)
+    bis = cat["bis"].astype(np.complex128)
+    ca = closure_amplitudes(np.abs(vis))
+    usable = (np.all(np.isfinite(vis), axis=1) & (cat["dc"] > 0) & (cat["bad"] <= 0.01))
+    return RawMeasurement(vis=vis, v2=cat["v2"].astype(float), v2_bias=cat["bias"].astype(float),
+                          bispectrum=bis, cp=np.rad2deg(np.angle(bis)), ca=ca,
+                          flux=cat["dc"].astype(float), centres=cat["c"].astype(float),
+                          badfrac=cat["bad"].astype(float), usable=usable, plan=plan)
+
+
+@dataclass(frozen=True)
+class MaskFit:
+    """Result of the mask rotation/scale search.
+
+    rotation_deg, scale : best values; power_gain : splodge power at the best values over
+    that at the starting values; grid_power : (nrot, nscale) relative power of the coarse
+    grid; rotations, scales : the coarse grid axes.
+    """
+
+    rotation_deg: float
+    scale: float
+    power_gain: float
+    grid_power: np.ndarray
+    rotations: np.ndarray
+    scales: np.ndarray
+
+
+def _splodge_power(g: torch.Tensor, geom: SplodgeGeometry, rots, scales) -> np.ndarray:
+    """Mean (over frames) summed splodge power (nrot, nscale) of windowed images g."""
+    from ami3.core.splodges import detector_frequencies
+    from ami3.instrument import Mask, detector_hole_centres
+
+    freqs = [detector_frequencies(detector_hole_centres(Mask().hole_centres, rotation_deg=r,
+                                                        scale=s), geom.pixel_scale,
+                                  geom.wavelength) for r in rots for s in scales]
+    f = np.concatenate(freqs, axis=0)
+    x, y = pixel_coordinates(geom.shape, dtype=g.dtype, device=g.device)
+    ft = torch.as_tensor(f, dtype=g.dtype, device=g.device)
+    xx = x.repeat(len(y))[:, None]
+    yy = y.repeat_interleave(len(x))[:, None]
+    arg = 2 * math.pi * (xx * ft[:, 0] + yy * ft[:, 1])
+    k = torch.cat([torch.cos(arg), -torch.sin(arg)], dim=1)
+    z = _dft(g, k)
+    dc = g.reshape(g.shape[0], -1).sum(dim=1)
+    p = (z.abs() ** 2 / dc[:, None] ** 2).mean(dim=0).reshape(len(rots) * len(scales), -1)
+    return p.sum(dim=1).cpu().numpy().reshape(len(rots), len(scales))
+
+
+def _best(g, geom, r0, s0, rotation_range, scale_range) -> tuple[float, float, np.ndarray]:
+    rots = r0 + np.linspace(-rotation_range, rotation_range, 9)
+    scales = s0 + np.linspace(-scale_range, scale_range, 9)
+    coarse = _splodge_power(g, geom, rots, scales)
+    i, j = np.unravel_index(np.argmax(coarse), coarse.shape)
+    fr = rots[i] + np.linspace(-1, 1, 9) * (rots[1] - rots[0])
+    fs = scales[j] + np.linspace(-1, 1, 9) * (scales[1] - scales[0])
+    fine = _splodge_power(g, geom, fr, fs)
+    a, b = np.unravel_index(np.argmax(fine), fine.shape)
+    return float(fr[a]), float(fs[b]), coarse
+
+
+def search_mask(images, pixel_scale: tuple[float, float], filter_name: str, *,
+                centres=None, options: ExtractOptions = ExtractOptions(),
+                rotation_range: float = 2.0, scale_range: float = 0.02,
+                n_frames: int = 16, device: str = "cpu") -> MaskFit:
+    """Mask rotation (deg) and scale maximising the mean splodge power of the data.
+
+    A coarse 9 x 9 grid over +-``rotation_range`` and 1 +- ``scale_range`` around the
+    options' values, then a 9 x 9 grid of quarter steps around the best point. The same
+    search on the model point source (whose optimum is pulled inwards by the pixel and
+    window transfer) calibrates the bias: the result is data optimum minus model optimum.
+    """
+    n = min(int(n_frames), np.shape(images)[0])
+    img, _ = _clean(np.asarray(images[:n]), device, torch.float32)
+    plan = make_plan(tuple(img.shape[1:]), tuple(float(s) for s in pixel_scale), filter_name,
+                     options)
+    o = options
+    wc = _window_centre(images, centres, plan, device)
+    cm = torch.as_tensor([wc], dtype=img.dtype, device=img.device)
+    g = img * centred_windows(plan.geom.shape, cm, o.window, o.window_radius, o.window_order)
+    model = torch.as_tensor(model_point_source(plan.geom, pixel_mtf=o.pixel_mtf)[None],
+                            dtype=img.dtype, device=img.device)
+    gm = model * centred_windows(plan.geom.shape, torch.zeros_like(cm), o.window,
+                                 o.window_radius, o.window_order)
+    r0, s0 = o.rotation_deg, o.scale
+    rd, sd, coarse = _best(g, plan.geom, r0, s0, rotation_range, scale_range)
+    rm, sm, _ = _best(gm, plan.geom, r0, s0, rotation_range, scale_range)
+    rot, scale = r0 + rd - rm, s0 * sd / sm
+    base = _splodge_power(g, plan.geom, [r0], [s0])[0, 0]
+    best = _splodge_power(g, plan.geom, [rot], [scale])[0, 0]
+    fit = MaskFit(float(rot), float(scale), float(best / base), coarse / base,
+                  r0 + np.linspace(-rotation_range, rotation_range, 9),
+                  s0 + np.linspace(-scale_range, scale_range, 9))
+    log.info("mask search: rotation %.3f deg, scale %.4f (model-calibrated), splodge power "
+             "x%.4f of the nominal", fit.rotation_deg, fit.scale, fit.power_gain)
+    return fit
+
+
+def mean_power_spectrum(images, centres, plan: ExtractionPlan, n_frames: int = 50) -> np.ndarray:
+    """Mean |FFT|^2 (ny, nx), fftshifted, of up to ``n_frames`` windowed integrations."""
+    n = min(int(n_frames), np.shape(images)[0])
+    img = torch.as_tensor(np.nan_to_num(np.asarray(images[:n], dtype=float)))
+    c = torch.as_tensor(np.asarray(centres[:n], dtype=float))
+    o = plan.options
+    g = img * centred_windows(plan.geom.shape, c, o.window, o.window_radius, o.window_order)
+    p = (torch.fft.fft2(g).abs() ** 2).mean(dim=0).numpy()
+    return np.fft.fftshift(p)

@@ -1,0 +1,239 @@
+"""Splodge positions and matched filters for NRM Fourier extraction.
+
+Fourier convention (the same as ``ami3.core.mtf`` and numpy): the transform of an image
+I(x, y) (x = column, y = row, pixels relative to the cut's centre) at spatial frequency
+f = (fx, fy) cycles/pixel is sum I exp(-2 pi i (fx x + fy y)). Baseline (m, n) sits at
+f = diag(s) (x_n - x_m) / lambda with detector-frame hole centres x
+(``ami3.instrument.detector_hole_centres``) and pixel scales s (rad/pixel).
+
+A source at detector offset d (pixels) contributes exp(-2 pi i f . d); with the CD matrix
+(sky offset = CD d) that is exp(-2 pi i (CD^-T f) . s_sky), so the sky baseline is
+(u, v) = lambda CD^-T f metres (u east, v north): :func:`sky_uv`.
+
+Methods (all normalised by the same filter applied to a model point source):
+
+- ``dft``: the exact splodge-centre frequencies by a matrix DFT (no bandwidth smearing:
+  for a grey source the transform at one frequency f is OTF(f) V(f) exactly);
+- ``fft``: AMICAL-like matched filter over the splodge's Fourier pixels weighted by the
+  band-averaged splodge MTF (``ami3.core.mtf.splodge_mtf``);
+- ``gauss``: Gaussian weights around the splodge centre;
+- ``square``: uniform weights in a square around the splodge centre.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from ami3.core.mtf import MAS, autocorrelation, draw_pupil, nrm_mtf, splodge_mtf
+from ami3.instrument import Mask, baseline_pairs, detector_hole_centres, get_filter
+from ami3.instrument.orientation import cd_matrix
+
+log = logging.getLogger(__name__)
+
+METHODS = ("dft", "fft", "gauss", "square")
+GRID_METHODS = ("fft", "gauss", "square")
+
+
+@dataclass(frozen=True)
+class SplodgeGeometry:
+    """Where the 21 splodges sit on an image's Fourier plane.
+
+    shape : (ny, nx); pixel_scale : (x, y) mas/pixel; wavelength : effective (pivot), m
+    rotation_deg, scale : mask rotation (counter-clockwise) and magnification applied to
+        the detector-frame holes; flat_to_flat : hole size, m
+    holes : (7, 2) m detector-frame hole centres; baselines : (21, 2) m, x_n - x_m
+    freq : (21, 2) cycles/pixel (fx, fy) of each splodge centre
+    """
+
+    shape: tuple[int, int]
+    pixel_scale: tuple[float, float]
+    filter_name: str
+    wavelength: float
+    rotation_deg: float
+    scale: float
+    flat_to_flat: float
+    holes: np.ndarray
+    baselines: np.ndarray
+    freq: np.ndarray
+
+    @property
+    def hole_radius_px(self) -> float:
+        """Fourier-pixel extent of one hole's size (flat-to-flat / lambda), mean of axes."""
+        s = np.mean(self.pixel_scale) * MAS
+        return float(self.flat_to_flat / self.wavelength * s * np.mean(self.shape))
+
+
+def detector_frequencies(holes_m: np.ndarray, pixel_scale: tuple[float, float],
+                         wavelength: float) -> np.ndarray:
+    """Splodge frequencies (21, 2) cycles/pixel of detector-frame holes (7, 2) m."""
+    pairs = np.array(baseline_pairs(len(holes_m)))
+    b = holes_m[pairs[:, 1]] - holes_m[pairs[:, 0]]
+    s = np.asarray(pixel_scale, dtype=float) * MAS
+    return b * s[None, :] / wavelength
+
+
+def splodge_geometry(shape: tuple[int, int], pixel_scale: tuple[float, float], filter_name: str,
+                     *, rotation_deg: float = 0.0, scale: float = 1.0,
+                     flat_to_flat: float = 0.82) -> SplodgeGeometry:
+    """Splodge geometry for an image of ``shape`` with ``pixel_scale`` (x, y) mas/pixel."""
+    filt = get_filter(filter_name)
+    holes = detector_hole_centres(Mask().hole_centres, rotation_deg=rotation_deg, scale=scale)
+    pairs = np.array(baseline_pairs(len(holes)))
+    return SplodgeGeometry(
+        shape=tuple(int(n) for n in shape), pixel_scale=tuple(float(s) for s in pixel_scale),
+        filter_name=filt.name, wavelength=filt.pivot, rotation_deg=float(rotation_deg),
+        scale=float(scale), flat_to_flat=float(flat_to_flat), holes=holes,
+        baselines=holes[pairs[:, 1]] - holes[pairs[:, 0]],
+        freq=detector_frequencies(holes, pixel_scale, filt.pivot))
+
+
+def sky_matrix(pixel_scale: tuple[float, float], *, cd: np.ndarray | None = None,
+               pa_aper: float = 0.0) -> np.ndarray:
+    """Matrix (2, 2) mapping detector-frame metres (the baseline vectors) to sky metres.
+
+    (u, v) = CD^-T diag(s) b with CD in rad/pixel (from ``cd`` deg/pixel when given, else
+    from ``pa_aper`` and ``pixel_scale`` by ``ami3.instrument.cd_matrix``).
+    """
+    cd = cd_matrix(pa_aper, pixel_scale) if cd is None else np.asarray(cd, dtype=float)
+    cd_rad = np.deg2rad(cd)
+    s = np.asarray(pixel_scale, dtype=float) * MAS
+    return np.linalg.inv(cd_rad).T @ np.diag(s)
+
+
+def sky_uv(freq: np.ndarray, wavelength: float, pixel_scale: tuple[float, float], *,
+           cd: np.ndarray | None = None, pa_aper: float = 0.0) -> np.ndarray:
+    """Sky baselines (n, 2) m (u east, v north) of detector frequencies (n, 2) cycles/pixel."""
+    s = np.asarray(pixel_scale, dtype=float) * MAS
+    b_det = np.asarray(freq, dtype=float) * wavelength / s[None, :]
+    return b_det @ sky_matrix(pixel_scale, cd=cd, pa_aper=pa_aper).T
+
+
+@lru_cache(maxsize=16)
+def noise_frequencies(shape: tuple[int, int], pixel_scale: tuple[float, float], filter_name: str,
+                      n: int = 16, flat_to_flat: float = 0.82) -> np.ndarray:
+    """``n`` grid frequencies (n, 2) cycles/pixel well outside the MTF support.
+
+    Chosen in one half-plane, at least 2 Fourier pixels from the support and 2 from the
+    grid edge (Nyquist), spread evenly; white-noise power there equals the noise bias at
+    the splodges.
+    """
+    from scipy.ndimage import binary_dilation
+
+    ny, nx = shape
+    support = nrm_mtf(shape, pixel_scale, filter_name, flat_to_flat=flat_to_flat) > 1e-3
+    support = np.fft.fftshift(support)
+    grown = binary_dilation(support, iterations=3)
+    ky = np.arange(ny) - ny // 2
+    kx = np.arange(nx) - nx // 2
+    kyy, kxx = np.meshgrid(ky, kx, indexing="ij")
+    ok = ~grown & (np.abs(kxx) < nx // 2 - 1) & (np.abs(kyy) < ny // 2 - 1) & (kyy > 0)
+    cand = np.stack([kxx[ok] / nx, kyy[ok] / ny], axis=1)
+    if len(cand) < n:
+        raise ValueError(f"only {len(cand)} noise frequencies outside the MTF support of a "
+                         f"{shape} image; use a larger cut")
+    pick = np.linspace(0, len(cand) - 1, n).round().astype(int)
+    return cand[pick]
+
+
+def grid_weights(geom: SplodgeGeometry, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """Fourier-pixel indices (21, P) into the flattened fft2 grid and weights (21, P).
+
+    Rows are padded with weight 0. ``fft`` weights are the band-averaged splodge MTF
+    (pixels above 2 % of its peak), ``gauss`` exp(-r^2 / (2 sigma^2)) with sigma a quarter
+    of the hole's Fourier extent (r < 2 sigma), ``square`` 1 within half that extent.
+    """
+    ny, nx = geom.shape
+    kx = np.fft.fftfreq(nx) * nx
+    ky = np.fft.fftfreq(ny) * ny
+    kyy, kxx = np.meshgrid(ky, kx, indexing="ij")
+    rows_i, rows_w = [], []
+    wl, wt = get_filter(geom.filter_name).transmission(11)
+    h = geom.hole_radius_px
+    for b, (fx, fy) in enumerate(geom.freq):
+        dx, dy = kxx - fx * nx, kyy - fy * ny
+        if method == "fft":
+            w = splodge_mtf(geom.shape, geom.pixel_scale, tuple(geom.baselines[b]), wl, wt,
+                            flat_to_flat=geom.flat_to_flat)
+            w = np.where(w > 0.02 * w.max(), w, 0.0)
+        elif method == "gauss":
+            sig = h / 4.0
+            r2 = dx**2 + dy**2
+            w = np.where(r2 < (2 * sig) ** 2, np.exp(-r2 / (2 * sig**2)), 0.0)
+        elif method == "square":
+            w = ((np.abs(dx) <= h / 2) & (np.abs(dy) <= h / 2)).astype(float)
+        else:
+            raise ValueError(f"unknown grid method {method!r}; use one of {GRID_METHODS}")
+        idx = np.flatnonzero(w)
+        rows_i.append(idx)
+        rows_w.append(w.ravel()[idx] / w.ravel()[idx].sum())
+    p = max(len(i) for i in rows_i)
+    index = np.zeros((len(rows_i), p), dtype=np.int64)
+    weight = np.zeros((len(rows_i), p))
+    for b, (i, w) in enumerate(zip(rows_i, rows_w, strict=True)):
+        index[b, : len(i)] = i
+        weight[b, : len(w)] = w
+    return index, weight
+
+
+@lru_cache(maxsize=4)
+def _fine_hole_ac(flat_to_flat: float, n: int = 1024) -> tuple[np.ndarray, float]:
+    """Single-hole autocorrelation on a fine grid (2.4 m / n spacing), peak 1; and dx."""
+    dx = 2.4 / n
+    return autocorrelation(draw_pupil(np.zeros((1, 2)), flat_to_flat, n=n, dx=dx)), dx
+
+
+def point_source_otf(geom: SplodgeGeometry, m: int, *, n_wavelengths: int = 11) -> np.ndarray:
+    """Band-averaged OTF (m, m), fft2 order, of the NRM at the image's pixel scale.
+
+    The sum of single-hole autocorrelations at zero lag (7 of them) and at +-each
+    baseline, over 7. Same physics as ``ami3.core.mtf.nrm_mtf``, but the hole is drawn on
+    a 2.3 mm grid (mtf's 3 cm pupil grid leaves ~1e-3 errors in the splodge peaks, which
+    would show in point-source closure amplitudes); each term is evaluated only in the box
+    where it is non-zero.
+    """
+    from scipy.ndimage import map_coordinates
+
+    ac, dx = _fine_hole_ac(geom.flat_to_flat)
+    c = ac.shape[0] // 2
+    reach = geom.flat_to_flat * 2 / np.sqrt(3.0)  # vertex-to-vertex
+    wl, wt = get_filter(geom.filter_name).transmission(n_wavelengths)
+    pairs = np.array(baseline_pairs(len(geom.holes)))
+    centres = np.concatenate([[[0.0, 0.0]], geom.baselines, -geom.baselines])
+    mult = np.r_[len(geom.holes), np.ones(2 * len(pairs))]
+    otf = np.zeros((m, m))
+    for lk, wk in zip(wl, wt, strict=True):
+        lx = np.fft.fftfreq(m) / (geom.pixel_scale[0] * MAS) * lk
+        ly = np.fft.fftfreq(m) / (geom.pixel_scale[1] * MAS) * lk
+        for (bx, by), k in zip(centres, mult, strict=True):
+            ix = np.flatnonzero(np.abs(lx - bx) < reach)
+            iy = np.flatnonzero(np.abs(ly - by) < reach)
+            yy, xx = np.meshgrid((ly[iy] - by) / dx + c, (lx[ix] - bx) / dx + c, indexing="ij")
+            vals = map_coordinates(ac, [yy.ravel(), xx.ravel()], order=1, mode="constant")
+            otf[np.ix_(iy, ix)] += wk * k * vals.reshape(yy.shape)
+    return otf / otf[0, 0]
+
+
+def model_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = 11,
+                       pixel_mtf: bool = True) -> np.ndarray:
+    """Noiseless model PSF (ny, nx), centred on the cut's centre.
+
+    Pixel-centre samples of the band-averaged NRM PSF (:func:`point_source_otf` on a 4x
+    larger Fourier grid), times the pixel-box transfer sinc(fx) sinc(fy) when
+    ``pixel_mtf``. Used to normalise each method's response to a point source.
+    """
+    ny, nx = geom.shape
+    m = 4 * max(ny, nx)
+    mtf = point_source_otf(geom, m, n_wavelengths=n_wavelengths)
+    f = np.fft.fftfreq(m)
+    otf = mtf * (np.outer(np.sinc(f), np.sinc(f)) if pixel_mtf else 1.0)
+    # place the centre at ((nx - 1) / 2, (ny - 1) / 2) of the cut: half-pixel for even sizes
+    ox = (nx - 1) / 2.0 - nx // 2
+    oy = (ny - 1) / 2.0 - ny // 2
+    ramp = np.exp(-2j * np.pi * (f[None, :] * ox + f[:, None] * oy))
+    psf = np.fft.fftshift(np.fft.ifft2(otf * ramp).real)
+    c = m // 2
+    return psf[c - ny // 2: c - ny // 2 + ny, c - nx // 2: c - nx // 2 + nx]

@@ -1,0 +1,238 @@
+"""Interferometric observables of one exposure: per integration (rawoi) and per exposure (oi).
+
+``RawObservables`` holds what the extract step measures in every integration;
+``MeanObservables`` the per-exposure means with errors. Both are products (``header``,
+``filename``, ``write()``) and convert to and from :class:`ami3.datamodels.oifits.OIFits`:
+
+- rawoi: a multi-integration OIFITS v2 file, one row per baseline (triangle, quad) per
+  integration, TIME/MJD per row, the per-integration metrics in the extra binary table
+  ``AMI3_FRAMES``;
+- oi: a per-exposure OIFITS v2 file with OI_VIS (amplitude and phase), OI_VIS2, OI_T3
+  (with real T3AMP), OI_Q4 (closure amplitudes, non-standard) and OI_CORR (the 35x35
+  closure-phase correlation matrix referenced by OI_T3's CORRINDX_T3PHI).
+
+Index conventions follow ``ami3.instrument.mask``: baselines are hole pairs (m, n), m < n,
+in ``baseline_pairs()`` order; triangles (i, j, k) in ``closure_triangles()`` order with
+closure phase arg(V_ij V_jk conj(V_ik)); quads in ``closure_quads()`` order. STA_INDEX in
+the files is hole index + 1.
+
+u, v are metres on the sky (u towards east, v towards north) such that a model
+V(u, v) = sum_k F_k exp(-2 pi i (u dRA_k + v dDec_k) / lambda) reproduces the data at
+lambda = ``wavelength`` (OI_WAVELENGTH EFF_WAVE).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from astropy.io import fits
+from astropy.table import Table
+
+from ami3.instrument.mask import baseline_pairs, closure_quads, closure_triangles
+
+#: Column names every ``frames`` table has (more may follow).
+FRAME_COLUMNS = ("INT", "MJD", "FLUX", "FRINGE_POWER", "DX", "DY", "BADFRAC", "USABLE")
+#: EXTNAME of the per-integration metrics table in a rawoi file.
+FRAMES_EXTNAME = "AMI3_FRAMES"
+
+
+@dataclass
+class ObservationInfo:
+    """What the OIFITS writer needs to know about the exposure (from ``ExposureMeta``).
+
+    target : target name; ra, dec : deg; mjd : exposure start/mid (MJD); int_time : s per
+    integration; filter : NIRISS filter name; is_psf : calibrator flag; pa_aper : deg;
+    pixel_scale : (x, y) mas/pixel; date_obs : ISO date; program, observation : strings.
+    """
+
+    target: str = ""
+    ra: float = float("nan")
+    dec: float = float("nan")
+    mjd: float = float("nan")
+    int_time: float = 0.0
+    filter: str = ""
+    is_psf: bool = False
+    pa_aper: float = 0.0
+    pixel_scale: tuple[float, float] = (65.3249, 65.7226)
+    date_obs: str = ""
+    program: str = ""
+    observation: str = ""
+
+    @classmethod
+    def from_meta(cls, meta: Any) -> "ObservationInfo":
+        """From an ``ami3.datamodels.calints.ExposureMeta`` (duck-typed)."""
+        int_time = float(getattr(meta, "tframe", 0.0)) * max(int(getattr(meta, "ngroups", 1)), 1)
+        return cls(target=meta.target, ra=float(meta.ra), dec=float(meta.dec),
+                   mjd=float(meta.mjd), int_time=int_time, filter=meta.filter,
+                   is_psf=bool(meta.is_psf), pa_aper=float(meta.pa_aper),
+                   pixel_scale=tuple(float(s) for s in meta.pixel_scale),
+                   date_obs=str(meta.date_obs), program=str(getattr(meta, "program", "")),
+                   observation=str(getattr(meta, "observation", "")))
+
+
+@dataclass
+class RawObservables:
+    """Per-integration observables of one exposure (the ``rawoi`` product).
+
+    vis : (nints, nbl) complex, visibilities normalised by the zero-frequency power and
+        by the instrument's point-source transfer (a perfect point source gives |V| ~ 1),
+        residual tip/tilt removed (phase referenced to the PSF centre)
+    v2 : (nints, nbl) float, |V|^2 minus the noise bias (same normalisation)
+    v2_bias : (nints,) float, the bias subtracted from each integration's V2
+    bispectrum : (nints, ntri) complex, V_ij V_jk conj(V_ik)
+    cp : (nints, ntri) float, deg, arg(bispectrum)
+    ca : (nints, nquad) float, per-integration closure amplitudes from |V|
+    frames : astropy Table (nints rows) with at least FRAME_COLUMNS: INT (0-based),
+        MJD, FLUX (windowed DC flux, DN/s), FRINGE_POWER (mean |V|^2), DX, DY (PSF
+        centre, pixels from the cut centre), BADFRAC (fraction of NaN pixels), USABLE
+    u, v : (nbl,) m on the sky (east, north); wavelength, bandwidth : m
+    info : ObservationInfo
+    header : fits.Header, the primary header (provenance, AMI3* window/method cards)
+    filename : the original input file name (used for naming products)
+    """
+
+    vis: np.ndarray
+    v2: np.ndarray
+    v2_bias: np.ndarray
+    bispectrum: np.ndarray
+    cp: np.ndarray
+    ca: np.ndarray
+    frames: Table
+    u: np.ndarray
+    v: np.ndarray
+    wavelength: float
+    bandwidth: float
+    info: ObservationInfo = field(default_factory=ObservationInfo)
+    header: fits.Header = field(default_factory=fits.Header)
+    filename: str = ""
+
+    @property
+    def nints(self) -> int:
+        return int(self.vis.shape[0])
+
+    @property
+    def baselines(self) -> tuple[tuple[int, int], ...]:
+        return baseline_pairs(7)
+
+    @property
+    def triangles(self) -> tuple[tuple[int, int, int], ...]:
+        return closure_triangles(7)
+
+    @property
+    def quads(self) -> tuple[tuple[int, int, int, int], ...]:
+        return closure_quads(7)
+
+    @property
+    def usable(self) -> np.ndarray:
+        """(nints,) bool, the frames table's USABLE column."""
+        return np.asarray(self.frames["USABLE"], dtype=bool)
+
+    def to_oifits(self):
+        """A multi-integration OIFITS v2 (``OIFits``); see the module docstring."""
+        from ami3.datamodels._observables_oifits import raw_to_oifits
+
+        return raw_to_oifits(self)
+
+    @classmethod
+    def from_oifits(cls, oi) -> "RawObservables":
+        """Inverse of :meth:`to_oifits` (needs the AMI3_FRAMES table)."""
+        from ami3.datamodels._observables_oifits import raw_from_oifits
+
+        return raw_from_oifits(cls, oi)
+
+    def write(self, path: str | os.PathLike, overwrite: bool = False) -> Path:
+        """Write the rawoi OIFITS file atomically."""
+        from ami3.datamodels.oifits import write_oifits
+
+        write_oifits(self.to_oifits(), path, overwrite=overwrite)
+        return Path(path)
+
+
+@dataclass
+class MeanObservables:
+    """Per-exposure observables (the ``oi`` product).
+
+    vis_amp, vis_amp_err : (nbl,) mean |V| (normalised as in RawObservables)
+    vis_phi, vis_phi_err : (nbl,) deg, phase of the mean V
+    v2, v2_err : (nbl,) bias-corrected mean power and standard error
+    t3amp, t3amp_err : (ntri,) |mean bispectrum|
+    cp, cp_err : (ntri,) deg, arg(mean bispectrum) and standard error
+    cp_cov : (ntri, ntri) deg^2, covariance of the mean closure phases
+    ca, ca_err : (nquad,) closure amplitudes and errors
+    n_frames : integrations used; keep : (nints,) bool mask of those used
+    u, v : (nbl,) m on the sky; wavelength, bandwidth : m
+    info, header, filename : as in RawObservables
+    """
+
+    vis_amp: np.ndarray
+    vis_amp_err: np.ndarray
+    vis_phi: np.ndarray
+    vis_phi_err: np.ndarray
+    v2: np.ndarray
+    v2_err: np.ndarray
+    t3amp: np.ndarray
+    t3amp_err: np.ndarray
+    cp: np.ndarray
+    cp_err: np.ndarray
+    cp_cov: np.ndarray
+    ca: np.ndarray
+    ca_err: np.ndarray
+    n_frames: int
+    u: np.ndarray
+    v: np.ndarray
+    wavelength: float
+    bandwidth: float
+    keep: np.ndarray | None = None
+    info: ObservationInfo = field(default_factory=ObservationInfo)
+    header: fits.Header = field(default_factory=fits.Header)
+    filename: str = ""
+
+    _MEAN_FIELDS = ("vis_amp", "vis_amp_err", "vis_phi", "vis_phi_err", "v2", "v2_err",
+                    "t3amp", "t3amp_err", "cp", "cp_err", "cp_cov", "ca", "ca_err")
+
+    @classmethod
+    def from_raw(cls, raw: RawObservables, means: Any) -> "MeanObservables":
+        """Combine a RawObservables' metadata with ``ami3.core.averaging.ObservableMeans``.
+
+        Typical use (extract and clip steps)::
+
+            means = mean_observables(raw.vis, raw.v2, raw.bispectrum, keep=mask)
+            product = MeanObservables.from_raw(raw, means)
+        """
+        values = {k: np.asarray(getattr(means, k)) for k in cls._MEAN_FIELDS}
+        header = raw.header.copy()
+        header["AMI3NFRM"] = (int(means.n_used), "integrations averaged")
+        return cls(**values, n_frames=int(means.n_used), u=np.asarray(raw.u).copy(),
+                   v=np.asarray(raw.v).copy(), wavelength=raw.wavelength,
+                   bandwidth=raw.bandwidth, keep=np.asarray(means.keep).copy(),
+                   info=raw.info, header=header, filename=raw.filename)
+
+    @property
+    def cp_corr(self) -> np.ndarray:
+        """(ntri, ntri) closure-phase correlation matrix."""
+        s = np.sqrt(np.diag(self.cp_cov))
+        return self.cp_cov / np.outer(s, s)
+
+    def to_oifits(self):
+        """A per-exposure OIFITS v2 (``OIFits``); see the module docstring."""
+        from ami3.datamodels._observables_oifits import mean_to_oifits
+
+        return mean_to_oifits(self)
+
+    @classmethod
+    def from_oifits(cls, oi) -> "MeanObservables":
+        """Inverse of :meth:`to_oifits`."""
+        from ami3.datamodels._observables_oifits import mean_from_oifits
+
+        return mean_from_oifits(cls, oi)
+
+    def write(self, path: str | os.PathLike, overwrite: bool = False) -> Path:
+        """Write the oi OIFITS file atomically."""
+        from ami3.datamodels.oifits import write_oifits
+
+        write_oifits(self.to_oifits(), path, overwrite=overwrite)
+        return Path(path)

@@ -1,0 +1,1 @@
+"""Diagnostic plots, one module per step; explicit figure handles, Agg backend."""

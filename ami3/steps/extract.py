@@ -1,0 +1,187 @@
+"""The ``extract`` step: per-integration (rawoi) and per-exposure (oi) NRM observables."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+from astropy.io import fits
+from astropy.table import Table
+
+from ami3.core.averaging import mean_observables
+from ami3.core.observables import (
+    ExtractOptions,
+    RawMeasurement,
+    extract_raw,
+    mean_power_spectrum,
+    search_mask,
+)
+from ami3.core.splodges import METHODS, sky_uv
+from ami3.core.windows import WINDOW_KINDS
+from ami3.datamodels.calints import Exposure, read_calints
+from ami3.datamodels.observables import MeanObservables, ObservationInfo, RawObservables
+from ami3.errors import ConfigError, InputDataError
+from ami3.instrument import get_filter
+from ami3.stpipe import Param, Step
+
+_STRUCTURAL = re.compile(r"^(SIMPLE|BITPIX|NAXIS\d*|EXTEND|PCOUNT|GCOUNT|XTENSION|CHECKSUM"
+                         r"|DATASUM|EXTNAME|BSCALE|BZERO|BUNIT|COMMENT|HISTORY|)$")
+
+
+def _centres(exposure: Exposure) -> np.ndarray | None:
+    """Crop's CENTRES (DX, DY from index size // 2) -> offsets from ((n - 1) / 2)."""
+    table = exposure.tables.get("CENTRES")
+    if table is None or not {"DX", "DY"} <= set(table.colnames) or len(table) != exposure.nints:
+        return None
+    ny, nx = exposure.sci.shape[1:]
+    return np.column_stack([np.asarray(table["DX"], float) + (nx // 2 - (nx - 1) / 2),
+                            np.asarray(table["DY"], float) + (ny // 2 - (ny - 1) / 2)])
+
+
+def _mjd(exposure: Exposure, int_time: float) -> np.ndarray:
+    t = exposure.tables.get("INT_TIMES")
+    for col in ("int_mid_MJD_UTC", "INT_MID_MJD_UTC"):
+        if t is not None and col in t.colnames and len(t) == exposure.nints:
+            return np.asarray(t[col], dtype=float)
+    return exposure.meta.mjd + (np.arange(exposure.nints) + 0.5) * int_time / 86400.0
+
+
+def frames_table(m: RawMeasurement, mjd: np.ndarray) -> Table:
+    """Per-integration metrics (RawObservables.frames)."""
+    t = Table()
+    t["INT"] = np.arange(len(m.flux), dtype=np.int32)
+    t["MJD"] = mjd
+    t["FLUX"] = m.flux
+    t["FRINGE_POWER"] = np.mean(m.v2, axis=1)
+    t["DX"], t["DY"] = m.centres[:, 0], m.centres[:, 1]
+    t["BADFRAC"] = m.badfrac
+    t["USABLE"] = m.usable
+    return t
+
+
+def product_header(exposure: Exposure, opts: ExtractOptions) -> fits.Header:
+    """Input's primary cards plus the AMI3* cards describing the extraction."""
+    h = fits.Header()
+    for card in exposure.meta.header.cards:
+        if not _STRUCTURAL.match(card.keyword):
+            h.append(card)
+    scale = float(np.mean(exposure.meta.pixel_scale))
+    h["AMI3WTYP"] = (opts.window, "image-plane window kind")
+    h["AMI3WSIZ"] = (opts.window_radius, "[pix] window radius (1/e for supergauss)")
+    h["AMI3WRAD"] = (opts.window_radius * scale, "[mas] window radius")
+    h["AMI3WORD"] = (opts.window_order, "super-Gaussian exponent")
+    h["AMI3EXTR"] = ("SPLODGE", "extractor: Fourier splodge sampling")
+    h["AMI3MTHD"] = (opts.method, "splodge method (dft = exact frequencies)")
+    h["AMI3SMR"] = (opts.method != "dft", "data band-smeared (F: exact frequencies)")
+    h["AMI3HOLE"] = (opts.flat_to_flat, "[m] hole flat-to-flat")
+    h["AMI3MROT"] = (opts.rotation_deg, "[deg] mask rotation used")
+    h["AMI3MSCL"] = (opts.scale, "mask scale used")
+    return h
+
+
+class ExtractStep(Step):
+    """Complex visibilities, V2, closure phases and amplitudes of every integration.
+
+    Returns the RawObservables (``rawoi``) and saves the per-exposure MeanObservables as
+    ``oi`` next to it (``save_extra``); after ``run`` the latter is also ``step.mean``.
+    Input: an Exposure, ideally cut by the crop step (its CENTRES table seeds the PSF
+    centres); u, v follow the exposure's CD matrix (else ROLL_REF + V3I_YANG).
+    """
+
+    class_alias = "extract"
+    default_suffix = "rawoi"
+    input_loader = staticmethod(read_calints)
+    spec = (
+        Param("method", str, "dft", "splodge sampling: exact-frequency matrix DFT or "
+              "matched filters on the FFT grid", choices=METHODS),
+        Param("window", str, "supergauss", "image-plane window", choices=WINDOW_KINDS),
+        Param("window_radius", float, 24.0, "window radius, pixels (1/e radius of the "
+              "super-Gaussian, half width of the Hanning)", bounds=(2.0, 500.0)),
+        Param("window_order", float, 4.0, "super-Gaussian exponent", bounds=(1.0, 20.0)),
+        Param("device", str, "cpu", "torch device", choices=("cpu", "cuda")),
+        Param("chunk", int, 256, "integrations per batch (memory stays flat)",
+              bounds=(1, 100000)),
+        Param("threads", int, 1, "torch CPU threads while extracting (0: torch's default); "
+              "1 is fastest on small or shared machines", bounds=(0, 256)),
+        Param("mask_search", bool, False, "measure the mask rotation/scale from the data"),
+        Param("rotation", float, 0.0, "mask rotation, deg (start of the search)",
+              bounds=(-10.0, 10.0)),
+        Param("scale", float, 1.0, "mask scale (start of the search)", bounds=(0.9, 1.1)),
+        Param("rotation_range", float, 2.0, "search half-range, deg", bounds=(0.0, 10.0)),
+        Param("scale_range", float, 0.02, "search half-range of the scale", bounds=(0.0, 0.1)),
+        Param("flat_to_flat", float, 0.82, "hole size, m", bounds=(0.5, 1.0)),
+        Param("save_plots", bool, False, "write diagnostic PNGs"),
+    )
+
+    def _options(self, exposure: Exposure) -> ExtractOptions:
+        opts = ExtractOptions(method=self.method, window=self.window,
+                              window_radius=self.window_radius, window_order=self.window_order,
+                              rotation_deg=self.rotation, scale=self.scale,
+                              flat_to_flat=self.flat_to_flat)
+        if not self.mask_search:
+            return opts
+        fit = search_mask(exposure.sci, exposure.meta.pixel_scale, exposure.meta.filter,
+                          centres=_centres(exposure), options=opts, device=self.device,
+                          rotation_range=self.rotation_range, scale_range=self.scale_range)
+        self.log.info("%s: mask rotation %.3f deg, scale %.4f (splodge power x%.4f)",
+                      exposure.meta.filename, fit.rotation_deg, fit.scale, fit.power_gain)
+        return ExtractOptions(**{**opts.__dict__, "rotation_deg": fit.rotation_deg,
+                                 "scale": fit.scale})
+
+    def process(self, exposure: Exposure) -> RawObservables:
+        name = exposure.meta.filename
+        if self.input_name in (None, "input"):  # an Exposure has no ``filename`` attribute
+            self.input_name = name
+        try:
+            filt = get_filter(exposure.meta.filter)
+        except ValueError as exc:
+            raise InputDataError(f"{name}: {exc}") from None
+        if self.device == "cuda":
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ConfigError("steps.extract.device = 'cuda' but no CUDA device is available")
+        if not filt.nyquist:
+            self.log.warning("%s: %s is undersampled; long-baseline splodges alias and "
+                             "overlap, so its observables are unreliable", name, filt.name)
+        opts = self._options(exposure)
+        centres = _centres(exposure)
+        if centres is None:
+            self.log.info("%s: no CENTRES table; measuring the PSF centres", name)
+        m = extract_raw(exposure.sci, exposure.meta.pixel_scale, filt.name, centres=centres,
+                        options=opts, device=self.device, chunk=self.chunk,
+                        threads=self.threads or None)
+        info = ObservationInfo.from_meta(exposure.meta)
+        uv = sky_uv(m.plan.geom.freq, m.plan.geom.wavelength, exposure.meta.pixel_scale,
+                    cd=exposure.meta.cd, pa_aper=exposure.meta.pa_aper)
+        raw = RawObservables(
+            vis=m.vis, v2=m.v2, v2_bias=m.v2_bias, bispectrum=m.bispectrum, cp=m.cp, ca=m.ca,
+            frames=frames_table(m, _mjd(exposure, info.int_time)), u=uv[:, 0], v=uv[:, 1],
+            wavelength=m.plan.geom.wavelength, bandwidth=filt.bandwidth, info=info,
+            header=product_header(exposure, opts), filename=name)
+        n_ok = int(m.usable.sum())
+        if n_ok == 0:
+            raise InputDataError(f"{name}: no usable integration (all frames bad)")
+        means = mean_observables(raw.vis, raw.v2, raw.bispectrum, keep=m.usable)
+        mean = MeanObservables.from_raw(raw, means)
+        self.log.info("%s: %d/%d usable integrations, mean |CP| rms %.3f deg, median CP err "
+                      "%.3f deg", name, n_ok, exposure.nints, float(np.sqrt(np.mean(mean.cp**2))),
+                      float(np.median(mean.cp_err)))
+        self.save_extra(mean, "oi")
+        self.mean = mean
+        if self.save_plots:
+            self._plots(exposure, m, mean)
+        return raw
+
+    def _plots(self, exposure: Exposure, m: RawMeasurement, mean: MeanObservables) -> None:
+        from ami3.plotting.extract import plot_closure_phases, plot_power_spectrum, plot_v2
+
+        power = mean_power_spectrum(exposure.sci, m.centres, m.plan)
+        for fig, tag in ((plot_power_spectrum(power, m.plan.geom), "power"),
+                         (plot_v2(mean), "v2"), (plot_closure_phases(mean), "cp")):
+            path = self.plot_path(f"extract_{tag}")
+            fig.savefig(path, dpi=100)
+            self.log.info("wrote %s", path)
+
+
+extract = ExtractStep
