@@ -7,7 +7,7 @@ STAMP := $(VENV)/.ami3-installed
 TORCH_SPEC ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: install demo test bench clean reference
+.PHONY: install demo test bench clean reference configs
 
 install: $(STAMP)
 
@@ -25,6 +25,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+# Regenerate the shipped default configuration from the step parameter specs.
+configs: $(STAMP)
+	$(PY) -c "from ami3.pipeline import render_default_config as r; open('ami3/configs/ami3.toml', 'w').write(r())"
 
 clean:
 	rm -rf $(VENV) demo-output .pytest_cache

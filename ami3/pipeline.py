@@ -187,6 +187,14 @@ def build_pipeline(pipeline_config: dict[str, Any]) -> Ami3Pipeline:
 
 
 def validate_config(path: str | Path) -> None:
-    """Raise ConfigError listing every problem of a run configuration."""
-    cfg = load_run_config(path)
-    build_pipeline(cfg.pipeline)
+    """Raise ConfigError listing every problem of a run configuration (inputs and steps)."""
+    from ami3.errors import ConfigError
+    from ami3.stpipe.config import raise_problems
+
+    problems: list[str] = []
+    cfg = load_run_config(path, problems_out=problems)
+    try:
+        build_pipeline(cfg.pipeline)
+    except ConfigError as exc:
+        problems.append(str(exc))
+    raise_problems(problems, str(path))

@@ -5,6 +5,10 @@
 science = ["data/jw*_calints.fits"]      # globs, relative to this file
 calibrators = ["cal/jw*_calints.fits"]
 # association = "asn.json"               # jwst association: products[0].members
+# calibrator_targets = ["HD 37093"]      # these targets are calibrators (besides IS_PSF)
+# [[inputs.groups]]                      # explicit pairing (overrides the automatic one)
+# science = "jw01093012001_*_calints.fits"
+# calibrators = ["jw01093015001_*_calints.fits"]
 
 [pipeline]
 output_dir = "ami3-output"
@@ -26,7 +30,7 @@ from ami3.errors import ConfigError
 from ami3.stpipe.config import load_toml, merge, parse_assignment, raise_problems
 
 TOP_LEVEL = ("inputs", "pipeline", "steps", "execution")
-INPUT_KEYS = ("science", "calibrators", "association", "calibrator_targets")
+INPUT_KEYS = ("science", "calibrators", "association", "calibrator_targets", "groups")
 
 
 @dataclass
@@ -39,6 +43,8 @@ class RunConfig:
     execution: dict[str, Any] = field(default_factory=dict)
     calibrator_targets: list[str] = field(default_factory=list)
     source: Path | None = None
+    #: ``[[inputs.groups]]`` tables: explicit science/calibrator pairings (ami3.batch.grouping)
+    groups: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _expand(patterns: Any, base: Path, where: str, problems: list[str]) -> list[Path]:
@@ -78,7 +84,8 @@ def _association(path: Path, problems: list[str]) -> tuple[list[Path], list[Path
 
 
 def load_run_config(path: str | Path | None, sets: list[str] = (),
-                    output_dir: str | None = None, *, check_files: bool = True) -> RunConfig:
+                    output_dir: str | None = None, *, check_files: bool = True,
+                    problems_out: list[str] | None = None) -> RunConfig:
     """Read, merge (file < ``--set`` < ``--output-dir``) and check a run configuration."""
     data: dict[str, Any] = load_toml(path) if path else {}
     base = Path(path).resolve().parent if path else Path.cwd()
@@ -101,9 +108,13 @@ def load_run_config(path: str | Path | None, sets: list[str] = (),
         data = merge(data, {"pipeline": {"output_dir": str(base / out_dir)}})
     if output_dir:  # the command line's, relative to the current folder
         data = merge(data, {"pipeline": {"output_dir": str(Path(output_dir).resolve())}})
-    raise_problems(problems, str(path) if path else None)
+    if problems_out is not None:
+        problems_out += problems
+    else:
+        raise_problems(problems, str(path) if path else None)
     return RunConfig(science=science, calibrators=calibrators,
                      pipeline={**data.get("pipeline", {}), "steps": data.get("steps", {})},
                      execution=data.get("execution", {}),
                      calibrator_targets=list(inputs.get("calibrator_targets", [])),
-                     source=Path(path) if path else None)
+                     source=Path(path) if path else None,
+                     groups=list(inputs.get("groups", [])))

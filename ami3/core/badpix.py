@@ -1,0 +1,632 @@
+"""Bad-pixel correction by Fourier power minimisation (Ireland 2013, MNRAS 433, 1718).
+
+An NRM image has no signal outside the mask's MTF support. On the DFT grid of a working
+window, ``Z`` is the complement of that support (``ami3.core.mtf.mtf_support``, with the
+aliases of frequencies beyond Nyquist folded in, made Hermitian-symmetric) and ``P_Z``
+the orthogonal projector onto it in image space:
+``P_Z[i, j] = p((r_i - r_j) mod shape)`` with ``p = ifft2(1_Z)`` real, ``p[0, 0] = |Z| / N``.
+
+For a bad-pixel set ``B`` the values ``x_B`` minimising ``|P_Z x|^2`` solve the normal
+equations ``M x_B = -(P_Z x_g)_B`` with ``M = P_Z[B, B]`` and ``x_g`` the image with ``B``
+zeroed. For any image ``y`` equal to the data off ``B`` this is the Newton step
+``y_B <- y_B - M^-1 (P_Z y)_B``, so one projector call per iteration serves both the
+solve and the detection of new outliers in the high-passed residual ``P_Z y``.
+
+With white noise ``sigma`` the corrected values err from the noiseless truth with
+covariance ``sigma^2 (M^-1 - 1)``; we report ``sqrt(diag M^-1)`` as the ERR inflation factor
+(the error of a measured pixel plus that of the solve).
+
+Everything is torch, batched over integrations, on the ``device`` asked for.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+import torch.nn.functional as nnf
+
+from ami3.core.mtf import mtf_support
+from ami3.instrument.detector import AMI_BAD_BITS
+
+log = logging.getLogger(__name__)
+
+#: MAD of a unit normal.
+_MAD_TO_SIGMA = 1.482602218505602
+#: Below this null-region fraction (|Z| / N) the correction is poorly constrained and
+#: model errors dominate (F277W at the NIRISS pixel scale: ~8 %); a warning says so.
+MIN_NULL_FRACTION = 0.2
+#: Above this many candidates in one round the ringing test is skipped (pairwise cost).
+_MAX_CANDIDATE_PAIRS = 4096
+#: Values used for the robust noise scale (a strided subsample of the residuals).
+_SCALE_SAMPLES = 50_000
+
+
+# -- the Fourier null region ---------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class NullRegion:
+    """The Fourier null region Z of a working window.
+
+    mask : (ny, nx) bool, fft2 order, True where no NRM signal can be
+    kernel : (ny, nx) float64, the projector kernel ``p = ifft2(1_Z).real``
+    """
+
+    mask: np.ndarray
+    kernel: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.mask.shape)
+
+    @property
+    def fraction(self) -> float:
+        """|Z| / N, also ``P_Z[i, i]``."""
+        return float(self.kernel[0, 0])
+
+    @property
+    def size(self) -> int:
+        """|Z|, the number of real constraints on the bad-pixel values."""
+        return int(self.mask.sum())
+
+
+def _point_reflect(a: np.ndarray) -> np.ndarray:
+    """a[-k] for an fft2-ordered array."""
+    ny, nx = a.shape
+    return a[(-np.arange(ny)) % ny][:, (-np.arange(nx)) % nx]
+
+
+def region_from_support(support: np.ndarray) -> NullRegion:
+    """NullRegion from a boolean support (ny, nx) in fft2 order (symmetrised)."""
+    support = np.asarray(support, bool)
+    z = ~(support | _point_reflect(support))
+    kernel = np.fft.ifft2(z.astype(float)).real
+    z.setflags(write=False)
+    kernel.setflags(write=False)
+    return NullRegion(mask=z, kernel=kernel)
+
+
+def aliased_support(shape: tuple[int, int], pixel_scale_mas: tuple[float, float],
+                    filter_name: str, *, threshold: float = 1e-3, dilate: int = 0,
+                    n_wavelengths: int = 3, oversample: int = 3) -> np.ndarray:
+    """MTF support (ny, nx), fft2 order, folded back from beyond the Nyquist frequency.
+
+    An undersampled band (F277W) puts signal at frequencies above Nyquist, which the
+    detector aliases onto the grid; the support is computed on a grid ``oversample``
+    times wider in frequency (same spacing) and wrapped modulo the grid.
+    """
+    ny, nx = shape
+    big = mtf_support((oversample * ny, oversample * nx),
+                      (pixel_scale_mas[0] / oversample, pixel_scale_mas[1] / oversample),
+                      filter_name, threshold=threshold, dilate=dilate,
+                      n_wavelengths=n_wavelengths)
+    folded = np.zeros(shape, bool)
+    rows = np.arange(oversample * ny) % ny
+    cols = np.arange(oversample * nx) % nx
+    np.logical_or.at(folded, (rows[:, None], cols[None, :]), big)
+    return folded
+
+
+@lru_cache(maxsize=16)
+def _null_region_cached(shape: tuple[int, int], pixel_scale: tuple[float, float],
+                        filter_name: str, threshold: float, dilate: int,
+                        n_wavelengths: int) -> NullRegion:
+    return region_from_support(aliased_support(shape, pixel_scale, filter_name,
+                                               threshold=threshold, dilate=dilate,
+                                               n_wavelengths=n_wavelengths))
+
+
+def null_region(shape: tuple[int, int], pixel_scale_mas: tuple[float, float],
+                filter_name: str, *, threshold: float = 1e-3, dilate: int = 0,
+                n_wavelengths: int = 3) -> NullRegion:
+    """Z for a window ``shape`` (ny, nx), pixel scales (x, y) mas, filter; cached.
+
+    The support is where the band-averaged MTF (``ami3.core.mtf``, ``n_wavelengths``
+    across the band) exceeds ``threshold``, grown by ``dilate`` Fourier pixels, including
+    the aliases of frequencies beyond Nyquist (:func:`aliased_support`).
+    """
+    return _null_region_cached(tuple(int(s) for s in shape),
+                               tuple(round(float(s), 4) for s in pixel_scale_mas),
+                               str(filter_name).upper(), float(threshold), int(dilate),
+                               int(n_wavelengths))
+
+
+def bad_pixel_mask(sci: np.ndarray, dq: np.ndarray | None, bits: int = int(AMI_BAD_BITS)
+                   ) -> np.ndarray:
+    """Bad pixels (nints, ny, nx) bool: ``dq & bits`` set, or SCI not finite."""
+    bad = ~np.isfinite(sci)
+    if dq is not None:
+        bad |= (np.asarray(dq).astype(np.uint32) & np.uint32(bits)) != 0
+    return bad
+
+
+# -- the projector ---------------------------------------------------------------------------
+class ZProjector:
+    """``P_Z`` applied to a batch of images by real matrix DFTs, without transposes.
+
+    Along x a real DFT to the ``nk = nx // 2 + 1`` non-negative frequencies (one GEMM
+    giving a (nk, re/im, B, ny) layout); along y, for each such column k, the circulant
+    (ny, ny) complex operator ``G_k = F^H diag(Z[:, k]) F / ny`` (batched GEMMs with k as
+    the batch); then the inverse real DFT along x (one GEMM). About 1.3 M multiply-adds
+    per 69x69 image, faster than a prime-size FFT.
+    """
+
+    def __init__(self, region: NullRegion, *, device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32) -> None:
+        ny, nx = region.shape
+        nk = nx // 2 + 1
+        ang = 2 * np.pi * np.outer(np.arange(nk), np.arange(nx)) / nx  # (nk, nx)
+        w = np.full((nk, 1), 2.0)
+        w[0] = 1.0
+        if nx % 2 == 0:
+            w[-1] = 1.0
+        fx = np.stack([np.cos(ang), -np.sin(ang)], 1)  # (nk, 2, nx)
+        ix = fx * w[:, :, None] / nx
+        # G_k is circulant: G_k[a, b] = ifft(Z[:, k])[(a - b) mod ny]
+        gen = np.fft.ifft(region.mask[:, :nk].astype(float), axis=0)  # (ny, nk)
+        lag = (np.arange(ny)[:, None] - np.arange(ny)[None, :]) % ny
+        gt = np.moveaxis(gen[lag], 2, 0).transpose(0, 2, 1)  # (nk, ny, ny): G_k^T
+        kw = dict(device=device, dtype=dtype)
+        self.fx = torch.as_tensor(fx.reshape(2 * nk, nx), **kw)
+        self.ix = torch.as_tensor(ix.reshape(2 * nk, nx), **kw)
+        self.grt = torch.as_tensor(np.ascontiguousarray(gt.real), **kw)
+        self.git = torch.as_tensor(np.ascontiguousarray(gt.imag), **kw)
+        self.shape, self.nk = (ny, nx), nk
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor:
+        """P_Z images, (B, ny, nx) -> (B, ny, nx)."""
+        b = images.shape[0]
+        (ny, nx), nk = self.shape, self.nk
+        a = (self.fx @ images.reshape(b * ny, nx).T).view(nk, 2, b, ny)
+        ar, ai = a[:, 0], a[:, 1]
+        out_r = torch.baddbmm(torch.bmm(ar, self.grt), ai, self.git, alpha=-1)
+        out_i = torch.baddbmm(torch.bmm(ar, self.git), ai, self.grt)
+        c = torch.stack([out_r, out_i], 1).view(2 * nk, b * ny)
+        return (c.T @ self.ix).view(b, ny, nx)
+
+
+@lru_cache(maxsize=8)
+def _projector(region: NullRegion, device: str, dtype: torch.dtype) -> ZProjector:
+    return ZProjector(region, device=device, dtype=dtype)
+
+
+def residual_noise(region: NullRegion, sigma: np.ndarray) -> np.ndarray:
+    """Standard deviation (ny, nx) of ``P_Z n`` for independent noise of std ``sigma``.
+
+    ``var(P_Z n)_i = sum_j p(r_i - r_j)^2 sigma_j^2``, a periodic convolution.
+    """
+    k2 = np.fft.fft2(region.kernel ** 2)
+    var = np.fft.ifft2(np.fft.fft2(np.asarray(sigma, float) ** 2) * k2).real
+    return np.sqrt(np.maximum(var, 1e-30))
+
+
+# -- the linear solve ------------------------------------------------------------------------
+@dataclass
+class SolveResult:
+    """Newton step for one batch: ``y_B -= delta``.
+
+    delta : (B, nb) values to subtract at the listed pixels
+    inflation : (B, nb) sqrt(diag M^-1), the ERR factor of each corrected pixel
+    ok : (B,) bool, the factorisation succeeded
+    """
+
+    delta: torch.Tensor
+    inflation: torch.Tensor
+    ok: torch.Tensor
+
+
+def _kernel_at(kernel: torch.Tensor, ia: torch.Tensor, ib: torch.Tensor) -> torch.Tensor:
+    """kernel[(ya - yb) % ny, (xa - xb) % nx] for flat indices broadcast against each other."""
+    ny, nx = kernel.shape
+    dy = torch.remainder(ia // nx - ib // nx, ny)
+    dx = torch.remainder(ia % nx - ib % nx, nx)
+    return kernel[dy, dx]
+
+
+def _factor(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Cholesky factor, success flag and sqrt(diag M^-1) of (..., nb, nb) SPD matrices."""
+    chol, info = torch.linalg.cholesky_ex(m)
+    ok = info == 0
+    eye = torch.eye(m.shape[-1], dtype=m.dtype, device=m.device).expand_as(m)
+    safe = torch.where(ok[..., None, None], chol, eye)
+    linv = torch.linalg.solve_triangular(safe, eye, upper=False)
+    return safe, ok, torch.sqrt((linv ** 2).sum(-2))
+
+
+def solve_shared(kernel: torch.Tensor, idx: torch.Tensor, images: torch.Tensor
+                 ) -> SolveResult:
+    """Values at bad pixels ``idx`` (nb,) flat, shared by all images (B, N) zero there.
+
+    One factorisation; the right-hand sides ``(P_Z x_g)_B`` come from a (B, N) x (N, nb)
+    product with the projector rows, no FFT.
+    """
+    n = images.shape[-1]
+    m = _kernel_at(kernel, idx[:, None], idx[None, :])
+    chol, ok, infl = _factor(m)
+    rows = _kernel_at(kernel, idx[:, None], torch.arange(n, device=idx.device)[None, :])
+    rhs = images @ rows.T  # (B, nb)
+    delta = torch.cholesky_solve(rhs.T, chol).T
+    b = images.shape[0]
+    return SolveResult(delta=delta, inflation=infl.expand(b, -1), ok=ok.expand(b))
+
+
+def solve_batched(kernel: torch.Tensor, idx: torch.Tensor, valid: torch.Tensor,
+                  resid_b: torch.Tensor) -> SolveResult:
+    """Newton step for per-image bad sets padded to nb: idx, valid (B, nb); resid_b (B, nb).
+
+    ``resid_b`` is ``(P_Z y)`` at the listed pixels; padded entries get an identity row.
+    """
+    m = _kernel_at(kernel, idx[:, :, None], idx[:, None, :])
+    vv = valid[:, :, None] & valid[:, None, :]
+    eye = torch.eye(idx.shape[1], dtype=m.dtype, device=m.device)
+    m = torch.where(vv, m, eye.expand_as(m))
+    chol, ok, infl = _factor(m)
+    rhs = torch.where(valid, resid_b, torch.zeros_like(resid_b))
+    delta = torch.cholesky_solve(rhs[..., None], chol)[..., 0]
+    return SolveResult(delta=delta * valid, inflation=infl, ok=ok)
+
+
+def padded_indices(mask: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat indices (B, width) of the True entries of ``mask`` (B, N), and their validity."""
+    rows, cols = torch.nonzero(mask, as_tuple=True)
+    pos = (torch.cumsum(mask, 1) - 1)[rows, cols]
+    idx = torch.zeros(mask.shape[0], width, dtype=torch.long, device=mask.device)
+    valid = torch.zeros(mask.shape[0], width, dtype=torch.bool, device=mask.device)
+    idx[rows, pos] = cols
+    valid[rows, pos] = True
+    return idx, valid
+
+
+# -- the iteration -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BadPixOptions:
+    """Knobs of :func:`correct_bad_pixels`.
+
+    n_sigma : detection threshold on the noise-normalised high-pass residual, in units of
+        its robust (MAD) scale
+    max_iter : detection/re-solve rounds at most
+    detect : look for new outliers at all
+    max_bad_fraction : an integration with more bad pixels than this fraction of |Z| is
+        unusable (the null region cannot constrain them)
+    max_inflation : an integration whose worst corrected pixel has sqrt(diag M^-1) above
+        this is unusable (ill-posed, e.g. a large bad cluster)
+    edge : pixels this close to the window border are not searched for new outliers (the
+        DFT's periodic wrap puts the truncated PSF wings there); they are still corrected
+        when flagged
+    chunk : integrations processed together (memory); the detection threshold is set by
+        the first chunk and kept for the others
+    min_scale : floor on the robust scale, so that noiseless or over-smooth data (MAD near
+        0) never flag pixels below ``n_sigma * min_scale`` expected sigmas
+    """
+
+    n_sigma: float = 5.0
+    max_iter: int = 10
+    detect: bool = True
+    max_bad_fraction: float = 0.25
+    max_inflation: float = 10.0
+    edge: int = 2
+    chunk: int = 256
+    min_scale: float = 1.0
+
+
+@dataclass
+class BadPixResult:
+    """Outcome of :func:`correct_bad_pixels` for one exposure.
+
+    images : (nints, ny, nx) float32, corrected (unusable integrations as given)
+    bad : (nints, ny, nx) bool, bad on input (DQ bits or not finite)
+    new : (nints, ny, nx) bool, outliers found by the detection
+    inflation : (nints, ny, nx) float32, ERR factor sqrt(diag M^-1) of corrected pixels, 1
+        elsewhere
+    usable : (nints,) bool, the correction succeeded
+    reasons : why each unusable integration is unusable ("" for usable ones)
+    n_iter : detection rounds run
+    noise_scale : robust scale of the noise-normalised residual (1 when the expected noise
+        is right)
+    """
+
+    images: np.ndarray
+    bad: np.ndarray
+    new: np.ndarray
+    inflation: np.ndarray
+    usable: np.ndarray
+    reasons: tuple[str, ...]
+    n_iter: int
+    noise_scale: float
+
+    @property
+    def n_flagged(self) -> np.ndarray:
+        """(nints,) bad pixels on input."""
+        return self.bad.sum(axis=(1, 2))
+
+    @property
+    def n_new(self) -> np.ndarray:
+        """(nints,) newly found outliers."""
+        return self.new.sum(axis=(1, 2))
+
+    @property
+    def n_corrected(self) -> np.ndarray:
+        """(nints,) pixels replaced (0 for unusable integrations)."""
+        return np.where(self.usable, (self.bad | self.new).sum(axis=(1, 2)), 0)
+
+
+class _State:
+    """Working tensors of one chunk of integrations (flattened images)."""
+
+    def __init__(self, images: np.ndarray, bad: np.ndarray, region: NullRegion,
+                 device: str | torch.device, dtype: torch.dtype) -> None:
+        nints, n = images.shape[0], images.shape[1] * images.shape[2]
+        kw = dict(device=device, dtype=dtype)
+        bad_np = np.logical_or(bad, ~np.isfinite(images)).reshape(nints, n)
+        x = np.array(images, dtype=np.float64 if dtype == torch.float64 else np.float32)
+        self.y = torch.from_numpy(x).to(**kw).reshape(nints, n)
+        self.bad = torch.from_numpy(bad_np.copy()).to(device)
+        self.y.masked_fill_(self.bad, 0.0)
+        self.input_bad = bad_np
+        self.inflation = torch.ones_like(self.y)
+        self.usable = torch.ones(nints, dtype=torch.bool, device=device)
+        self.reasons = [""] * nints
+        self.kernel = torch.as_tensor(np.array(region.kernel), **kw)
+
+    def fail(self, ids: torch.Tensor, why: str) -> None:
+        for i in ids.tolist():
+            if self.usable[i]:
+                self.reasons[i] = why
+        self.usable[ids] = False
+
+    def check_counts(self, ids: torch.Tensor, limit: int,
+                     nb: torch.Tensor | None = None) -> torch.Tensor:
+        """Mark integrations with too many bad pixels unusable; return the others.
+
+        ``nb`` : bad-pixel counts of all rows when already known.
+        """
+        nb = self.bad[ids].sum(1) if nb is None else nb[ids]
+        over = ids[nb > limit]
+        if len(over):
+            self.fail(over, f"more bad pixels than the null region can constrain "
+                            f"(> {limit} of {self.bad.shape[1]})")
+        return ids[nb <= limit]
+
+
+def _take(t: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+    """Rows ``ids`` (sorted, unique) of ``t``; no copy when they are all the rows."""
+    return t if ids.numel() == t.shape[0] else t[ids]
+
+
+def _apply(state: _State, sel: torch.Tensor, idx: torch.Tensor, valid: torch.Tensor,
+           res: SolveResult, max_inflation: float) -> None:
+    """Write a Newton step and the ERR factors for integrations ``sel``."""
+    y = state.y[sel]
+    y.scatter_add_(1, idx, -res.delta)
+    state.y[sel] = y
+    infl = torch.ones_like(y)
+    infl.scatter_add_(1, idx, (res.inflation - 1) * valid)
+    state.inflation[sel] = infl
+    worst = torch.where(valid, res.inflation, torch.zeros_like(res.inflation)).amax(1)
+    state.fail(sel[~res.ok], "the bad-pixel system is singular")
+    bad = sel[res.ok & (worst > max_inflation)]
+    if len(bad):
+        state.fail(bad, f"ill-posed correction (ERR inflation > {max_inflation:g})")
+
+
+def _solve_all(state: _State, ids: torch.Tensor, resid: torch.Tensor | None,
+               proj: ZProjector, max_inflation: float) -> None:
+    """Re-solve every bad pixel of integrations ``ids`` (resid: P_Z y for them, or None)."""
+    if len(ids) == 0:
+        return
+    ny, nx = proj.shape
+    bad = _take(state.bad, ids)
+    if resid is None and bool((bad == bad[:1]).all()):
+        idx = torch.nonzero(bad[0])[:, 0]
+        res = solve_shared(state.kernel, idx, _take(state.y, ids))
+        valid = torch.ones(len(ids), len(idx), dtype=torch.bool, device=idx.device)
+        _apply(state, ids, idx.expand(len(ids), -1), valid, res, max_inflation)
+        return
+    if resid is None:
+        resid = proj(_take(state.y, ids).view(-1, ny, nx)).reshape(len(ids), -1)
+    width = (bad.sum(1) + 7) // 8 * 8
+    for w in torch.unique(width).tolist():
+        part = width == w
+        sel = ids[part]
+        idx, valid = padded_indices(bad[part], int(w))
+        res = solve_batched(state.kernel, idx, valid, torch.gather(resid[part], 1, idx))
+        _apply(state, sel, idx, valid, res, max_inflation)
+
+
+def _robust_scale(z: torch.Tensor, bad: torch.Tensor) -> float:
+    """1.4826 x median |z| over good pixels, from a strided subsample."""
+    step = max(1, z.numel() // _SCALE_SAMPLES)
+    vals = z.reshape(-1)[::step][~bad.reshape(-1)[::step]]
+    return float(_MAD_TO_SIGMA * vals.median()) if vals.numel() else 1.0
+
+
+def _local_maxima(z: torch.Tensor, above: torch.Tensor, bad: torch.Tensor,
+                  shape: tuple[int, int]) -> torch.Tensor:
+    """Entries of ``above`` (B, N), not ``bad``, whose z is >= all 8 neighbours."""
+    ny, nx = shape
+    b, i = torch.nonzero(above, as_tuple=True)
+    good = ~bad[b, i]
+    b, i = b[good], i[good]
+    out = torch.zeros_like(above)
+    if len(b) == 0:
+        return out
+    y, x, val = i // nx, i % nx, z[b, i]
+    keep = torch.ones_like(val, dtype=torch.bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                j = (y + dy).clamp(0, ny - 1) * nx + (x + dx).clamp(0, nx - 1)
+                keep &= z[b, j] <= val
+    out[b[keep], i[keep]] = True
+    return out
+
+
+def _suppress_ringing(new: torch.Tensor, z: torch.Tensor, resid: torch.Tensor,
+                      kernel: torch.Tensor, inv_noise: torch.Tensor, thr: float
+                      ) -> torch.Tensor:
+    """Drop candidates explained by the ringing of stronger ones in the same image.
+
+    An outlier of residual r_s adds ``r_s p(d) / p(0)`` at distance d; a candidate is kept
+    when its z minus the summed ringing of every stronger candidate still exceeds the
+    threshold (CLEAN-like: the rest are found next round if real).
+    """
+    b, i = torch.nonzero(new, as_tuple=True)
+    if len(b) < 2 or len(b) > _MAX_CANDIDATE_PAIRS:
+        return new
+    zc, rc = z[b, i], resid[b, i].abs()
+    stronger = (b[:, None] == b[None, :]) & (zc[None, :] > zc[:, None])  # [candidate, s]
+    ratio = _kernel_at(kernel, i[:, None], i[None, :]).abs() / kernel[0, 0]
+    ring = (stronger * ratio * rc[None, :]).sum(1) * inv_noise[i]
+    keep = zc - ring > thr
+    out = torch.zeros_like(new)
+    out[b[keep], i[keep]] = True
+    return out
+
+
+def _detect(state: _State, ids: torch.Tensor, proj: ZProjector, inv_noise: torch.Tensor,
+            threshold: float | None, options: BadPixOptions
+            ) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """New outliers (len(ids), N) of integrations ``ids``, their residual and the scale.
+
+    A pixel is new when its |residual| / expected noise exceeds the threshold and is the
+    largest in its 3x3 neighbourhood (a bright outlier's ringing is not flagged; the
+    re-solve reveals any real neighbour on the next round).
+    """
+    ny, nx = proj.shape
+    resid = proj(_take(state.y, ids).view(-1, ny, nx)).reshape(len(ids), -1)
+    bad = _take(state.bad, ids)
+    z = (resid * inv_noise).abs_()  # ~0 at solved bad pixels; they are skipped below
+    scale = max(_robust_scale(z, bad), options.min_scale) if threshold is None else \
+        threshold / options.n_sigma
+    thr = options.n_sigma * scale if threshold is None else threshold
+    e = options.edge
+    if e > 0:
+        view = z.view(-1, ny, nx)
+        for sl in (np.s_[:, :e, :], np.s_[:, -e:, :], np.s_[:, :, :e], np.s_[:, :, -e:]):
+            view[sl] = 0.0
+    new = _local_maxima(z, z > thr, bad, (ny, nx))
+    return _suppress_ringing(new, z, resid, state.kernel, inv_noise, thr), resid, scale
+
+
+def correct_bad_pixels(images: np.ndarray, bad: np.ndarray, sigma: np.ndarray,
+                       region: NullRegion, options: BadPixOptions = BadPixOptions(), *,
+                       device: str | torch.device = "cpu",
+                       dtype: torch.dtype = torch.float32) -> BadPixResult:
+    """Correct known bad pixels and find new ones, integration by integration (batched).
+
+    Parameters
+    ----------
+    images : (nints, ny, nx) float array, DN/s; NaN allowed (treated as bad)
+    bad : (nints, ny, nx) bool, pixels known bad (e.g. from :func:`bad_pixel_mask`)
+    sigma : (ny, nx) float, expected noise per pixel (same unit as images), used to
+        normalise the high-pass residual; its overall scale does not matter (MAD)
+    region : the window's null region, ``region.shape == (ny, nx)``
+    options : thresholds and limits, see :class:`BadPixOptions`
+    device, dtype : where and in what precision torch computes
+
+    Returns
+    -------
+    BadPixResult
+    """
+    images = np.asarray(images)
+    if images.ndim != 3 or images.shape[1:] != region.shape:
+        raise ValueError(f"images must be (nints, {region.shape[0]}, {region.shape[1]}), "
+                         f"got {images.shape}; build the NullRegion for the window shape")
+    if region.fraction < MIN_NULL_FRACTION:
+        log.warning("the Fourier null region is only %.0f %% of the plane (undersampled "
+                    "band?): corrected pixel values are poorly constrained",
+                    100 * region.fraction)
+    bad = np.broadcast_to(np.asarray(bad, bool), images.shape)
+    if np.shape(sigma) != region.shape:
+        raise ValueError(f"sigma must be {region.shape}, got {np.shape(sigma)}")
+    proj = _projector(region, str(device), dtype)
+    inv_noise = torch.as_tensor(1.0 / residual_noise(region, sigma).ravel(), device=device,
+                                dtype=dtype)
+    parts, threshold = [], None
+    for start in range(0, max(images.shape[0], 1), options.chunk):
+        stop = start + options.chunk
+        part, threshold = _correct_chunk(images[start:stop], bad[start:stop], region, proj,
+                                         inv_noise, options, threshold, device, dtype)
+        parts.append(part)
+    result = _merge(parts, options, threshold)
+    for i in np.flatnonzero(~result.usable):
+        log.warning("integration %d: bad-pixel correction impossible: %s", i, result.reasons[i])
+    return result
+
+
+def _correct_chunk(images: np.ndarray, bad: np.ndarray, region: NullRegion, proj: ZProjector,
+                   inv_noise: torch.Tensor, options: BadPixOptions, threshold: float | None,
+                   device: str | torch.device, dtype: torch.dtype
+                   ) -> tuple[BadPixResult, float | None]:
+    """The iteration on one chunk of integrations; the threshold carries across chunks."""
+    state = _State(images, bad, region, device, dtype)
+    limit = int(options.max_bad_fraction * region.size)
+    everyone = torch.arange(images.shape[0], device=device)
+    nb = state.bad.sum(1)
+    ids = state.check_counts(everyone, limit, nb)
+    _solve_all(state, ids[nb[ids] > 0], None, proj, options.max_inflation)
+    new_total = torch.zeros_like(state.bad)
+    check, n_iter = everyone[state.usable], 0
+    while options.detect and len(check) and n_iter < options.max_iter:
+        n_iter += 1
+        new, resid, scale = _detect(state, check, proj, inv_noise, threshold, options)
+        threshold = options.n_sigma * scale
+        has = new.any(1)
+        if not bool(has.any()):
+            break
+        sel = check[has]
+        state.bad[sel] |= new[has]
+        new_total[sel] |= new[has]
+        keep = state.check_counts(sel, limit)
+        _solve_all(state, keep, resid[has][torch.isin(sel, keep)], proj, options.max_inflation)
+        check = keep[state.usable[keep]]
+    return _result(state, images, new_total, n_iter), threshold
+
+
+def _result(state: _State, images: np.ndarray, new: torch.Tensor, n_iter: int
+            ) -> BadPixResult:
+    shape = images.shape
+    usable = state.usable.cpu().numpy()
+    out = np.asarray(state.y.reshape(shape).cpu().numpy(), dtype=np.float32)
+    out[~usable] = images[~usable]
+    infl = np.asarray(state.inflation.reshape(shape).cpu().numpy(), dtype=np.float32)
+    infl[~usable] = 1.0
+    return BadPixResult(images=out, bad=state.input_bad.reshape(shape),
+                        new=new.reshape(shape).cpu().numpy(), inflation=infl, usable=usable,
+                        reasons=tuple(state.reasons), n_iter=n_iter, noise_scale=1.0)
+
+
+def _merge(parts: list[BadPixResult], options: BadPixOptions, threshold: float | None
+           ) -> BadPixResult:
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(p, name) for p in parts])
+
+    return BadPixResult(images=cat("images"), bad=cat("bad"), new=cat("new"),
+                        inflation=cat("inflation"), usable=cat("usable"),
+                        reasons=tuple(r for p in parts for r in p.reasons),
+                        n_iter=max(p.n_iter for p in parts),
+                        noise_scale=1.0 if threshold is None else threshold / options.n_sigma)
+
+
+# -- the comparison baseline -----------------------------------------------------------------
+def gaussian_interpolation(images: np.ndarray, bad: np.ndarray, *, stddev: float = 1.0
+                           ) -> np.ndarray:
+    """The AMICAL approach: bad pixels from a Gaussian-weighted mean of good neighbours.
+
+    Normalised convolution with a (8 stddev + 1)-square Gaussian kernel, as
+    ``astropy.convolution.interpolate_replace_nans(image, Gaussian2DKernel(stddev))``.
+
+    images, bad : (nints, ny, nx); returns (nints, ny, nx) float32.
+    """
+    x = torch.as_tensor(np.asarray(images), dtype=torch.float64)
+    good = torch.as_tensor(~np.asarray(bad) & np.isfinite(images), dtype=torch.float64)
+    half = int(4 * stddev)
+    t = torch.arange(-half, half + 1, dtype=torch.float64)
+    g = torch.exp(-0.5 * (t / stddev) ** 2)
+    k = (g[:, None] * g[None, :])[None, None]
+    num = nnf.conv2d((torch.nan_to_num(x) * good)[:, None], k, padding=half)[:, 0]
+    den = nnf.conv2d(good[:, None], k, padding=half)[:, 0]
+    fill = num / torch.clamp(den, min=1e-300)
+    return torch.where(good.bool(), x, fill).numpy().astype(np.float32)
