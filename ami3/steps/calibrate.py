@@ -211,12 +211,12 @@ class CalibrateStep(Step):
         product = super().run(input)
         return product.target if isinstance(product, CalibrationInput) else product
 
-    def _resolve(self, input: Any) -> CalibrationInput:
+    def resolve_input(self, input: Any) -> CalibrationInput:
         if isinstance(input, tuple) and len(input) == 2 and isinstance(input[1], (list, tuple)):
             input = CalibrationInput(input[0], tuple(input[1]))
         if not isinstance(input, CalibrationInput):
             input = CalibrationInput(input, tuple(self.calibrators))
-        target = super()._resolve(input.target)
+        target = super().resolve_input(input.target)
         return CalibrationInput(target, tuple(input.calibrators))
 
     def process(self, bundle: CalibrationInput) -> MeanObservables:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from dataclasses import replace
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, ClassVar
@@ -45,6 +46,8 @@ class Step:
     class_alias: ClassVar[str] = "step"
     default_suffix: ClassVar[str] = ""
     spec: ClassVar[tuple[Param, ...]] = ()
+    #: Defaults of common parameters that differ for this step, e.g. {"skip": True}.
+    common_defaults: ClassVar[dict[str, Any]] = {}
     #: Reads a path given as input into the object ``process`` expects.
     input_loader: ClassVar[Callable[[str | os.PathLike], Any] | None] = None
 
@@ -67,8 +70,10 @@ class Step:
 
     @classmethod
     def full_spec(cls) -> tuple[Param, ...]:
-        """Common parameters followed by the step's own."""
-        return COMMON_PARAMS + tuple(cls.spec)
+        """Common parameters (with ``common_defaults`` applied) followed by the step's own."""
+        common = tuple(replace(p, default=cls.common_defaults[p.name])
+                       if p.name in cls.common_defaults else p for p in COMMON_PARAMS)
+        return common + tuple(cls.spec)
 
     @classmethod
     def defaults(cls) -> dict[str, Any]:
@@ -86,7 +91,7 @@ class Step:
     # -- the fixed run sequence -------------------------------------------------------
     def run(self, input: Any) -> Any:
         """Resolve the input, skip or process, stamp provenance, save; return the product."""
-        obj = self._resolve(input)
+        obj = self.resolve_input(input)
         if self.skip:
             self.log.info("%s: skipped", self.class_alias)
             self._stamp(obj, "SKIPPED")
@@ -105,7 +110,11 @@ class Step:
     def process(self, input: Any) -> Any:  # pragma: no cover - abstract
         raise NotImplementedError(f"{type(self).__name__}.process")
 
-    def _resolve(self, input: Any) -> Any:
+    def resolve_input(self, input: Any) -> Any:
+        """A path is read with ``input_loader``; an object passes as it is.
+
+        Override to accept composite inputs (``calibrate`` takes a target and calibrators).
+        """
         if isinstance(input, (str, os.PathLike)):
             self.input_name = Path(input).name
             if self.input_loader is None:
