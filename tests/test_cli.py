@@ -61,3 +61,31 @@ def test_run_glob_matching_nothing_is_named(tmp_path, capsys):
     cfg.write_text("[inputs]\nscience = ['nothing_*.fits']\n")
     assert main(["run", str(cfg)]) == 2
     assert "nothing_*.fits" in capsys.readouterr().err
+
+
+def test_info_on_simulated_calints_shows_layout_and_truth(tmp_path, capsys):
+    from ami3.simulate import SimParams, simulate_exposure
+
+    path = tmp_path / "jw0_nis_calints.fits"
+    simulate_exposure(SimParams(nints=2, photons=1e5, scene="binary", sep_mas=200.0,
+                                pa_deg=30.0, dmag=2.0, roll_deg=45.0,
+                                n_wavelengths=3)).write(path)
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "layout        extensions" in out and "F480M / NRM" in out
+    assert "PA_APER 45.561" in out and "table TRUTH" in out
+
+
+def test_info_on_third_party_oifits(shared_data, capsys):
+    path = shared_data / "oifits" / "real" / "pionier_axcir.oifits"
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "OI_VIS2" in out and "OI_T3" in out
+
+
+def test_info_refuses_bad_file_with_one_line(tmp_path, capsys):
+    bad = tmp_path / "junk.fits"
+    bad.write_text("junk")
+    assert main(["info", str(bad)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "junk.fits" in err[0]
