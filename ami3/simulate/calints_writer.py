@@ -28,8 +28,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -37,7 +35,8 @@ import numpy as np
 from astropy.io import fits
 
 from ami3 import __version__
-from ami3.errors import InputDataError, ProcessingError
+from ami3.datamodels.io import atomic_write_hdulist
+from ami3.errors import InputDataError
 from ami3.instrument import NIRISS_VPARITY, SUB80_SHAPE, cd_matrix
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -174,11 +173,8 @@ def truth_table(truth: "SimTruth") -> fits.BinTableHDU:
 def write_calints(result: "SimResult", path: str | os.PathLike, *, overwrite: bool = False) -> Path:
     """Write ``result`` to ``path`` atomically (temporary file + rename); return the path."""
     path = Path(path)
-    if path.exists() and not overwrite:
-        raise ProcessingError(f"{path}: exists; refusing to overwrite")
     ph = result.primary_header.copy()
     ph["FILENAME"] = path.name
-    ph["DATE"] = (datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"), "file creation (UTC)")
     hdul = fits.HDUList([
         fits.PrimaryHDU(header=ph),
         fits.ImageHDU(result.sci.astype(np.float32), header=result.sci_header.copy(), name="SCI"),
@@ -187,17 +183,7 @@ def write_calints(result: "SimResult", path: str | os.PathLike, *, overwrite: bo
         truth_table(result.truth),
     ])
     hdul["ERR"].header["BUNIT"] = "DN/s"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        hdul.writeto(tmp, overwrite=True)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write_hdulist(hdul, path, overwrite=overwrite)
 
 
 def read_truth(path: str | os.PathLike) -> "SimTruth":
