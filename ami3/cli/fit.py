@@ -1,0 +1,76 @@
+"""``ami3 fit``: companion search on one or more OIFITS files (several files: a joint fit)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ami3.errors import ConfigError
+
+OBS_CHOICES = ("cp", "v2", "ca")
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "fit", help="fit a binary (companion) model to OIFITS files; several files: joint fit",
+        description="Grid search + least squares for one companion (one position, one flux "
+                    "ratio per file), significance, aliases, optional emcee posteriors and "
+                    "3-sigma detection limits.")
+    p.add_argument("files", nargs="+", metavar="FILE.oifits", help="OIFITS file(s), v1 or v2")
+    p.add_argument("--output-dir", default=".", help="folder for the products (default .)")
+    p.add_argument("--name", default=None,
+                   help="stem of the products (default: the first file's stem)")
+    p.add_argument("--observables", default="cp,v2",
+                   help="comma-separated subset of cp,v2,ca (default cp,v2; ca = closure "
+                        "amplitudes of OI_Q4, an alternative to v2)")
+    p.add_argument("--mcmc", action="store_true", help="emcee posteriors and a corner plot")
+    p.add_argument("--limits", action="store_true",
+                   help="3-sigma detection limits (Absil and injection-recovery)")
+    p.add_argument("--sep-range", nargs=2, type=float, metavar=("MIN", "MAX"), default=None,
+                   help="search annulus in mas (default from lambda/B_max and the field)")
+    p.add_argument("--step", type=float, default=None,
+                   help="grid step in mas (default lambda_min / (2 B_max))")
+    p.add_argument("--search-box", nargs=4, type=float, default=None,
+                   metavar=("DRA1", "DRA2", "DDEC1", "DDEC2"),
+                   help="search box in mas (overrides --sep-range)")
+    from ami3.cli import add_verbose
+
+    add_verbose(p)
+
+
+def _observables(text: str) -> frozenset[str]:
+    obs = frozenset(o.strip().lower() for o in text.split(",") if o.strip())
+    if not obs or not obs <= set(OBS_CHOICES):
+        raise ConfigError(f"--observables {text!r}: use a comma-separated subset of cp,v2,ca")
+    return obs
+
+
+def run(args: argparse.Namespace) -> int:
+    from ami3.modelling import FitOptions, fit_companion, load_fitdata
+    from ami3.modelling.products import write_products
+    from ami3.stpipe import product_stem
+
+    obs = _observables(args.observables)
+    if args.step is not None and args.step <= 0:
+        raise ConfigError(f"--step {args.step}: must be > 0")
+    if args.sep_range is not None and not 0 <= args.sep_range[0] < args.sep_range[1]:
+        raise ConfigError(f"--sep-range {args.sep_range}: need 0 <= MIN < MAX")
+    datas = [load_fitdata(f) for f in args.files]
+    opts = FitOptions(observables=obs, sep_range=tuple(args.sep_range) if args.sep_range
+                      else None, step=args.step,
+                      box=tuple(args.search_box) if args.search_box else None,
+                      mcmc=args.mcmc, limits=args.limits)
+    result = fit_companion(datas, opts)
+    stem = args.name or product_stem(args.files[0])
+    paths = write_products(result, Path(args.output_dir), stem)
+    b = result.best
+    print(f"companion: sep {b.sep_mas:.2f} +- {b.sep_err:.2f} mas, PA {b.pa_deg:.2f} +- "
+          f"{b.pa_err:.2f} deg, dmag {b.dmag[0]:.3f} +- {b.dmag_err[0]:.3f} "
+          f"(flux ratio {b.flux_ratio[0]:.5f}), {b.nsigma:.1f} sigma, chi2_red "
+          f"{result.chi2_red:.3f} on {result.ndof} dof")
+    for k, m in enumerate(result.minima[1:5], start=2):
+        print(f"  minimum {k}: sep {m.sep_pa[0]:.2f} mas, PA {m.sep_pa[1]:.1f} deg, "
+              f"delta chi2 {m.chi2 - result.minima[0].chi2:.1f}")
+    for p in paths:
+        print(f"wrote {p}")
+    return 0

@@ -1,0 +1,216 @@
+"""Orchestration of a companion fit: search, refinement, uncertainties, significance,
+residual (second-companion) search, optional emcee posteriors and detection limits."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ami3.instrument.orientation import radec_to_sep_pa
+from ami3.modelling.data import FitData
+from ami3.modelling.limits import LimitsResult, detection_limits
+from ami3.modelling.mcmc import McmcResult, run_mcmc
+from ami3.modelling.search import (
+    Minimum,
+    SearchResult,
+    Term,
+    make_grid,
+    make_terms,
+    refine_multi,
+    search,
+)
+from ami3.modelling.stats import OBSERVABLES, nsigma
+
+log = logging.getLogger(__name__)
+
+LN10 = np.log(10.0)
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Options of ``fit_companion`` (distances in mas).
+
+    observables : subset of {"v2", "cp", "ca"} (ca: closure amplitudes of OI_Q4, an
+        alternative to V2); sep_range : (min, max) annulus; step : grid
+    step; box : (dRA1, dRA2, dDec1, dDec2) search box (overrides sep_range); cov_model :
+    "auto", "baseline" or "diagonal" (see ``stats``); fit_diameter : fit a UD primary
+    (None: when V2 are used); smear : bandwidth smearing; nrefine : minima refined;
+    residual_search : look for a second companion; mcmc, limits : run them.
+    """
+
+    observables: frozenset[str] = OBSERVABLES
+    sep_range: tuple[float, float] | None = None
+    step: float | None = None
+    box: tuple[float, float, float, float] | None = None
+    cov_model: str = "auto"
+    fit_diameter: bool | None = None
+    smear: bool = True
+    nrefine: int = 10
+    residual_search: bool = True
+    mcmc: bool = False
+    mcmc_walkers: int = 32
+    mcmc_steps: int = 1500
+    limits: bool = False
+    limits_step: float | None = None  # default: search step, at most 50 cells across
+    seed: int = 0
+
+
+@dataclass
+class Companion:
+    """Best-fit companion with formal and chi2-scaled 1-sigma errors.
+
+    ``*_err`` are the formal errors times sqrt(max(1, chi2_red)) (systematics-aware);
+    ``*_err_formal`` come from the least-squares covariance alone.
+    """
+
+    dra_mas: float
+    ddec_mas: float
+    sep_mas: float
+    pa_deg: float
+    flux_ratio: np.ndarray  # (nfiles,)
+    dmag: np.ndarray
+    sep_err_formal: float
+    pa_err_formal: float
+    flux_err_formal: np.ndarray
+    dmag_err_formal: np.ndarray
+    error_scale: float
+    diameter_mas: float
+    chi2: float
+    nsigma: float
+
+    @property
+    def sep_err(self) -> float:
+        return self.sep_err_formal * self.error_scale
+
+    @property
+    def pa_err(self) -> float:
+        return self.pa_err_formal * self.error_scale
+
+    @property
+    def flux_err(self) -> np.ndarray:
+        return self.flux_err_formal * self.error_scale
+
+    @property
+    def dmag_err(self) -> np.ndarray:
+        return self.dmag_err_formal * self.error_scale
+
+
+@dataclass
+class FitResult:
+    """Everything ``fit_companion`` found. ``minima`` are the competing solutions
+    (aliases), best first, each with chi2 and significance."""
+
+    names: list[str]
+    observables: list[str]
+    best: Companion
+    minima: list[Minimum]
+    chi2_single: float
+    ndof: int
+    chi2_red: float
+    search: SearchResult
+    second: Companion | None = None
+    mcmc: McmcResult | None = None
+    limits: LimitsResult | None = None
+    diameter_single_mas: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+
+def companion_from_minimum(m: Minimum, ndof: int, npar: int) -> Companion:
+    """Errors, sep/PA/dmag and their propagation from a refined minimum."""
+    sep, pa = radec_to_sep_pa(m.dra, m.ddec)
+    nf = m.flux.size
+    cov = m.cov if m.cov is not None else np.full((2 + nf, 2 + nf), np.nan)
+    jac = np.array([[m.dra / sep, m.ddec / sep],
+                    [np.rad2deg(m.ddec / sep**2), -np.rad2deg(m.dra / sep**2)]])
+    c_sp = jac @ cov[:2, :2] @ jac.T
+    ferr = np.sqrt(np.diag(cov)[2:2 + nf])
+    scale = float(np.sqrt(max(m.chi2 / max(ndof - npar, 1), 1.0)))
+    return Companion(
+        dra_mas=m.dra, ddec_mas=m.ddec, sep_mas=float(sep), pa_deg=float(pa),
+        flux_ratio=m.flux, dmag=-2.5 * np.log10(m.flux),
+        sep_err_formal=float(np.sqrt(c_sp[0, 0])), pa_err_formal=float(np.sqrt(c_sp[1, 1])),
+        flux_err_formal=ferr, dmag_err_formal=2.5 / LN10 * ferr / m.flux,
+        error_scale=scale, diameter_mas=m.diameter_mas, chi2=m.chi2, nsigma=m.nsigma,
+    )
+
+
+def _with_companion(terms: list[Term], m: Minimum) -> list[Term]:
+    """Terms whose base scene includes the companion ``m`` (and its UD diameter)."""
+    out = []
+    for k, t in enumerate(terms):
+        x, y = np.array([m.dra]), np.array([m.ddec])
+        f = m.flux[k] * t.model.attenuation(x, y)[0]
+        base = t.model.primary(m.diameter_mas) + f * t.model.phasor(x, y)[0]
+        out.append(replace(t, base=base, n0=1.0 + f, diameter_mas=m.diameter_mas))
+    return out
+
+
+def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> FitResult:
+    """Search for one companion jointly in ``datas`` (one position, one flux per file)."""
+    terms = make_terms(datas, set(options.observables), cov_model=options.cov_model,
+                       fit_diameter=options.fit_diameter, smear=options.smear)
+    fit_d = bool(terms[0].diameter_mas > 0 or options.fit_diameter) and any(
+        t.whitener.use_v2 for t in terms)
+    grid = make_grid(terms, sep_range=options.sep_range, step=options.step, box=options.box)
+    log.info("grid %d x %d (%d cells), step %.3g mas", grid.dra.size, grid.ddec.size,
+             int(grid.inside.sum()), grid.step)
+    res = search(terms, grid, nrefine=options.nrefine, fit_diameter=fit_d)
+    if not res.minima:
+        from ami3.errors import ProcessingError
+
+        raise ProcessingError(f"{datas[0].name}: the search found no minimum")
+    npar = 2 + len(terms) + int(fit_d)
+    best = companion_from_minimum(res.minima[0], res.ndof, npar)
+    used = sorted({o for t in terms for o, u in (("v2", t.whitener.use_v2),
+                                                 ("cp", t.whitener.use_cp),
+                                                 ("ca", t.whitener.use_ca)) if u})
+    out = FitResult([d.name for d in datas], used, best, res.minima, res.chi2_single,
+                    res.ndof, best.chi2 / max(res.ndof - npar, 1), res,
+                    diameter_single_mas=terms[0].diameter_mas)
+    log.info("best: sep %.3f mas, PA %.2f deg, flux ratio %s, %.1f sigma, chi2_red %.3f",
+             best.sep_mas, best.pa_deg, np.round(best.flux_ratio, 6), best.nsigma,
+             out.chi2_red)
+    with_comp = _with_companion(terms, res.minima[0])
+    if options.residual_search:
+        out.second = _second_companion(terms, with_comp, grid, res, npar)
+    if options.mcmc:
+        out.mcmc = run_mcmc(terms, res.minima[0], ndof=res.ndof, fit_diameter=fit_d,
+                            nwalkers=options.mcmc_walkers, nsteps=options.mcmc_steps,
+                            seed=options.seed)
+    if options.limits:
+        out.limits = _limits(terms, with_comp, best, res, options)
+    return out
+
+
+def _second_companion(terms: list[Term], with_comp: list[Term], grid, res: SearchResult,
+                      npar: int) -> Companion | None:
+    """Grid search with the best companion in the scene, then a joint refinement of both."""
+    r2 = search(with_comp, grid, nrefine=3, fit_diameter=False)
+    if not r2.minima:
+        return None
+    first, second = refine_multi(terms, [res.minima[0], r2.minima[0]])
+    npar2 = npar + 2 + len(terms)
+    second.nsigma = nsigma(res.minima[0].chi2, second.chi2, 2 + len(terms),
+                           second.chi2 / max(res.ndof - npar2, 1))
+    log.info("residual search: sep %.2f mas, PA %.1f deg, %.1f sigma (joint refit moved the "
+             "first companion to sep %.2f mas, PA %.1f deg)", *second.sep_pa, second.nsigma,
+             *first.sep_pa)
+    return companion_from_minimum(second, res.ndof, npar2)
+
+
+def _limits(terms: list[Term], with_comp: list[Term], best: Companion, res: SearchResult,
+            options: FitOptions) -> LimitsResult:
+    base = with_comp if best.nsigma >= 3.0 else terms
+    chi2_base = best.chi2 if best.nsigma >= 3.0 else res.chi2_single
+    if best.nsigma < 3.0:
+        log.info("best companion below 3 sigma: limits computed on the data as they are")
+    g = res.grid
+    span = max(np.ptp(g.dra), np.ptp(g.ddec))
+    step = options.limits_step or max(g.step, span / 50.0)
+    grid = make_grid(terms, sep_range=options.sep_range, step=step, box=options.box)
+    if options.sep_range is None and options.box is None:
+        r = np.hypot(*np.meshgrid(g.dra, g.ddec))[g.inside]
+        grid = make_grid(terms, sep_range=(float(r.min()), float(r.max())), step=step)
+    return detection_limits(base, grid, ndof=res.ndof, chi2_base=chi2_base)

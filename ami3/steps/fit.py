@@ -1,0 +1,66 @@
+"""The ``fit`` step: companion fit of a calibrated product (skipped by default).
+
+Runs after ``calibrate`` on its product (``MeanObservables``, an ``OIFits`` or a
+``*_caloi.fits`` path) and writes ``<stem>_fit.json``, ``<stem>_chi2map.png`` and, when
+asked, the corner plot and detection limits (see ``ami3 fit``). The science is in
+:mod:`ami3.modelling`; the product is a :class:`ami3.modelling.FitResult`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ami3.datamodels.oifits import read_oifits
+from ami3.errors import ConfigError
+from ami3.modelling import FitOptions, FitResult, fit_companion, fitdata_from_oifits
+from ami3.modelling.products import write_products
+from ami3.stpipe import Param, Step, product_stem
+
+
+class FitStep(Step):
+    """Binary (companion) fit of the calibrated observables."""
+
+    class_alias = "fit"
+    default_suffix = "fit"
+    common_defaults = {"skip": True, "save_results": True}
+    input_loader = staticmethod(read_oifits)
+    spec = (
+        Param("observables", str, "cp,v2", "comma-separated subset of cp,v2"),
+        Param("sep_range", list, [], "search annulus [min, max] in mas; [] = automatic",
+              item=float),
+        Param("step", float, 0.0, "grid step in mas; 0 = lambda_min / (4 B_max)",
+              bounds=(0.0, None)),
+        Param("search_box", list, [], "search box [dra1, dra2, ddec1, ddec2] mas; [] = none",
+              item=float),
+        Param("mcmc", bool, False, "emcee posteriors and a corner plot"),
+        Param("limits", bool, False, "3-sigma detection limits (Absil, injection-recovery)"),
+    )
+
+    def options(self) -> FitOptions:
+        obs = frozenset(o.strip().lower() for o in self.observables.split(",") if o.strip())
+        if not obs or not obs <= {"cp", "v2", "ca"}:
+            raise ConfigError(f"steps.fit.observables {self.observables!r}: use a subset of "
+                              "cp, v2, ca")
+        if self.sep_range and len(self.sep_range) != 2:
+            raise ConfigError(f"steps.fit.sep_range {self.sep_range}: give [min, max] in mas")
+        if self.search_box and len(self.search_box) != 4:
+            raise ConfigError(f"steps.fit.search_box {self.search_box}: give 4 numbers in mas")
+        return FitOptions(observables=obs,
+                          sep_range=tuple(self.sep_range) if self.sep_range else None,
+                          step=self.step or None,
+                          box=tuple(self.search_box) if self.search_box else None,
+                          mcmc=self.mcmc, limits=self.limits)
+
+    def process(self, product: Any) -> FitResult:
+        oif = product.to_oifits() if hasattr(product, "to_oifits") else product
+        name = getattr(product, "filename", None) or self.input_name or "caloi"
+        data = fitdata_from_oifits(oif, name=Path(str(name)).name)
+        return fit_companion([data], self.options())
+
+    def save_product(self, product: FitResult, suffix: str | None = None) -> Path:
+        stem = product_stem(self.input_name or product.names[0])
+        paths = write_products(product, self.resolved_output_dir, stem)
+        for p in paths:
+            self.log.info("saved %s", p)
+        return paths[0]

@@ -1,0 +1,55 @@
+"""Check 1 of issue 7 on the real PIONIER AX Cir file, and the ``ami3 fit`` command."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ami3.cli import main
+from ami3.modelling import FitOptions, fit_companion, load_fitdata
+
+PIONIER = "oifits/real/pionier_axcir.oifits"
+
+
+@pytest.fixture(scope="module")
+def axcir(shared_data):
+    return load_fitdata(shared_data / PIONIER)
+
+
+def test_pionier_axcir_matches_published_candid_fouriever(axcir):
+    """Flux ratio 0.93 % +- 0.1, sep 29.2 +- 0.5 mas, PA 167.6 +- 1.5 deg, UD ~0.82 mas."""
+    r = fit_companion([axcir], FitOptions(sep_range=(5, 50), step=1.5, nrefine=4,
+                                          residual_search=False))
+    b = r.best
+    assert b.flux_ratio[0] * 100 == pytest.approx(0.93, abs=0.1)
+    assert b.sep_mas == pytest.approx(29.2, abs=0.5)
+    assert b.pa_deg == pytest.approx(167.6, abs=1.5)
+    assert b.diameter_mas == pytest.approx(0.82, abs=0.1)
+    assert b.nsigma > 10
+    assert r.ndof == 900 + 450  # 900 V2 + 200 snapshots x 3 wavelengths x rank 3 / 4 CP
+
+
+def test_cli_fit_writes_products_with_the_issue_keys(shared_data, tmp_path, capsys):
+    rc = main(["fit", str(shared_data / PIONIER), "--output-dir", str(tmp_path),
+               "--search-box", "0", "12", "-34", "-22", "--step", "2", "--limits"])
+    assert rc == 0
+    out = json.loads((tmp_path / "pionier_axcir_fit.json").read_text())
+    keys = ("sep_mas sep_err_mas pa_deg pa_err_deg flux_ratio flux_ratio_err dmag dmag_err "
+            "dra_mas ddec_mas nsigma chi2_red ndof observables dmag_per_file minima").split()
+    assert all(k in out for k in keys)
+    assert out["sep_mas"] == pytest.approx(29.2, abs=0.5)
+    assert 0 <= out["pa_deg"] < 360
+    assert out["observables"] == ["cp", "v2"]
+    assert out["dmag"] == pytest.approx(-2.5 * np.log10(out["flux_ratio"]))
+    for suffix in ("chi2map.png", "limits.fits", "limits.csv", "limits.png"):
+        assert (tmp_path / f"pionier_axcir_{suffix}").stat().st_size > 0
+    assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temporaries
+    assert "sep 29." in capsys.readouterr().out
+
+
+def test_cli_fit_rejects_bad_observables(shared_data, tmp_path):
+    rc = main(["fit", str(shared_data / PIONIER), "--output-dir", str(tmp_path),
+               "--observables", "cp,t4"])
+    assert rc == 2
