@@ -30,5 +30,9 @@ bench: $(STAMP)
 configs: $(STAMP)
 	$(PY) -c "from ami3.pipeline import render_default_config as r; open('ami3/configs/ami3.toml', 'w').write(r())"
 
+# Regenerate the reference products of tests/reference/ (explain why in CHANGELOG.md).
+reference: $(STAMP)
+	$(PY) -m ami3.batch.make_reference --out tests/reference
+
 clean:
 	rm -rf $(VENV) demo-output .pytest_cache

@@ -25,7 +25,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("config", help="run configuration (see `ami3 config show`)")
     p.add_argument("--output-dir", help="folder for all products (overrides [pipeline])")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a setting, e.g. --set steps.extract.window_radius=30 (repeatable)")
+                   help="override a setting, e.g. --set steps.extract.window_radius=30 "
+                   "(repeatable)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--dry-run", action="store_true",
                    help="print the plan (groups, products, what would be skipped) and stop")

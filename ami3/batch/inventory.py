@@ -1,0 +1,123 @@
+"""The inputs of a batch run: what their headers say, their checksums, and their roles.
+
+Headers only are read here (the data are read by the exposure task), so a file whose
+data are truncated passes the inventory and fails, with its reason, when processed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import warnings
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from astropy.io import fits
+from astropy.time import Time
+
+from ami3.batch.provenance import input_entry
+
+log = logging.getLogger(__name__)
+
+#: Header values an AMI exposure must have (what ``read_calints`` also requires).
+REQUIRED = {"INSTRUME": "NIRISS", "EXP_TYPE": "NIS_AMI", "PUPIL": "NRM"}
+
+
+@dataclass(frozen=True)
+class InputRecord:
+    """One input file as the batch sees it.
+
+    role : "science" or "calibrator"; mjd : exposure mid (or start) time, MJD (NaN if
+    absent); error : why the file cannot be used (None when usable)
+    """
+
+    path: Path
+    role: str
+    filter: str = ""
+    pupil: str = ""
+    target: str = ""
+    is_psf: bool = False
+    program: str = ""
+    observation: str = ""
+    mjd: float = float("nan")
+    checksum: str = ""
+    error: str | None = None
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+
+def _merged_header(path: Path) -> fits.Header:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with fits.open(path, memmap=False, lazy_load_hdus=True) as hdul:
+            header = hdul[0].header.copy()
+            if len(hdul) > 1 and "SCI" in hdul:
+                header.extend(hdul["SCI"].header, unique=True, update=False)
+    return header
+
+
+def _mjd(header: fits.Header) -> float:
+    for key in ("EXPMID", "EXPSTART"):
+        if key in header:
+            return float(header[key])
+    date, time = header.get("DATE-OBS"), header.get("TIME-OBS", "00:00:00")
+    if date:
+        try:
+            return float(Time(date if "T" in str(date) else f"{date}T{time}", scale="utc").mjd)
+        except ValueError:
+            pass
+    return math.nan
+
+
+def _mode_problem(path: Path, header: fits.Header) -> str | None:
+    for key, wanted in REQUIRED.items():
+        value = str(header.get(key, "")).strip()
+        if value != wanted:
+            return f"{path}: {key} is {value or 'absent'!r}; ami3 needs {wanted}"
+    return None
+
+
+def read_record(path: Path, listed_role: str,
+                calibrator_targets: Iterable[str] = ()) -> InputRecord:
+    """Read one file's header into an :class:`InputRecord` (``error`` set when unusable).
+
+    listed_role : the role the configuration gives ("science" or "calibrator"); a
+        science file becomes a calibrator when IS_PSF is true or its target is listed.
+    """
+    targets = {t.strip().upper() for t in calibrator_targets}
+    try:
+        header = _merged_header(path)
+        _, checksum = input_entry(path)
+    except (OSError, ValueError, TypeError, IndexError) as exc:
+        return InputRecord(path, listed_role, error=f"{path}: not a readable FITS file ({exc})")
+    target = str(header.get("TARGPROP", header.get("TARGNAME", ""))).strip()
+    is_psf = bool(header.get("IS_PSF", False))
+    role = listed_role
+    if role == "science" and (is_psf or target.upper() in targets):
+        role = "calibrator"
+    return InputRecord(
+        path=path, role=role, filter=str(header.get("FILTER", "")).strip(),
+        pupil=str(header.get("PUPIL", "")).strip(), target=target, is_psf=is_psf,
+        program=str(header.get("PROGRAM", "")).strip(),
+        observation=str(header.get("OBSERVTN", "")).strip(), mjd=_mjd(header),
+        checksum=checksum, error=_mode_problem(path, header))
+
+
+def scan_inputs(science: Iterable[Path], calibrators: Iterable[Path],
+                calibrator_targets: Iterable[str] = ()) -> list[InputRecord]:
+    """Records of every input (a file listed twice is taken once; a listed calibrator wins).
+
+    Order: the files sorted by name, so plans and reports do not depend on glob order.
+    """
+    roles: dict[Path, str] = {Path(p): "science" for p in science}
+    roles.update({Path(p): "calibrator" for p in calibrators})
+    targets = list(calibrator_targets)
+    order = sorted(roles, key=lambda p: (p.name, str(p)))
+    records = [read_record(p, roles[p], targets) for p in order]
+    for r in records:
+        if r.error:
+            log.warning("%s", r.error)
+    return records

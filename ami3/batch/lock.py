@@ -1,0 +1,115 @@
+"""One run per output folder: an exclusive lock on ``<output_dir>/.ami3-run.lock``.
+
+The lock is a kernel ``flock`` on that file, which also holds JSON (pid, host, start).
+A second run finds it taken and stops with :class:`RunLockedError` naming the holder.
+The kernel drops the lock when its process dies however it dies (SIGKILL included), so a
+lock file left by a dead process is stale by construction: the next run takes it over,
+logging which pid left it. The file is removed when a run ends normally.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import logging
+import os
+import socket
+import time
+from pathlib import Path
+
+from ami3.errors import Ami3Error
+
+log = logging.getLogger(__name__)
+
+LOCK_NAME = ".ami3-run.lock"
+
+
+class RunLockedError(Ami3Error):
+    """Another ami3 run holds the output folder's lock (exit status 3)."""
+
+    exit_code = 3
+
+
+def _read_info(fd: int) -> dict:
+    try:
+        os.lseek(fd, 0, os.SEEK_SET)
+        text = os.read(fd, 4096).decode(errors="replace")
+        info = json.loads(text) if text.strip() else {}
+        return info if isinstance(info, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+class RunLock:
+    """Context manager holding ``<folder>/.ami3-run.lock`` for the duration of a run."""
+
+    def __init__(self, folder: str | os.PathLike) -> None:
+        self.path = Path(folder) / LOCK_NAME
+        self.fd: int | None = None
+        self.previous: dict = {}
+
+    def __enter__(self) -> "RunLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def acquire(self) -> None:
+        """Take the lock (taking over a dead run's); RunLockedError when a live run holds it."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                info = _read_info(fd)
+                os.close(fd)
+                raise RunLockedError(
+                    f"{self.path}: another ami3 run (pid {info.get('pid', '?')} on "
+                    f"{info.get('host', '?')}, since {info.get('since', '?')} UTC) is using "
+                    "this output folder; wait for it to finish") from None
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)  # the file was removed by a finishing run meanwhile: try again
+        self.previous = _read_info(fd)
+        if self.previous.get("pid"):
+            log.warning("%s: taking over a stale lock left by pid %s (started %s UTC), "
+                        "which did not finish", self.path, self.previous.get("pid"),
+                        self.previous.get("since"))
+        info = {"pid": os.getpid(), "host": socket.gethostname(),
+                "since": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime())}
+        os.ftruncate(fd, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.write(fd, json.dumps(info).encode())
+        os.fsync(fd)
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+        os.close(self.fd)  # closing drops the flock
+        self.fd = None
+
+
+def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Delete ``.<name>.*.tmp`` files left by atomic writes of a killed run (lock held)."""
+    removed = []
+    for tmp in Path(folder).glob(".*.tmp"):
+        try:
+            tmp.unlink()
+            removed.append(tmp)
+        except OSError:
+            pass
+    if removed:
+        log.warning("%s: removed %d temporary file(s) left by an interrupted run",
+                    folder, len(removed))
+    return removed

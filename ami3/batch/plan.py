@@ -1,0 +1,180 @@
+"""The plan of a batch run: which exposures and science groups to run, skip or report.
+
+``make_plan`` reads the inputs' headers, groups science with calibrators, predicts every
+product's path and compares the provenance it would get with what is on disk:
+up-to-date products are skipped (unless ``force``). An exposure is up to date when every
+product its steps save is; a group when its calibrated product is (products a step adds
+with ``save_extra``, and the fit's, are rewritten whenever their task runs). ``format_plan`` is what
+``ami3 run --dry-run`` prints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ami3 import __version__
+from ami3.batch.grouping import ScienceGroup, make_groups, parse_overrides
+from ami3.batch.inventory import InputRecord, scan_inputs
+from ami3.batch.provenance import Provenance, config_hash, product_status
+from ami3.batch.tasks import ExposureTask, GroupTask
+from ami3.errors import ConfigError
+
+
+@dataclass
+class PlannedExposure:
+    record: InputRecord
+    task: ExposureTask
+    action: str  # "run" or "skip"
+    reason: str
+
+
+@dataclass
+class PlannedGroup:
+    group: ScienceGroup
+    task: GroupTask | None
+    action: str  # "run", "skip" or "fail"
+    reason: str
+
+
+@dataclass
+class BatchPlan:
+    """Everything a run will do; ``unusable`` are inputs that fail before processing."""
+
+    output_dir: Path
+    exposures: list[PlannedExposure] = field(default_factory=list)
+    groups: list[PlannedGroup] = field(default_factory=list)
+    unusable: list[InputRecord] = field(default_factory=list)
+    exposure_config: str = ""
+    group_config: str = ""
+
+    def exposure_for(self, name: str) -> PlannedExposure:
+        return next(e for e in self.exposures if e.record.name == name)
+
+
+@dataclass(frozen=True)
+class _Named:
+    """Stands in for a product when asking a step where it would save it."""
+
+    filename: str
+    header: Any = None
+
+
+def _final_exposure_step(pipeline, exposure_steps: tuple[str, ...]) -> str:
+    active = [a for a in exposure_steps if not pipeline.steps[a].skip]
+    if not active:
+        raise ConfigError("every exposure step is skipped; nothing would be produced")
+    return active[-1]
+
+
+def key_steps(pipeline, exposure_steps: tuple[str, ...]) -> tuple[str, str]:
+    """(alias whose product is an exposure's result, alias of the group product)."""
+    last = _final_exposure_step(pipeline, exposure_steps)
+    for alias in (last, "calibrate"):
+        if pipeline.steps[alias].output_file:
+            raise ConfigError(f"steps.{alias}.output_file: a batch run names products after "
+                              "their inputs; leave output_file empty")
+    return last, "calibrate"
+
+
+def product_path(pipeline, alias: str, input_name: str) -> Path:
+    return Path(pipeline.steps[alias].output_path(_Named(input_name))).resolve()
+
+
+def _step_params(pipeline, aliases) -> dict[str, dict]:
+    params = {"pipeline": dict(pipeline.params)}
+    params.update({a: dict(pipeline.steps[a].params) for a in aliases})
+    return params
+
+
+def _unique_names(records: list[InputRecord]) -> list[InputRecord]:
+    from dataclasses import replace
+
+    seen: dict[str, Path] = {}
+    out = []
+    for r in records:
+        if r.name in seen and r.error is None:
+            r = replace(r, error=f"{r.path}: same file name as {seen[r.name]}; their products "
+                        "would collide")
+        seen.setdefault(r.name, r.path)
+        out.append(r)
+    return out
+
+
+def make_plan(cfg, pipeline, adapter, *, force: bool = False) -> BatchPlan:
+    """The plan for a :class:`ami3.runconfig.RunConfig` with a pipeline built from it."""
+    exp_alias, grp_alias = key_steps(pipeline, adapter.EXPOSURE_STEPS)
+    records = _unique_names(scan_inputs(cfg.science, cfg.calibrators, cfg.calibrator_targets))
+    records, groups = make_groups(records, parse_overrides(getattr(cfg, "groups", [])))
+    plan = BatchPlan(output_dir=Path(pipeline.resolved_output_dir).resolve(),
+                     unusable=[r for r in records if r.error])
+    plan.exposure_config = config_hash(_step_params(pipeline, adapter.EXPOSURE_STEPS),
+                                       __version__)
+    plan.group_config = config_hash(
+        _step_params(pipeline, adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS), __version__)
+    saved = [a for a in adapter.EXPOSURE_STEPS
+             if pipeline.steps[a].save_results and not pipeline.steps[a].skip]
+    for r in (r for r in records if r.error is None):
+        prov = Provenance(((r.name, r.checksum),), plan.exposure_config, __version__)
+        products = tuple(str(product_path(pipeline, a, r.name)) for a in saved)
+        task = ExposureTask(str(r.path), r.role, str(product_path(pipeline, exp_alias, r.name)),
+                            prov, products)
+        plan.exposures.append(PlannedExposure(r, task, *_decide(products, prov, force)))
+    if pipeline.steps[grp_alias].skip:
+        groups = []  # calibration switched off: exposures only
+    for g in groups:
+        if g.error:
+            plan.groups.append(PlannedGroup(g, None, "fail", g.error))
+            continue
+        task = group_task(plan, g, pipeline, grp_alias)
+        plan.groups.append(PlannedGroup(g, task, *_decide((task.product,), task.provenance,
+                                                          force)))
+    return plan
+
+
+def group_task(plan: BatchPlan, group: ScienceGroup, pipeline, alias: str,
+               drop: tuple[str, ...] = ()) -> GroupTask:
+    """The task calibrating ``group`` (without the calibrators named in ``drop``)."""
+    members = [group.science] + [c for c in group.calibrators if c.name not in drop]
+    prov = Provenance(tuple((m.name, m.checksum) for m in members), plan.group_config,
+                      __version__)
+    inputs = tuple((str(m.path), plan.exposure_for(m.name).task.product) for m in members)
+    return GroupTask(inputs, str(product_path(pipeline, alias, group.science.name)), prov,
+                     dropped=tuple(drop))
+
+
+def _decide(products: tuple[str, ...], provenance: Provenance, force: bool
+            ) -> tuple[str, str]:
+    """("skip", "up to date") when every product is there with this provenance."""
+    if force:
+        return "run", "--force"
+    for product in products:
+        why = product_status(product, provenance)
+        if why is not None:
+            return "run", why if len(products) == 1 else f"{Path(product).name}: {why}"
+    return "skip", "up to date"
+
+
+def format_plan(plan: BatchPlan) -> str:
+    """A readable plan: exposures, groups, unusable inputs, and the totals."""
+    n_run = sum(e.action == "run" for e in plan.exposures)
+    g_run = sum(g.action == "run" for g in plan.groups)
+    lines = [f"output folder: {plan.output_dir}",
+             f"exposures: {len(plan.exposures)} ({n_run} to run, "
+             f"{len(plan.exposures) - n_run} up to date)"]
+    for e in plan.exposures:
+        r = e.record
+        lines.append(f"  {e.action:<4}  {r.name}  {r.role:<10} {r.filter} {r.pupil} "
+                     f"{r.target or '-'} prog={r.program or '-'}  -> {Path(e.task.product).name}"
+                     f"  ({e.reason})")
+    lines.append(f"science groups: {len(plan.groups)} ({g_run} to run)")
+    for g in plan.groups:
+        cals = ", ".join(c.name for c in g.group.calibrators) or "none"
+        target = Path(g.task.product).name if g.task else "-"
+        lines.append(f"  {g.action:<4}  {g.group.science.name}  {g.group.science.filter}  "
+                     f"calibrators ({g.group.how}): {cals}  -> {target}  ({g.reason})")
+    if plan.unusable:
+        lines.append(f"unusable inputs: {len(plan.unusable)}")
+        lines += [f"  fail  {r.error}" for r in plan.unusable]
+    return "\n".join(lines)

@@ -1,0 +1,222 @@
+"""Batch tasks and the function every engine runs: one exposure, or one science group.
+
+Tasks are small picklable dataclasses holding paths (never data), so they travel to
+local worker processes and Dask workers alike. Each worker builds the pipeline once per
+thread from the same configuration. Every product a task writes is stamped with the
+task's :class:`~ami3.batch.provenance.Provenance` (and a reproducible DATE) just before
+the framework saves it. Group tasks always read the exposure products back from disk, so
+their results do not depend on which engine or worker made those products.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+import sys
+import threading
+import time
+import traceback
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ami3.batch.provenance import Provenance
+from ami3.errors import Ami3Error
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ADAPTER = "ami3.batch.adapter"
+
+
+@dataclass(frozen=True)
+class WorkerContext:
+    """What a worker needs to build the pipeline: adapter module, configuration, threads."""
+
+    adapter: str
+    pipeline_config: dict[str, Any]
+    threads: int = 1
+
+    @property
+    def key(self) -> str:
+        return json.dumps([self.adapter, self.pipeline_config], sort_keys=True, default=str)
+
+
+@dataclass(frozen=True)
+class ExposureTask:
+    """Process one calints file; ``product`` is the exposure product it must write."""
+
+    path: str
+    role: str
+    product: str
+    provenance: Provenance
+    #: every product the exposure steps save (the key ``product`` included)
+    products: tuple[str, ...] = ()
+
+    kind = "exposure"
+
+    @property
+    def name(self) -> str:
+        return Path(self.path).name
+
+
+@dataclass(frozen=True)
+class GroupTask:
+    """Calibrate one science exposure: ``inputs`` are (calints, exposure product) pairs,
+    science first."""
+
+    inputs: tuple[tuple[str, str], ...]
+    product: str
+    provenance: Provenance
+    dropped: tuple[str, ...] = ()
+
+    kind = "group"
+
+    @property
+    def name(self) -> str:
+        return Path(self.inputs[0][0]).name
+
+
+@dataclass
+class TaskResult:
+    """What came of one task (``error`` is None on success)."""
+
+    kind: str
+    name: str
+    products: list[str] = field(default_factory=list)
+    error: str | None = None
+    seconds: float = 0.0
+    summary: Any = None
+    notes: list[str] = field(default_factory=list)
+
+
+_local = threading.local()
+
+
+def default_adapter() -> str:
+    """The adapter ``ami3 run`` uses (a module attribute, so tests can point it at fakes)."""
+    return DEFAULT_ADAPTER
+
+
+def load_adapter(name: str):
+    return importlib.import_module(name)
+
+
+def _pipeline(ctx: WorkerContext):
+    """This thread's pipeline for ``ctx`` (built once, reused by later tasks)."""
+    cache = getattr(_local, "pipelines", None)
+    if cache is None:
+        cache = _local.pipelines = {}
+    if ctx.key not in cache:
+        cache[ctx.key] = load_adapter(ctx.adapter).build_pipeline(ctx.pipeline_config)
+    set_threads(ctx.threads)
+    return cache[ctx.key]
+
+
+def set_threads(n: int | None) -> int | None:
+    """Fix torch's intra-op threads (when torch is in use) so that reductions run in the
+    same order on every engine; returns the previous number (None without torch)."""
+    torch = sys.modules.get("torch")
+    if torch is None or n is None:
+        return None
+    before = torch.get_num_threads()
+    if before != n:
+        torch.set_num_threads(n)
+    return before
+
+
+def _header_of(product: Any):
+    header = getattr(product, "header", None)
+    if header is None:
+        header = getattr(getattr(product, "meta", None), "header", None)
+    return header
+
+
+@contextmanager
+def stamping(pipeline, provenance: Provenance):
+    """Within the block every step's saved product gets ``provenance``; yields the paths."""
+    from ami3.datamodels.io import file_date
+
+    written: list[str] = []
+    for step in pipeline.steps.values():
+        original = step.save_product
+
+        def save(product, suffix=None, _original=original):
+            header = _header_of(product)
+            if header is not None:
+                provenance.stamp(header)
+                header["DATE"] = (file_date(), "UTC date this file was written")
+            path = _original(product, suffix)
+            written.append(str(Path(path).resolve()))
+            return path
+
+        step.save_product = save
+    try:
+        yield written
+    finally:
+        for step in pipeline.steps.values():
+            step.__dict__.pop("save_product", None)
+
+
+def _run_exposure(task: ExposureTask, ctx: WorkerContext, adapter) -> TaskResult:
+    pipe = _pipeline(ctx)
+    with stamping(pipe, task.provenance) as written:
+        adapter.run_exposure(pipe, Path(task.path))
+    result = TaskResult(task.kind, task.name, products=list(written))
+    missing = [p for p in task.products or (task.product,) if p not in written]
+    if missing:
+        result.error = (f"{task.path}: the pipeline did not write the expected product(s) "
+                        f"{', '.join(missing)} (wrote {', '.join(written) or 'nothing'})")
+    return result
+
+
+def _run_group(task: GroupTask, ctx: WorkerContext, adapter) -> TaskResult:
+    pipe = _pipeline(ctx)
+    loaded = [(Path(raw), adapter.load_exposure_product(Path(prod))) for raw, prod in task.inputs]
+    with stamping(pipe, task.provenance) as written:
+        summary = adapter.calibrate(pipe, loaded[0], loaded[1:])
+    result = TaskResult(task.kind, task.name, products=list(written), summary=summary,
+                        notes=[f"calibrator {d} failed; calibrated without it"
+                               for d in task.dropped])
+    if task.product not in written:
+        result.error = (f"{task.name}: the pipeline did not write the expected product "
+                        f"{task.product}")
+    return result
+
+
+@contextmanager
+def _thread_limits(n: int):
+    """BLAS and OpenMP pools limited to ``n`` threads for the task (threadpoolctl, when
+    installed): the same on every engine, and no oversubscription with several workers."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - optional; torch's threads are pinned anyway
+        yield
+        return
+    with threadpool_limits(limits=n):
+        yield
+
+
+def execute(task: ExposureTask | GroupTask, ctx: WorkerContext) -> TaskResult:
+    """Run one task; never raises for a bad input (the error goes in the result)."""
+    with _thread_limits(ctx.threads):
+        return _execute(task, ctx)
+
+
+def _execute(task: ExposureTask | GroupTask, ctx: WorkerContext) -> TaskResult:
+    t0 = time.perf_counter()
+    try:
+        adapter = load_adapter(ctx.adapter)
+        runner = _run_exposure if task.kind == "exposure" else _run_group
+        result = runner(task, ctx, adapter)
+    except Ami3Error as exc:
+        result = TaskResult(task.kind, task.name, error=str(exc).splitlines()[0])
+    except Exception as exc:  # noqa: BLE001 - one bad input must not stop the batch
+        log.debug("%s", traceback.format_exc())
+        result = TaskResult(task.kind, task.name,
+                            error=f"{task.name}: internal error {type(exc).__name__}: {exc}")
+    result.seconds = time.perf_counter() - t0
+    if result.error:
+        log.error("%s", result.error)
+    return result
