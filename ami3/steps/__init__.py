@@ -1,0 +1,1 @@
+"""Thin Step classes, one module per step alias."""
