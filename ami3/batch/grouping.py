@@ -16,6 +16,7 @@ names must be among the inputs; a named calibrator is used as a calibrator).
 from __future__ import annotations
 
 import fnmatch
+import logging
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -23,6 +24,8 @@ from typing import Any
 
 from ami3.batch.inventory import InputRecord
 from ami3.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -137,8 +140,9 @@ def make_groups(records: list[InputRecord], overrides: list[GroupOverride] = ()
             how = "override"
         else:
             cals, how = nearest_calibrators(sci, usable_cals), "auto"
-        error = None if cals else (
-            f"{sci.path}: no usable calibrator with FILTER={sci.filter} PUPIL={sci.pupil}"
-            + (f" in program {sci.program}" if sci.program else ""))
-        groups.append(ScienceGroup(sci, cals, how, error))
+        if not cals:  # issue 6: an uncalibrated product, said loudly, is not a failure
+            log.warning("%s: no usable calibrator with FILTER=%s PUPIL=%s%s; its product will "
+                        "be UNCALIBRATED", sci.path, sci.filter, sci.pupil,
+                        f" in program {sci.program}" if sci.program else "")
+        groups.append(ScienceGroup(sci, cals, how, None))
     return records, groups

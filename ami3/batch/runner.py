@@ -158,7 +158,7 @@ def _group_step(plan: BatchPlan, g: PlannedGroup, pipeline, failed: set[str]):
     if name in failed:
         return None, None  # reported once, as the exposure's failure
     drop = tuple(c.name for c in g.group.calibrators if c.name in failed)
-    if len(drop) == len(g.group.calibrators):
+    if drop and len(drop) == len(g.group.calibrators):
         return ReportItem.group_failed(
             name, f"{name}: not calibrated: every calibrator failed ({', '.join(drop)})"), None
     task = g.task if not drop else group_task(plan, g.group, pipeline, "calibrate", drop)

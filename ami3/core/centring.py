@@ -35,7 +35,6 @@ phase slope ``-2 pi f . (dx, dy)`` the extraction removes.
 from __future__ import annotations
 
 import logging
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,29 +93,60 @@ class CutPlan:
         return self.size // 2
 
 
+def nanmedian0(cube: np.ndarray) -> np.ndarray:
+    """Median over axis 0 ignoring NaN, float64 (ny, nx); NaN where a column is all NaN.
+
+    cube : (n, ny, nx) float array. Equal to ``np.nanmedian(cube, axis=0)`` computed in
+    float64, but NaN-free columns go through one ``np.partition`` and only the columns
+    holding NaN are sorted, instead of numpy's per-column Python loop.
+    """
+    n = cube.shape[0]
+    flat = cube.reshape(n, -1)
+    out = np.full(flat.shape[1], np.nan)
+    n_nan = np.isnan(flat).sum(axis=0)
+    clean = np.flatnonzero(n_nan == 0)
+    if len(clean) and n:
+        lo, hi = (n - 1) // 2, n // 2
+        part = np.partition(flat[:, clean], (lo, hi) if lo != hi else lo, axis=0)
+        out[clean] = 0.5 * (part[lo].astype(np.float64) + part[hi].astype(np.float64))
+    dirty = np.flatnonzero((n_nan > 0) & (n_nan < n))  # all-NaN columns stay NaN
+    if len(dirty):
+        cols = np.sort(flat[:, dirty], axis=0)  # NaN sort last
+        m, j = n - n_nan[dirty], np.arange(len(dirty))
+        lo, hi = (m - 1) // 2, m // 2
+        out[dirty] = 0.5 * (cols[lo, j].astype(np.float64) + cols[hi, j].astype(np.float64))
+    return out.reshape(cube.shape[1:])
+
+
 def fill_nonfinite(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Replace NaN/inf pixels for centring: the median frame's value, scaled, else zero.
 
     images : (nints, ny, nx) float array. Returns (filled array, (nints, ny, nx) bool mask
     of the filled pixels, or None when every pixel is finite: then the array is the input
-    itself, else a float copy). A pixel bad in one integration
-    takes the per-pixel median over integrations scaled to that integration's flux; a
-    pixel bad in every integration becomes 0.
+    itself, else a copy, float32 for float32 input, else float64). A pixel bad in one
+    integration takes the per-pixel median over integrations scaled to that integration's
+    flux; a pixel bad in every integration becomes 0.
     """
     finite = np.isfinite(images)
     if finite.all():
         return images, None
     bad = ~finite
-    data = np.where(bad, np.nan, images).astype(np.float64)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        median = np.nanmedian(data, axis=0)
+    del finite
+    dtype = np.float32 if np.asarray(images).dtype == np.float32 else np.float64
+    data = np.array(images, dtype=dtype)
+    if not (bad.any(axis=0) & ~bad.all(axis=0)).any():
+        data[bad] = 0.0  # only pixels bad in every integration (e.g. reference rows)
+        return data, bad
+    data[bad] = np.nan
+    median = nanmedian0(data)
     good = np.isfinite(median)
-    flux = np.nansum(np.where(good, data, 0.0), axis=(1, 2))
-    ref = np.nansum(np.where(good, median, 0.0))
+    data[bad] = 0.0  # every pixel of a ~good column is bad: sums are over good pixels
+    flux = data.sum(axis=(1, 2), dtype=np.float64)
+    ref = float(np.sum(median[good]))
     scale = flux / ref if ref > 0 else np.ones(len(data))
-    fill = np.where(good, median, 0.0)[None] * scale[:, None, None]
-    return np.where(bad, fill, data), bad
+    ii, yy, xx = np.nonzero(bad)
+    data[ii, yy, xx] = np.where(good, median, 0.0)[yy, xx] * scale[ii]
+    return data, bad
 
 
 def mirror_fill(images: np.ndarray, filled: np.ndarray, x: np.ndarray, y: np.ndarray,
@@ -263,7 +293,7 @@ def find_centres(images: np.ndarray | torch.Tensor, *, filter_name: str,
                  pixel_scale_mas: tuple[float, float] = PIXEL_SCALE_MAS,
                  method: str = "fourier", window_sigma: float | None = None,
                  n_iter: int = 4, start: tuple[float, float] | None = None,
-                 refine_px: float = 0.1) -> Centres:
+                 refine_px: float = 0.1, threads: int | None = 1) -> Centres:
     """PSF centre of every integration, pixels, to ~1e-3 pixel on a point source.
 
     The window is first converged (Newton, ``n_iter`` steps) on the mean frame; every
@@ -284,7 +314,19 @@ def find_centres(images: np.ndarray | torch.Tensor, *, filter_name: str,
     n_iter : Newton iterations on the mean frame
     start : starting (x, y); default ``coarse_centre``
     refine_px : offset from the mean centre beyond which an integration is re-measured
+    threads : torch CPU threads while measuring (None: torch's setting); one is cheapest
+        on small or shared machines
     """
+    from ami3.core.observables import torch_threads
+
+    with torch_threads(threads):
+        return _find_centres(images, filter_name, pixel_scale_mas, method, window_sigma,
+                             n_iter, start, refine_px)
+
+
+def _find_centres(images, filter_name: str, pixel_scale_mas: tuple[float, float], method: str,
+                  window_sigma: float | None, n_iter: int, start: tuple[float, float] | None,
+                  refine_px: float) -> Centres:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     arr = images.detach().cpu().numpy() if isinstance(images, torch.Tensor) else images
@@ -370,6 +412,6 @@ def cut(cube: np.ndarray, plan: CutPlan) -> np.ndarray:
         x0, y0 = int(plan.x0[0]), int(plan.y0[0])
         return np.ascontiguousarray(cube[:, y0:y0 + s, x0:x0 + s])
     out = np.empty((cube.shape[0], s, s), dtype=cube.dtype)
-    for i, (x0, y0) in enumerate(zip(plan.x0, plan.y0)):
+    for i, (x0, y0) in enumerate(zip(plan.x0, plan.y0, strict=True)):
         out[i] = cube[i, y0:y0 + s, x0:x0 + s]
     return out

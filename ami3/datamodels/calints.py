@@ -109,10 +109,11 @@ class Exposure:
         sci_header = self.meta.sci_header.copy()
         sci_header["ORIGINX"] = (self.origin[0], "x of pixel 0 in the SUB80 frame")
         sci_header["ORIGINY"] = (self.origin[1], "y of pixel 0 in the SUB80 frame")
-        hdus = [primary, fits.ImageHDU(self.sci.astype(np.float32), sci_header, name="SCI")]
+        # asarray: no copy of arrays that already have the right type
+        hdus = [primary, fits.ImageHDU(np.asarray(self.sci, np.float32), sci_header, name="SCI")]
         if self.err is not None:
-            hdus.append(fits.ImageHDU(self.err.astype(np.float32), name="ERR"))
-        hdus.append(fits.ImageHDU(self.dq.astype(np.uint32), name="DQ"))
+            hdus.append(fits.ImageHDU(np.asarray(self.err, np.float32), name="ERR"))
+        hdus.append(fits.ImageHDU(np.asarray(self.dq, np.uint32), name="DQ"))
         for name, table in self.tables.items():
             hdus.append(fits.BinTableHDU(table, name=name))
         return fits.HDUList(hdus)
@@ -225,6 +226,23 @@ def _meta(path: Path, layout: str, primary: fits.Header, sci_h: fits.Header,
     )
 
 
+def _native(data: np.ndarray, dtype: type) -> np.ndarray:
+    """``data`` as a writable native-byte-order array of ``dtype``, copying only if needed.
+
+    FITS arrays are big-endian; an HDU read with ``memmap=False`` owns its buffer and the
+    HDU list is closed right after, so the buffer is byte-swapped in place (no second
+    full-size copy) when only the byte order differs.
+    """
+    target = np.dtype(dtype)
+    arr = np.asarray(data)
+    if arr.dtype == target and arr.flags.writeable:
+        return arr
+    if (arr.dtype.newbyteorder("=") == target and arr.flags.writeable
+            and arr.flags.c_contiguous):
+        return arr.byteswap(inplace=True).view(target)
+    return np.array(arr, dtype=target)
+
+
 def read_calints(path: str | os.PathLike) -> Exposure:
     """Read a NIRISS AMI calints file (either layout) or an ami3 image product.
 
@@ -238,18 +256,21 @@ def read_calints(path: str | os.PathLike) -> Exposure:
         if sci.ndim != 3:
             raise InputDataError(f"{path}: SCI has {sci.ndim} dimensions; expected a 3-D "
                                  "(nints, ny, nx) cube")
-        sci = np.array(sci, dtype=np.float32)
-        if not np.isfinite(sci).any():
+        sci = _native(sci, np.float32)
+        nonfinite = ~np.isfinite(sci)
+        if nonfinite.all():
             raise InputDataError(f"{path}: SCI is entirely NaN/inf")
         meta = _meta(path, layout, primary, sci_h, sci.shape[0])
-        err = np.array(hdul["ERR"].data, dtype=np.float32) if layout == "extensions" and \
+        err = _native(hdul["ERR"].data, np.float32) if layout == "extensions" and \
             "ERR" in hdul else None
         if layout == "extensions" and "DQ" in hdul:
-            dq = np.array(hdul["DQ"].data, dtype=np.uint32)
-            dq = np.broadcast_to(dq, sci.shape).copy()
+            dq = _native(hdul["DQ"].data, np.uint32)
+            if dq.shape != sci.shape:
+                dq = np.broadcast_to(dq, sci.shape).copy()
         else:
             dq = np.zeros(sci.shape, dtype=np.uint32)
-        dq[~np.isfinite(sci)] |= np.uint32(DQ.DO_NOT_USE)
+        dq[nonfinite] |= np.uint32(DQ.DO_NOT_USE)
+        del nonfinite
         tables = {h.name: Table.read(h) for h in hdul[1:] if isinstance(h, fits.BinTableHDU)}
         origin = (int(sci_h.get("ORIGINX", 0)), int(sci_h.get("ORIGINY", 0)))
     for arr, name in ((err, "ERR"), (dq, "DQ")):
