@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ami3.errors import ConfigError
 from ami3.stpipe.config import load_toml, merge, parse_assignment, raise_problems
 
 TOP_LEVEL = ("inputs", "pipeline", "steps", "execution")

@@ -71,7 +71,8 @@ def test_bad_files_refused(tmp_path):
     with pytest.raises(InputDataError, match="3 dimensions|2 dimensions"):
         read_calints(_write(tmp_path / "e.fits", single=True, sci=np.ones((80, 80), np.float32)))
     with pytest.raises(InputDataError, match="entirely NaN"):
-        read_calints(_write(tmp_path / "f.fits", single=True, sci=np.full((2, 8, 8), np.nan, np.float32)))
+        read_calints(_write(tmp_path / "f.fits", single=True,
+                            sci=np.full((2, 8, 8), np.nan, np.float32)))
     junk = tmp_path / "g.fits"
     junk.write_text("not a fits file at all")
     with pytest.raises(InputDataError, match="g.fits"):

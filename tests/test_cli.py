@@ -2,9 +2,9 @@
 
 import subprocess
 import sys
-import tomllib
 
 import pytest
+import tomllib
 
 from ami3 import __version__
 from ami3.cli import main

@@ -3,8 +3,17 @@
 import numpy as np
 import pytest
 
-from ami3.instrument import FILTERS, Mask, baseline_pairs, closure_quads, closure_triangles
-from ami3.instrument import cd_matrix, detector_to_sky, pa_from_cd, sky_to_detector
+from ami3.instrument import (
+    FILTERS,
+    Mask,
+    baseline_pairs,
+    cd_matrix,
+    closure_quads,
+    closure_triangles,
+    detector_to_sky,
+    pa_from_cd,
+    sky_to_detector,
+)
 from ami3.instrument.mask import (
     closure_amplitude_operator,
     closure_phase_operator,

@@ -133,7 +133,8 @@ def test_render_defaults_parses_and_validates():
 
 
 def test_parse_assignment_and_stem():
-    assert parse_assignment("steps.extract.window_radius=30") == {"steps": {"extract": {"window_radius": 30}}}
+    assert parse_assignment("steps.extract.window_radius=30") == {
+        "steps": {"extract": {"window_radius": 30}}}
     assert parse_assignment("a.b=fft") == {"a": {"b": "fft"}}
     with pytest.raises(ConfigError):
         parse_assignment("nothing")

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ami3.core.robust import nanmedian0
 from ami3.errors import ProcessingError
 from ami3.instrument import PIXEL_SCALE_MAS, get_filter
 
@@ -91,31 +92,6 @@ class CutPlan:
     def centre_index(self) -> int:
         """Index of the cut's centre pixel on each axis (``size // 2``)."""
         return self.size // 2
-
-
-def nanmedian0(cube: np.ndarray) -> np.ndarray:
-    """Median over axis 0 ignoring NaN, float64 (ny, nx); NaN where a column is all NaN.
-
-    cube : (n, ny, nx) float array. Equal to ``np.nanmedian(cube, axis=0)`` computed in
-    float64, but NaN-free columns go through one ``np.partition`` and only the columns
-    holding NaN are sorted, instead of numpy's per-column Python loop.
-    """
-    n = cube.shape[0]
-    flat = cube.reshape(n, -1)
-    out = np.full(flat.shape[1], np.nan)
-    n_nan = np.isnan(flat).sum(axis=0)
-    clean = np.flatnonzero(n_nan == 0)
-    if len(clean) and n:
-        lo, hi = (n - 1) // 2, n // 2
-        part = np.partition(flat[:, clean], (lo, hi) if lo != hi else lo, axis=0)
-        out[clean] = 0.5 * (part[lo].astype(np.float64) + part[hi].astype(np.float64))
-    dirty = np.flatnonzero((n_nan > 0) & (n_nan < n))  # all-NaN columns stay NaN
-    if len(dirty):
-        cols = np.sort(flat[:, dirty], axis=0)  # NaN sort last
-        m, j = n - n_nan[dirty], np.arange(len(dirty))
-        lo, hi = (m - 1) // 2, m // 2
-        out[dirty] = 0.5 * (cols[lo, j].astype(np.float64) + cols[hi, j].astype(np.float64))
-    return out.reshape(cube.shape[1:])
 
 
 def fill_nonfinite(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -8,8 +8,8 @@ from ami3.instrument.detector import (
     GAIN,
     PIXEL_SCALE_MAS,
     READ_NOISE_E,
-    SUB80_SHAPE,
     SUB80_REFERENCE_ROWS,
+    SUB80_SHAPE,
     TFRAME_SUB80,
 )
 from ami3.instrument.filters import FILTERS, Filter, get_filter

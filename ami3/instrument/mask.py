@@ -83,7 +83,7 @@ def quad_baselines(n_holes: int = 7) -> np.ndarray:
     def b(m: int, n: int) -> int:
         return idx[(min(m, n), max(m, n))]
 
-    return np.array([[b(i, j), b(k, l), b(i, k), b(j, l)] for i, j, k, l in closure_quads(n_holes)])
+    return np.array([[b(i, j), b(k, m), b(i, k), b(j, m)] for i, j, k, m in closure_quads(n_holes)])
 
 
 def closure_phase_operator(n_holes: int = 7) -> np.ndarray:

@@ -9,7 +9,6 @@ USABLE = False in ``BADPIX``, for frame selection downstream.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -24,6 +23,7 @@ from ami3.core.badpix import (
     correct_bad_pixels,
     null_region,
 )
+from ami3.core.robust import nanmedian0
 from ami3.datamodels.calints import Exposure, read_calints
 from ami3.errors import ConfigError, InputDataError
 from ami3.instrument import DQ, GAIN, READ_NOISE_E, SUB80_REFERENCE_ROWS
@@ -31,13 +31,6 @@ from ami3.instrument.detector import AMI_BAD_BITS
 from ami3.stpipe import Param, Step
 
 _DQ_NAMES = tuple(m.name for m in DQ)
-
-
-def _nanmedian0(a: np.ndarray) -> np.ndarray:
-    """Median over axis 0 ignoring NaN; NaN (silently) where a column is all NaN."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(a, axis=0)
 
 
 def window_slices(image: np.ndarray, size: int, first_row: int) -> tuple[slice, slice]:
@@ -65,10 +58,10 @@ def expected_noise(exposure: Exposure, win: tuple[slice, slice]) -> np.ndarray:
     if exposure.err is not None:
         err = exposure.err[(slice(None),) + win].astype(float)
         err = np.where(np.isfinite(err) & (err > 0), err, np.nan)
-        var = _nanmedian0(err ** 2)
+        var = nanmedian0(err ** 2)
     else:
         t = max(exposure.meta.ngroups, 1) * exposure.meta.tframe * GAIN
-        level = _nanmedian0(np.where(np.isfinite(sci), sci, np.nan))
+        level = nanmedian0(np.where(np.isfinite(sci), sci, np.nan))
         var = np.maximum(np.nan_to_num(level), 0.0) / t + (READ_NOISE_E / t) ** 2
     sigma = np.sqrt(var)
     missing = ~np.isfinite(sigma)
@@ -144,7 +137,7 @@ class BadPixStep(Step):
         if not exposure.meta.filter:
             raise InputDataError(f"{name}: FILTER keyword absent; the null region needs it")
         first_row = max(0, SUB80_REFERENCE_ROWS - exposure.origin[1])
-        win = window_slices(_nanmedian0(exposure.sci), self.window, first_row)
+        win = window_slices(nanmedian0(exposure.sci), self.window, first_row)
         region = null_region((win[0].stop - win[0].start, win[1].stop - win[1].start),
                              exposure.meta.pixel_scale, exposure.meta.filter,
                              threshold=self.threshold, dilate=self.dilate)

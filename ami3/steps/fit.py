@@ -9,13 +9,14 @@ asked, the corner plot and detection limits (see ``ami3 fit``). The science is i
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ami3.datamodels.oifits import read_oifits
 from ami3.errors import ConfigError
-from ami3.modelling import FitOptions, FitResult, fit_companion, fitdata_from_oifits
-from ami3.modelling.products import write_products
 from ami3.stpipe import Param, Step, product_stem
+
+if TYPE_CHECKING:  # the modelling stack (emcee, matplotlib) loads only when a fit runs
+    from ami3.modelling import FitOptions, FitResult
 
 
 class FitStep(Step):
@@ -38,6 +39,8 @@ class FitStep(Step):
     )
 
     def options(self) -> FitOptions:
+        from ami3.modelling import FitOptions
+
         obs = frozenset(o.strip().lower() for o in self.observables.split(",") if o.strip())
         if not obs or not obs <= {"cp", "v2", "ca"}:
             raise ConfigError(f"steps.fit.observables {self.observables!r}: use a subset of "
@@ -53,12 +56,16 @@ class FitStep(Step):
                           mcmc=self.mcmc, limits=self.limits)
 
     def process(self, product: Any) -> FitResult:
+        from ami3.modelling import fit_companion, fitdata_from_oifits
+
         oif = product.to_oifits() if hasattr(product, "to_oifits") else product
         name = getattr(product, "filename", None) or self.input_name or "caloi"
         data = fitdata_from_oifits(oif, name=Path(str(name)).name)
         return fit_companion([data], self.options())
 
     def save_product(self, product: FitResult, suffix: str | None = None) -> Path:
+        from ami3.modelling.products import write_products
+
         stem = product_stem(self.input_name or product.names[0])
         paths = write_products(product, self.resolved_output_dir, stem)
         for p in paths:

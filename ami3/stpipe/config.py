@@ -43,7 +43,8 @@ def merge(base: Mapping[str, Any], *overrides: Mapping[str, Any]) -> dict[str, A
 def parse_assignment(text: str) -> dict[str, Any]:
     """``steps.extract.window_radius=30`` -> {"steps": {"extract": {"window": 30}}} (TOML value)."""
     if "=" not in text:
-        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. steps.extract.window_radius=30")
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. "
+                          "steps.extract.window_radius=30")
     key, raw = (s.strip() for s in text.split("=", 1))
     try:
         value = tomllib.loads(f"v = {raw}")["v"]

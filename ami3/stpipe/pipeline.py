@@ -9,7 +9,6 @@ from ami3.stpipe.config import raise_problems, render_section, validate_params
 from ami3.stpipe.params import Param
 from ami3.stpipe.step import Step
 
-
 #: Common parameters that mean nothing for a whole pipeline (not shown in its section).
 PIPELINE_HIDDEN = ("skip", "save_results", "suffix", "output_file")
 
