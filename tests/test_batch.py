@@ -7,6 +7,7 @@ block values written into its SCI cube, so every product has an independent trut
 from __future__ import annotations
 
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -80,7 +81,7 @@ def _rec(name, role, filt="F380M", target="T", program="1", mjd=0.0, obs="1", er
                        program, obs, mjd, "0" * 64, error)
 
 
-def test_grouping_same_filter_program_nearest_visit():
+def test_grouping_same_filter_program_nearest_visit(caplog):
     records = [_rec("s1", "science", mjd=10.0), _rec("s2", "science", "F480M", mjd=10.0),
                _rec("c_far", "calibrator", target="A", mjd=9.0),
                _rec("c_near1", "calibrator", target="B", obs="2", mjd=10.2),
@@ -92,8 +93,11 @@ def test_grouping_same_filter_program_nearest_visit():
     by = {g.science.name: g for g in groups}
     assert [c.name for c in by["s1"].calibrators] == ["c_near1", "c_near2"]
     assert [c.name for c in by["s2"].calibrators] == ["c_480"]
-    lonely = make_groups([_rec("s3", "science", "F430M")] + records[2:])[1][0]
-    assert lonely.error and "F430M" in lonely.error and not lonely.calibrators
+    # issue 6: no calibrator of its filter -> an uncalibrated product, said loudly, no failure
+    with caplog.at_level(logging.WARNING):
+        lonely = make_groups([_rec("s3", "science", "F430M")] + records[2:])[1][0]
+    assert lonely.error is None and not lonely.calibrators
+    assert "F430M" in caplog.text and "UNCALIBRATED" in caplog.text
 
 
 def test_grouping_overrides_and_bad_override():

@@ -7,23 +7,19 @@ data are truncated passes the inventory and fails, with its reason, when process
 from __future__ import annotations
 
 import logging
-import math
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 from astropy.io import fits
-from astropy.time import Time
 
 from ami3.batch.provenance import input_entry
+from ami3.datamodels.calints import exposure_mjd, mode_problem
 
 log = logging.getLogger(__name__)
 
 #: Header values an AMI exposure must have (what ``read_calints`` also requires).
-REQUIRED = {"INSTRUME": "NIRISS", "EXP_TYPE": "NIS_AMI", "PUPIL": "NRM"}
-
-
 @dataclass(frozen=True)
 class InputRecord:
     """One input file as the batch sees it.
@@ -59,27 +55,6 @@ def _merged_header(path: Path) -> fits.Header:
     return header
 
 
-def _mjd(header: fits.Header) -> float:
-    for key in ("EXPMID", "EXPSTART"):
-        if key in header:
-            return float(header[key])
-    date, time = header.get("DATE-OBS"), header.get("TIME-OBS", "00:00:00")
-    if date:
-        try:
-            return float(Time(date if "T" in str(date) else f"{date}T{time}", scale="utc").mjd)
-        except ValueError:
-            pass
-    return math.nan
-
-
-def _mode_problem(path: Path, header: fits.Header) -> str | None:
-    for key, wanted in REQUIRED.items():
-        value = str(header.get(key, "")).strip()
-        if value != wanted:
-            return f"{path}: {key} is {value or 'absent'!r}; ami3 needs {wanted}"
-    return None
-
-
 def read_record(path: Path, listed_role: str,
                 calibrator_targets: Iterable[str] = ()) -> InputRecord:
     """Read one file's header into an :class:`InputRecord` (``error`` set when unusable).
@@ -102,8 +77,8 @@ def read_record(path: Path, listed_role: str,
         path=path, role=role, filter=str(header.get("FILTER", "")).strip(),
         pupil=str(header.get("PUPIL", "")).strip(), target=target, is_psf=is_psf,
         program=str(header.get("PROGRAM", "")).strip(),
-        observation=str(header.get("OBSERVTN", "")).strip(), mjd=_mjd(header),
-        checksum=checksum, error=_mode_problem(path, header))
+        observation=str(header.get("OBSERVTN", "")).strip(), mjd=exposure_mjd(header),
+        checksum=checksum, error=mode_problem(path, header))
 
 
 def scan_inputs(science: Iterable[Path], calibrators: Iterable[Path],

@@ -152,7 +152,8 @@ def _cube_hdu(hdul: fits.HDUList, path: Path) -> tuple[str, fits.Header, fits.He
     raise InputDataError(f"{path}: no SCI image found (neither a SCI extension nor a primary cube)")
 
 
-def _mjd(header: fits.Header) -> float:
+def exposure_mjd(header: fits.Header) -> float:
+    """MJD of an exposure: EXPMID, else EXPSTART, else DATE-OBS + TIME-OBS, else NaN."""
     for key in ("EXPMID", "EXPSTART"):
         if key in header:
             return float(header[key])
@@ -163,6 +164,21 @@ def _mjd(header: fits.Header) -> float:
         except ValueError:
             pass
     return float("nan")
+
+
+def mode_problem(path: Path, header: fits.Header) -> str | None:
+    """One line saying why a (merged primary + SCI) header is no NIRISS AMI exposure, or None."""
+    instrument = str(header.get("INSTRUME", "")).strip()
+    if instrument != "NIRISS":
+        return f"{path}: INSTRUME is {instrument or 'absent'!r}, not NIRISS"
+    exp_type = str(header.get("EXP_TYPE", "")).strip()
+    if exp_type not in AMI_EXP_TYPES:
+        return (f"{path}: EXP_TYPE is {exp_type or 'absent'!r}, not an AMI exposure "
+                f"({', '.join(AMI_EXP_TYPES)})")
+    pupil = str(header.get("PUPIL", "")).strip()
+    if pupil != "NRM":
+        return f"{path}: PUPIL is {pupil or 'absent'!r}; ami3 needs the NRM"
+    return None
 
 
 def _cd_matrix(h: fits.Header) -> np.ndarray | None:
@@ -191,16 +207,12 @@ def _meta(path: Path, layout: str, primary: fits.Header, sci_h: fits.Header,
     merged = primary.copy()
     merged.extend(sci_h, unique=True, update=True)
     get = merged.get
+    problem = mode_problem(path, merged)
+    if problem:
+        raise InputDataError(problem)
     instrument = str(get("INSTRUME", "")).strip()
-    if instrument != "NIRISS":
-        raise InputDataError(f"{path}: INSTRUME is {instrument or 'absent'!r}, not NIRISS")
     exp_type = str(get("EXP_TYPE", "")).strip()
-    if exp_type not in AMI_EXP_TYPES:
-        raise InputDataError(f"{path}: EXP_TYPE is {exp_type or 'absent'!r}, not an AMI "
-                             f"exposure ({', '.join(AMI_EXP_TYPES)})")
     pupil = str(get("PUPIL", "")).strip()
-    if pupil != "NRM":
-        raise InputDataError(f"{path}: PUPIL is {pupil or 'absent'!r}; ami3 needs the NRM")
     cd = _cd_matrix(merged)
     if cd is not None:
         scale, source = pixel_scale_from_cd(cd), "CD matrix"
@@ -216,7 +228,7 @@ def _meta(path: Path, layout: str, primary: fits.Header, sci_h: fits.Header,
         subarray=str(get("SUBARRAY", "")).strip(),
         target=str(get("TARGPROP", get("TARGNAME", ""))).strip(),
         is_psf=bool(get("IS_PSF", False)), date_obs=str(get("DATE-OBS", "")),
-        mjd=_mjd(merged), nints=nints,
+        mjd=exposure_mjd(merged), nints=nints,
         ngroups=int(get("NGROUPS", 1)), tframe=float(get("TFRAME", 0.07544)),
         roll_ref=float(roll or 0.0), v3i_yang=v3i_yang, vparity=vparity,
         pixel_scale=scale, pixel_scale_source=source, cd=cd,
