@@ -89,3 +89,22 @@ def test_info_refuses_bad_file_with_one_line(tmp_path, capsys):
     assert main(["info", str(bad)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "junk.fits" in err[0]
+
+
+def test_shown_config_runs_as_is_given_inputs(tmp_path, capsys):
+    """`ami3 config show` output, unchanged, drives a real run once inputs are named."""
+    from ami3.simulate import SimParams, simulate_exposure
+
+    common = dict(nints=6, photons=1e6, n_wavelengths=5, visit_seed=3)
+    sci, cal = tmp_path / "jw1_nis_calints.fits", tmp_path / "jw2_nis_calints.fits"
+    simulate_exposure(SimParams(scene="binary", sep_mas=200.0, dmag=2.0, seed=1,
+                                **common)).write(sci)
+    simulate_exposure(SimParams(seed=2, is_psf=True, **common)).write(cal)
+    assert main(["config", "show"]) == 0
+    cfg = tmp_path / "shown.toml"
+    cfg.write_text(capsys.readouterr().out)
+    rc = main(["run", str(cfg), "--output-dir", str(tmp_path / "out"),
+               "--set", f'inputs.science=["{sci}"]', "--set", f'inputs.calibrators=["{cal}"]'])
+    assert rc == 0, capsys.readouterr().err
+    assert (tmp_path / "out" / "jw1_nis_caloi.fits").is_file()
+    assert (tmp_path / "out" / "jw1_nis_rawoi.fits").is_file()  # intermediates saved
