@@ -165,6 +165,7 @@ def render_default_config() -> str:
         "association = \"\"\n"
     )
     saved = {alias: {"save_results": True} for alias in Ami3Pipeline.step_defs}
+    saved["extract"]["save_oi"] = False  # the clip step writes the final _oi.fits
     return Ami3Pipeline.render_defaults(header, saved)
 
 

@@ -111,6 +111,8 @@ class ExtractStep(Step):
         Param("scale_range", float, 0.02, "search half-range of the scale", bounds=(0.0, 0.1)),
         Param("flat_to_flat", float, 0.82, "hole size, m", bounds=(0.5, 1.0)),
         Param("save_plots", bool, False, "write diagnostic PNGs"),
+        Param("save_oi", bool, True, "also write the per-exposure _oi.fits (off in the pipeline, "
+              "where the clip step writes the final one)"),
     )
 
     def _options(self, exposure: Exposure) -> ExtractOptions:
@@ -167,7 +169,8 @@ class ExtractStep(Step):
         self.log.info("%s: %d/%d usable integrations, mean |CP| rms %.3f deg, median CP err "
                       "%.3f deg", name, n_ok, exposure.nints, float(np.sqrt(np.mean(mean.cp**2))),
                       float(np.median(mean.cp_err)))
-        self.save_extra(mean, "oi")
+        if self.save_oi:
+            self.save_extra(mean, "oi")
         self.mean = mean
         if self.save_plots:
             self._plots(exposure, m, mean)
