@@ -80,7 +80,7 @@ def test_bad_files_refused(tmp_path):
     good = _write(tmp_path / "h.fits")
     trunc = tmp_path / "trunc.fits"
     trunc.write_bytes(good.read_bytes()[:20000])
-    with pytest.raises(InputDataError, match="trunc.fits"):
+    with pytest.raises(InputDataError, match="trunc.fits: truncated"):
         read_calints(trunc)
     with pytest.raises(InputDataError, match="no such file"):
         read_calints(tmp_path / "missing.fits")

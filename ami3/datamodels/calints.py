@@ -140,6 +140,8 @@ def _open(path: Path) -> fits.HDUList:
     except (OSError, ValueError, TypeError, IndexError) as exc:
         if hdul is not None:
             hdul.close()
+        if "cannot reshape" in str(exc) or "truncated" in str(exc):
+            raise InputDataError(f"{path}: truncated FITS file (the data end early)") from None
         raise InputDataError(f"{path}: not a readable FITS file ({exc})") from None
     return hdul
 
