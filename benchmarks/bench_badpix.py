@@ -9,8 +9,9 @@ pass) and divided by the number of integrations:
 3. 20 different bad pixels in every integration: batched solves (target <= 1 ms/int).
 
 Run: ``.venv/bin/python benchmarks/bench_badpix.py [--nints 1000] [--threads 2]``.
-"ms/int" is wall-clock time (the target); "cpu ms/int" the CPU time of all threads, a
-rough guide when the machine is shared.
+"ms/int" is the best wall-clock time of ``--repeat`` runs (the target), "median" the
+median wall time, "cpu ms/int" the least CPU time (``time.process_time``, all threads), a
+steadier guide when the machine is shared.
 The images are band-limited random fields plus white noise (what matters for speed is the
 window size and the bad-pixel counts, not the scene).
 """
@@ -45,15 +46,16 @@ def _data(nints: int, size: int, seed: int = 0):
     return region, noisy, shared, own
 
 
-def _time(fn, repeat: int) -> tuple[float, float]:
-    """Best wall time and the CPU time (all threads) of that run, seconds."""
+def _time(fn, repeat: int) -> tuple[float, float, float]:
+    """Best wall time, median wall time and best CPU time (all threads), seconds."""
     fn()  # warm-up (caches, thread pool)
-    best = (np.inf, np.inf)
+    walls, cpus = [], []
     for _ in range(repeat):
         t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        best = min(best, (time.perf_counter() - t0, time.process_time() - c0))
-    return best
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return min(walls), float(np.median(walls)), min(cpus)
 
 
 def main() -> None:
@@ -72,7 +74,8 @@ def main() -> None:
              "20 bad px shared": shared, "20 bad px per integration": own}
     print(f"badpix on {args.nints} x {args.size}x{args.size} windows, {args.threads} "
           f"threads, device {args.device}")
-    print(f"{'case':<28}{'ms/int':>10}{'cpu ms/int':>12}{'target':>10}{'new flags':>11}")
+    print(f"{'case':<28}{'ms/int':>10}{'median':>10}{'cpu ms/int':>12}{'target':>10}"
+          f"{'new flags':>11}")
     for name, bad in cases.items():
         masked = np.where(bad, np.nan, img)
         out = {}
@@ -80,8 +83,8 @@ def main() -> None:
         def run(masked=masked, bad=bad, out=out):
             out["r"] = correct_bad_pixels(masked, bad, sigma, region, opts, device=args.device)
 
-        wall, cpu = (t / args.nints * 1e3 for t in _time(run, args.repeat))
-        print(f"{name:<28}{wall:>10.3f}{cpu:>12.3f}{TARGETS_MS[name]:>10.2f}"
+        wall, median, cpu = (t / args.nints * 1e3 for t in _time(run, args.repeat))
+        print(f"{name:<28}{wall:>10.3f}{median:>10.3f}{cpu:>12.3f}{TARGETS_MS[name]:>10.2f}"
               f"{int(out['r'].n_new.sum()):>11d}")
 
 

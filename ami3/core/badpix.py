@@ -146,44 +146,56 @@ def bad_pixel_mask(sci: np.ndarray, dq: np.ndarray | None, bits: int = int(AMI_B
 class ZProjector:
     """``P_Z`` applied to a batch of images by real matrix DFTs, without transposes.
 
-    Along x a real DFT to the ``nk = nx // 2 + 1`` non-negative frequencies (one GEMM
-    giving a (nk, re/im, B, ny) layout); along y, for each such column k, the circulant
+    Along x a real DFT to the non-negative frequencies k < ``nx // 2 + 1`` (one GEMM
+    giving a (re/im, k, B, ny) layout); along y, for each such column k, the circulant
     (ny, ny) complex operator ``G_k = F^H diag(Z[:, k]) F / ny`` (batched GEMMs with k as
-    the batch); then the inverse real DFT along x (one GEMM). About 1.3 M multiply-adds
-    per 69x69 image, faster than a prime-size FFT.
+    the batch); then the inverse real DFT along x (one GEMM). Columns where ``G_k`` is 0
+    are skipped; when more columns are wholly in Z (``G_k = 1``) than wholly outside it,
+    the complement is used instead, ``P_Z y = y - P_S y`` with only the columns touching
+    the support S (F480M on 69x69: 26 of 35 columns, ~1.0 M multiply-adds an image
+    instead of 1.3 M).
     """
 
     def __init__(self, region: NullRegion, *, device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32) -> None:
         ny, nx = region.shape
         nk = nx // 2 + 1
-        ang = 2 * np.pi * np.outer(np.arange(nk), np.arange(nx)) / nx  # (nk, nx)
-        w = np.full((nk, 1), 2.0)
-        w[0] = 1.0
-        if nx % 2 == 0:
-            w[-1] = 1.0
-        fx = np.stack([np.cos(ang), -np.sin(ang)], 1)  # (nk, 2, nx)
-        ix = fx * w[:, :, None] / nx
+        z = region.mask[:, :nk].astype(float)
+        self.complement = int((z == 1).all(0).sum()) > int((z == 0).all(0).sum())
+        if self.complement:
+            z = 1.0 - z
+        cols = np.flatnonzero(z.any(0))  # the columns with G_k != 0
+        ang = 2 * np.pi * np.outer(cols, np.arange(nx)) / nx  # (nc, nx)
+        w = np.where((cols == 0) | (2 * cols == nx), 1.0, 2.0)[:, None]
+        fx = np.stack([np.cos(ang), -np.sin(ang)], 0)  # (2, nc, nx)
+        ix = fx * w / nx
         # G_k is circulant: G_k[a, b] = ifft(Z[:, k])[(a - b) mod ny]
-        gen = np.fft.ifft(region.mask[:, :nk].astype(float), axis=0)  # (ny, nk)
+        gen = np.fft.ifft(z[:, cols], axis=0)  # (ny, nc)
         lag = (np.arange(ny)[:, None] - np.arange(ny)[None, :]) % ny
-        gt = np.moveaxis(gen[lag], 2, 0).transpose(0, 2, 1)  # (nk, ny, ny): G_k^T
+        gt = np.moveaxis(gen[lag], 2, 0).transpose(0, 2, 1)  # (nc, ny, ny): G_k^T
         kw = dict(device=device, dtype=dtype)
-        self.fx = torch.as_tensor(fx.reshape(2 * nk, nx), **kw)
-        self.ix = torch.as_tensor(ix.reshape(2 * nk, nx), **kw)
+        self.fx = torch.as_tensor(fx.reshape(2 * len(cols), nx), **kw)
+        self.ix = torch.as_tensor(ix.reshape(2 * len(cols), nx), **kw)
         self.grt = torch.as_tensor(np.ascontiguousarray(gt.real), **kw)
         self.git = torch.as_tensor(np.ascontiguousarray(gt.imag), **kw)
-        self.shape, self.nk = (ny, nx), nk
+        self.shape, self.nk, self.cols = (ny, nx), nk, cols
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         """P_Z images, (B, ny, nx) -> (B, ny, nx)."""
         b = images.shape[0]
-        (ny, nx), nk = self.shape, self.nk
-        a = (self.fx @ images.reshape(b * ny, nx).T).view(nk, 2, b, ny)
-        ar, ai = a[:, 0], a[:, 1]
-        out_r = torch.baddbmm(torch.bmm(ar, self.grt), ai, self.git, alpha=-1)
-        out_i = torch.baddbmm(torch.bmm(ar, self.git), ai, self.grt)
-        c = torch.stack([out_r, out_i], 1).view(2 * nk, b * ny)
+        (ny, nx), nc = self.shape, len(self.cols)
+        flat = images.reshape(b * ny, nx)
+        if nc == 0:
+            return images.clone() if self.complement else torch.zeros_like(images)
+        a = (self.fx @ flat.T).view(2, nc, b, ny)
+        c = torch.empty(2, nc, b, ny, dtype=a.dtype, device=a.device)
+        torch.bmm(a[0], self.grt, out=c[0])
+        c[0].baddbmm_(a[1], self.git, alpha=-1)
+        torch.bmm(a[0], self.git, out=c[1])
+        c[1].baddbmm_(a[1], self.grt)
+        c = c.view(2 * nc, b * ny)
+        if self.complement:
+            return torch.addmm(flat, c.T, self.ix, alpha=-1).view(b, ny, nx)
         return (c.T @ self.ix).view(b, ny, nx)
 
 
@@ -353,22 +365,45 @@ class BadPixResult:
 
 
 class _State:
-    """Working tensors of one chunk of integrations (flattened images)."""
+    """Working tensors of one chunk of integrations (flattened images).
 
-    def __init__(self, images: np.ndarray, bad: np.ndarray, region: NullRegion,
-                 device: str | torch.device, dtype: torch.dtype) -> None:
-        nints, n = images.shape[0], images.shape[1] * images.shape[2]
+    ``out`` and ``inflation`` are the chunk's slices of the result arrays (float32); on
+    the CPU in float32 the working tensors are views of them (no copies), elsewhere
+    :meth:`finish` copies back.
+    """
+
+    def __init__(self, images: np.ndarray, out: np.ndarray, inflation: np.ndarray,
+                 bad: np.ndarray, region: NullRegion, device: str | torch.device,
+                 dtype: torch.dtype) -> None:
+        nints, n = out.shape[0], out.shape[1] * out.shape[2]
         kw = dict(device=device, dtype=dtype)
-        bad_np = np.logical_or(bad, ~np.isfinite(images)).reshape(nints, n)
-        x = np.array(images, dtype=np.float64 if dtype == torch.float64 else np.float32)
-        self.y = torch.from_numpy(x).to(**kw).reshape(nints, n)
-        self.bad = torch.from_numpy(bad_np.copy()).to(device)
-        self.y.masked_fill_(self.bad, 0.0)
-        self.input_bad = bad_np
-        self.inflation = torch.ones_like(self.y)
+        self.out, self.out_inflation = out, inflation
+        src = out if dtype == torch.float32 else np.asarray(images, dtype=np.float64)
+        self.y = torch.from_numpy(src).reshape(nints, n).to(**kw)
+        if self.y.data_ptr() == src.ctypes.data and src is not out:
+            self.y = self.y.clone()  # never write into the caller's array
+        self.inflation = torch.from_numpy(inflation).reshape(nints, n).to(**kw)
+        flat_bad = bad.reshape(nints, n)
+        self.bad = torch.from_numpy(flat_bad.copy()).to(device)
+        if np.count_nonzero(flat_bad):  # (the whole-array count is the fast one)
+            self.counts = torch.from_numpy(np.count_nonzero(flat_bad, axis=1)).to(device)
+            self.y.masked_fill_(self.bad, 0.0)
+        else:
+            self.counts = torch.zeros(nints, dtype=torch.long, device=device)
         self.usable = torch.ones(nints, dtype=torch.bool, device=device)
         self.reasons = [""] * nints
         self.kernel = torch.as_tensor(np.array(region.kernel), **kw)
+
+    def finish(self, images: np.ndarray) -> np.ndarray:
+        """Write the corrected images and ERR factors back; (nints,) usable."""
+        usable = self.usable.cpu().numpy()
+        for tensor, array in ((self.y, self.out), (self.inflation, self.out_inflation)):
+            flat = array.reshape(tensor.shape)
+            if tensor.data_ptr() != torch.from_numpy(flat).data_ptr():
+                flat[...] = tensor.cpu().numpy()
+        self.out[~usable] = images[~usable]
+        self.out_inflation[~usable] = 1.0
+        return usable
 
     def fail(self, ids: torch.Tensor, why: str) -> None:
         for i in ids.tolist():
@@ -435,10 +470,12 @@ def _solve_all(state: _State, ids: torch.Tensor, resid: torch.Tensor | None,
         _apply(state, sel, idx, valid, res, max_inflation)
 
 
-def _robust_scale(z: torch.Tensor, bad: torch.Tensor) -> float:
-    """1.4826 x median |z| over good pixels, from a strided subsample."""
-    step = max(1, z.numel() // _SCALE_SAMPLES)
-    vals = z.reshape(-1)[::step][~bad.reshape(-1)[::step]]
+def _robust_scale(resid: torch.Tensor, inv_noise: torch.Tensor, bad: torch.Tensor) -> float:
+    """1.4826 x median |resid / noise| over good pixels, from a strided subsample."""
+    step = max(1, resid.numel() // _SCALE_SAMPLES)
+    pos = torch.arange(0, resid.numel(), step, device=resid.device)
+    vals = (resid.reshape(-1)[::step] * inv_noise[pos % resid.shape[1]]).abs_()
+    vals = vals[~bad.reshape(-1)[::step]]
     return float(_MAD_TO_SIGMA * vals.median()) if vals.numel() else 1.0
 
 
@@ -485,29 +522,67 @@ def _suppress_ringing(new: torch.Tensor, z: torch.Tensor, resid: torch.Tensor,
     return out
 
 
-def _detect(state: _State, ids: torch.Tensor, proj: ZProjector, inv_noise: torch.Tensor,
+def _detect(state: _State, ids: torch.Tensor, proj: ZProjector, noise: _NoiseWeights,
             threshold: float | None, options: BadPixOptions
-            ) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """New outliers (len(ids), N) of integrations ``ids``, their residual and the scale.
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
+    """New outliers (len(ids), N) of integrations ``ids``, which have any (len(ids),),
+    their residual and the scale.
 
     A pixel is new when its |residual| / expected noise exceeds the threshold and is the
     largest in its 3x3 neighbourhood (a bright outlier's ringing is not flagged; the
-    re-solve reveals any real neighbour on the next round).
+    re-solve reveals any real neighbour on the next round). Pixels within
+    ``options.edge`` of the border have zero weight; only the images whose largest
+    weighted residual exceeds the threshold are searched pixel by pixel.
     """
     ny, nx = proj.shape
     resid = proj(_take(state.y, ids).view(-1, ny, nx)).reshape(len(ids), -1)
     bad = _take(state.bad, ids)
-    z = (resid * inv_noise).abs_()  # ~0 at solved bad pixels; they are skipped below
-    scale = max(_robust_scale(z, bad), options.min_scale) if threshold is None else \
-        threshold / options.n_sigma
-    thr = options.n_sigma * scale if threshold is None else threshold
-    e = options.edge
-    if e > 0:
-        view = z.view(-1, ny, nx)
-        for sl in (np.s_[:, :e, :], np.s_[:, -e:, :], np.s_[:, :, :e], np.s_[:, :, -e:]):
-            view[sl] = 0.0
-    new = _local_maxima(z, z > thr, bad, (ny, nx))
-    return _suppress_ringing(new, z, resid, state.kernel, inv_noise, thr), resid, scale
+    if threshold is None:
+        scale = max(_robust_scale(resid, noise.inv, bad), options.min_scale)
+        thr = options.n_sigma * scale
+    else:
+        scale, thr = threshold / options.n_sigma, threshold
+    z = noise.weighted(resid)  # ~0 at solved bad pixels and the edge
+    rows = torch.nonzero(z.amax(1) > thr)[:, 0]
+    new = torch.zeros_like(bad)
+    has = torch.zeros(len(ids), dtype=torch.bool, device=bad.device)
+    if len(rows):
+        zr = z[rows]
+        cand = _local_maxima(zr, zr > thr, bad[rows], (ny, nx))
+        found = _suppress_ringing(cand, zr, resid[rows], state.kernel, noise.inv, thr)
+        new[rows] = found
+        has[rows] = found.any(1)
+    return new, has, resid, scale
+
+
+@dataclass
+class _NoiseWeights:
+    """inv : (N,) 1 / std of the residual; searched : the same, 0 within the edge.
+
+    ``weighted(resid)`` gives ``|resid * searched|`` in a buffer reused across chunks.
+    """
+
+    inv: torch.Tensor
+    searched: torch.Tensor
+    _buffer: torch.Tensor | None = None
+
+    def weighted(self, resid: torch.Tensor) -> torch.Tensor:
+        if self._buffer is None or self._buffer.numel() < resid.numel():
+            self._buffer = torch.empty(resid.numel(), dtype=resid.dtype, device=resid.device)
+        z = self._buffer[:resid.numel()].view(resid.shape)
+        return torch.mul(resid, self.searched, out=z).abs_()
+
+
+def _noise_weights(region: NullRegion, sigma: np.ndarray, edge: int,
+                   device: str | torch.device, dtype: torch.dtype) -> _NoiseWeights:
+    inv = 1.0 / residual_noise(region, sigma)
+    searched = inv.copy()
+    if edge > 0:
+        for sl in (np.s_[:edge, :], np.s_[-edge:, :], np.s_[:, :edge], np.s_[:, -edge:]):
+            searched[sl] = 0.0
+    kw = dict(device=device, dtype=dtype)
+    return _NoiseWeights(torch.as_tensor(inv.ravel(), **kw),
+                         torch.as_tensor(searched.ravel(), **kw))
 
 
 def correct_bad_pixels(images: np.ndarray, bad: np.ndarray, sigma: np.ndarray,
@@ -538,76 +613,69 @@ def correct_bad_pixels(images: np.ndarray, bad: np.ndarray, sigma: np.ndarray,
         log.warning("the Fourier null region is only %.0f %% of the plane (undersampled "
                     "band?): corrected pixel values are poorly constrained",
                     100 * region.fraction)
-    bad = np.broadcast_to(np.asarray(bad, bool), images.shape)
+    bad_known = np.broadcast_to(np.asarray(bad, bool), images.shape)
     if np.shape(sigma) != region.shape:
         raise ValueError(f"sigma must be {region.shape}, got {np.shape(sigma)}")
     proj = _projector(region, str(device), dtype)
-    inv_noise = torch.as_tensor(1.0 / residual_noise(region, sigma).ravel(), device=device,
-                                dtype=dtype)
-    parts, threshold = [], None
-    for start in range(0, max(images.shape[0], 1), options.chunk):
-        stop = start + options.chunk
-        part, threshold = _correct_chunk(images[start:stop], bad[start:stop], region, proj,
-                                         inv_noise, options, threshold, device, dtype)
-        parts.append(part)
-    result = _merge(parts, options, threshold)
+    noise = _noise_weights(region, sigma, options.edge, device, dtype)
+    bad = np.isfinite(images, out=np.empty(images.shape, bool))
+    np.logical_not(bad, out=bad)
+    bad |= bad_known
+    out = np.array(images, dtype=np.float32)
+    new = np.zeros(images.shape, bool)
+    inflation = np.ones(images.shape, np.float32)
+    usable, reasons, n_iter, threshold = [], [], 0, None
+    for start in range(0, images.shape[0], options.chunk):
+        part = slice(start, start + options.chunk)
+        state = _State(images[part], out[part], inflation[part], bad[part], region,
+                       device, dtype)
+        chunk_iter, threshold = _correct_chunk(state, new[part], region, proj, noise,
+                                               options, threshold)
+        usable.append(state.finish(images[part]))
+        reasons += state.reasons
+        n_iter = max(n_iter, chunk_iter)
+    result = BadPixResult(images=out, bad=bad, new=new, inflation=inflation,
+                          usable=np.concatenate(usable) if usable else np.ones(0, bool),
+                          reasons=tuple(reasons), n_iter=n_iter,
+                          noise_scale=1.0 if threshold is None else threshold / options.n_sigma)
     for i in np.flatnonzero(~result.usable):
         log.warning("integration %d: bad-pixel correction impossible: %s", i, result.reasons[i])
     return result
 
 
-def _correct_chunk(images: np.ndarray, bad: np.ndarray, region: NullRegion, proj: ZProjector,
-                   inv_noise: torch.Tensor, options: BadPixOptions, threshold: float | None,
-                   device: str | torch.device, dtype: torch.dtype
-                   ) -> tuple[BadPixResult, float | None]:
-    """The iteration on one chunk of integrations; the threshold carries across chunks."""
-    state = _State(images, bad, region, device, dtype)
+def _correct_chunk(state: _State, new_out: np.ndarray, region: NullRegion, proj: ZProjector,
+                   noise: _NoiseWeights, options: BadPixOptions, threshold: float | None
+                   ) -> tuple[int, float | None]:
+    """The iteration on one chunk of integrations; the threshold carries across chunks.
+
+    Fills ``new_out`` (nints, ny, nx) with the outliers found; returns the rounds run and
+    the threshold.
+    """
     limit = int(options.max_bad_fraction * region.size)
-    everyone = torch.arange(images.shape[0], device=device)
-    nb = state.bad.sum(1)
+    device = state.y.device
+    everyone = torch.arange(state.y.shape[0], device=device)
+    nb = state.counts
     ids = state.check_counts(everyone, limit, nb)
     _solve_all(state, ids[nb[ids] > 0], None, proj, options.max_inflation)
-    new_total = torch.zeros_like(state.bad)
+    new_total = None
     check, n_iter = everyone[state.usable], 0
     while options.detect and len(check) and n_iter < options.max_iter:
         n_iter += 1
-        new, resid, scale = _detect(state, check, proj, inv_noise, threshold, options)
+        new, has, resid, scale = _detect(state, check, proj, noise, threshold, options)
         threshold = options.n_sigma * scale
-        has = new.any(1)
         if not bool(has.any()):
             break
+        if new_total is None:
+            new_total = torch.zeros_like(state.bad)
         sel = check[has]
         state.bad[sel] |= new[has]
         new_total[sel] |= new[has]
         keep = state.check_counts(sel, limit)
         _solve_all(state, keep, resid[has][torch.isin(sel, keep)], proj, options.max_inflation)
         check = keep[state.usable[keep]]
-    return _result(state, images, new_total, n_iter), threshold
-
-
-def _result(state: _State, images: np.ndarray, new: torch.Tensor, n_iter: int
-            ) -> BadPixResult:
-    shape = images.shape
-    usable = state.usable.cpu().numpy()
-    out = np.asarray(state.y.reshape(shape).cpu().numpy(), dtype=np.float32)
-    out[~usable] = images[~usable]
-    infl = np.asarray(state.inflation.reshape(shape).cpu().numpy(), dtype=np.float32)
-    infl[~usable] = 1.0
-    return BadPixResult(images=out, bad=state.input_bad.reshape(shape),
-                        new=new.reshape(shape).cpu().numpy(), inflation=infl, usable=usable,
-                        reasons=tuple(state.reasons), n_iter=n_iter, noise_scale=1.0)
-
-
-def _merge(parts: list[BadPixResult], options: BadPixOptions, threshold: float | None
-           ) -> BadPixResult:
-    def cat(name: str) -> np.ndarray:
-        return np.concatenate([getattr(p, name) for p in parts])
-
-    return BadPixResult(images=cat("images"), bad=cat("bad"), new=cat("new"),
-                        inflation=cat("inflation"), usable=cat("usable"),
-                        reasons=tuple(r for p in parts for r in p.reasons),
-                        n_iter=max(p.n_iter for p in parts),
-                        noise_scale=1.0 if threshold is None else threshold / options.n_sigma)
+    if new_total is not None:
+        new_out[...] = new_total.reshape(new_out.shape).cpu().numpy()
+    return n_iter, threshold
 
 
 # -- the comparison baseline -----------------------------------------------------------------
