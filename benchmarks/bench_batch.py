@@ -8,13 +8,18 @@ Target (issue 8): 50 exposures x 60 integrations, ``--jobs 2`` >= 1.7x ``--jobs 
 
 A few distinct exposures are simulated (a binary and a calibrator per filter) and copied
 under distinct names, so the simulator's time is not part of the measurement; every copy
-is processed as a separate exposure. Timings are wall-clock on a machine that may be
-shared: rerun on a quiet one before drawing conclusions.
+is processed as a separate exposure. Timings are wall-clock, from the plan to the report,
+with the pipeline's modules already imported (so the order of the job counts does not
+matter); the CPU seconds of this process and its workers and the load average before each
+run are printed too. On a shared machine rerun on a quiet one before drawing conclusions:
+the speed-up only means something when nothing else is running.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import os
 import shutil
 import sys
 import time
@@ -55,20 +60,46 @@ def make_inputs(folder: Path, n: int, nints: int) -> list[Path]:
     return files
 
 
-def run_once(files: list[Path], out: Path, jobs: int, adapter: str) -> tuple[float, int]:
+def cpu_seconds() -> float:
+    """CPU seconds of this process and of its child processes' trees (Linux; else only
+    this process): the local engine's fork server is a child, and reaps the workers."""
+    total = time.process_time()
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    try:
+        children = Path(f"/proc/self/task/{os.getpid()}/children").read_text().split()
+    except OSError:
+        return total
+    for pid in children:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += sum(int(x) for x in fields[11:15]) / tick  # utime stime cutime cstime
+    return total
+
+
+def run_once(files: list[Path], out: Path, jobs: int, adapter: str
+             ) -> tuple[float, float, int]:
+    """(wall seconds, CPU seconds of this process and its workers, failures) of one run."""
     from ami3.batch import BatchOptions, run_batch
+    from ami3.batch.tasks import load_adapter
     from ami3.runconfig import RunConfig
 
+    # imports done before timing, so that the first job count measured does not pay them
+    for module in getattr(load_adapter(adapter), "PRELOAD", ()):
+        importlib.import_module(module)
     if out.exists():
         shutil.rmtree(out)
     cfg = RunConfig(science=files, calibrators=[], pipeline={"output_dir": str(out)})
-    t0 = time.perf_counter()
+    c0, t0 = cpu_seconds(), time.perf_counter()
     result = run_batch(cfg, BatchOptions(jobs=jobs, force=True, adapter=adapter))
     seconds = time.perf_counter() - t0
+    time.sleep(0.2)  # let the fork server reap the workers it started
+    cpu = cpu_seconds() - c0
     if result.failed:
         for item in result.failed[:5]:
             print(f"  FAILED {item.line()}", file=sys.stderr)
-    return seconds, len(result.failed)
+    return seconds, cpu, len(result.failed)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,9 +118,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.exposures} exposures x {args.nints} integrations")
     rates = {}
     for jobs in args.jobs:
-        seconds, failed = run_once(files, work / f"out-j{jobs}", jobs, args.adapter)
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+        seconds, cpu, failed = run_once(files, work / f"out-j{jobs}", jobs, args.adapter)
         rates[jobs] = args.exposures / seconds * 60.0
-        print(f"  --jobs {jobs}: {seconds:7.1f} s  {rates[jobs]:7.1f} exposures/min"
+        print(f"  --jobs {jobs}: {seconds:7.1f} s  {rates[jobs]:7.1f} exposures/min  "
+              f"(CPU {cpu:.1f} s; load average {load:.2f} before)"
               + (f"  ({failed} failed)" if failed else ""))
     first, last = args.jobs[0], args.jobs[-1]
     speedup = rates[last] / rates[first]

@@ -16,7 +16,14 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
-from ami3.batch.tasks import TaskResult, WorkerContext, execute, set_threads
+from ami3.batch.tasks import (
+    TaskResult,
+    WorkerContext,
+    clear_product_cache,
+    execute,
+    set_threads,
+    warm_up,
+)
 from ami3.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -82,8 +89,11 @@ class Engine:
         self.close()
         set_threads(self._threads_before)  # tasks run here may have pinned torch's threads
 
+    def start(self) -> None:
+        """Start the workers now, ahead of the first :meth:`run` (this engine has none)."""
+
     def close(self) -> None:
-        pass
+        clear_product_cache()
 
     def _remember_threads(self) -> None:
         """Tasks running in this process pin torch's threads; remember what to restore."""
@@ -123,10 +133,18 @@ class ProcessEngine(Engine):
                                             initargs=(self.ctx.threads,))
         return self.pool
 
+    def start(self) -> None:
+        """Start the fork server and the workers (each builds its pipeline) without waiting,
+        so that they get ready while this process plans the run."""
+        pool = self._pool()
+        for _ in range(self.spec.jobs):
+            pool.submit(warm_up, self.ctx)
+
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.pool = None
+        clear_product_cache()
         for var, value in getattr(self, "_saved_env", {}).items():
             if value is None:
                 os.environ.pop(var, None)

@@ -46,12 +46,15 @@ class InputRecord:
 
 
 def _merged_header(path: Path) -> fits.Header:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         with fits.open(path, memmap=False, lazy_load_hdus=True) as hdul:
             header = hdul[0].header.copy()
-            if len(hdul) > 1 and "SCI" in hdul:
+            if len(hdul) > 1 and "SCI" in hdul:  # reads every HDU's header
                 header.extend(hdul["SCI"].header, unique=True, update=False)
+    truncated = [w for w in caught if "truncated" in str(w.message)]
+    if truncated:  # astropy warns when the last HDU's data would end past the file's end
+        raise OSError(str(truncated[0].message).splitlines()[0])
     return header
 
 

@@ -113,10 +113,12 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
     out.mkdir(parents=True, exist_ok=True)
     with RunLock(out):
         remove_stale_temporaries(out)
-        plan = make_plan(cfg, pipeline, adapter, force=options.force)
-        result = BatchResult(plan=plan, engine=spec.label)
         ctx = WorkerContext(options.adapter, config, spec.threads)
         with open_engine(spec, ctx) as engine:
+            if options.force:
+                engine.start()  # everything will run: workers start while the plan is made
+            plan = make_plan(cfg, pipeline, adapter, force=options.force)
+            result = BatchResult(plan=plan, engine=spec.label)
             result.items = _run_phases(plan, pipeline, engine, options.progress)
         result.seconds = time.perf_counter() - t0
         result.report_path = write_report(plan.output_dir / REPORT_NAME, result, cfg)

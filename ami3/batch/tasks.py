@@ -5,18 +5,22 @@ local worker processes and Dask workers alike. Each worker builds the pipeline o
 thread from the same configuration. Every product a task writes is stamped with the
 task's :class:`~ami3.batch.provenance.Provenance` (and a reproducible DATE) just before
 the framework saves it. Group tasks always read the exposure products back from disk, so
-their results do not depend on which engine or worker made those products.
+their results do not depend on which engine or worker made those products (a worker
+parses each product file once and hands every task a copy, see :func:`load_product`).
 """
 
 from __future__ import annotations
 
+import copy
 import importlib
 import json
 import logging
+import os
 import sys
 import threading
 import time
 import traceback
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,6 +97,11 @@ class TaskResult:
 
 _local = threading.local()
 
+#: Exposure products a worker has read, by file identity (see :func:`load_product`).
+_products: OrderedDict[tuple, Any] = OrderedDict()
+_products_lock = threading.Lock()
+PRODUCT_CACHE_SIZE = 256
+
 
 def default_adapter() -> str:
     """The adapter ``ami3 run`` uses (a module attribute, so tests can point it at fakes)."""
@@ -124,6 +133,46 @@ def set_threads(n: int | None) -> int | None:
     if before != n:
         torch.set_num_threads(n)
     return before
+
+
+def load_product(adapter, path: Path) -> Any:
+    """``adapter.load_exposure_product(path)``, parsed once per worker while the file is
+    unchanged: every science group of a filter reads the same calibrator products, and
+    parsing an OIFITS file costs far more than copying what it gave.
+
+    The key is the file's identity (path, inode, size, modification time): products are
+    written atomically (a new inode), so a rewritten product is read again. Each call gets
+    its own deep copy, so nothing a step does to its inputs reaches a later task.
+    """
+    try:
+        st = os.stat(path)
+    except OSError:  # missing or unreadable: the adapter reports it in its own words
+        return adapter.load_exposure_product(path)
+    key = (adapter.__name__, str(Path(path).resolve()), st.st_dev, st.st_ino, st.st_size,
+           st.st_mtime_ns)
+    with _products_lock:
+        cached = _products.get(key)
+        if cached is not None:
+            _products.move_to_end(key)
+    if cached is None:
+        cached = adapter.load_exposure_product(path)
+        with _products_lock:
+            _products[key] = cached
+            while len(_products) > PRODUCT_CACHE_SIZE:
+                _products.popitem(last=False)
+    return copy.deepcopy(cached)
+
+
+def clear_product_cache() -> None:
+    """Forget the exposure products read so far (an engine does so when it closes)."""
+    with _products_lock:
+        _products.clear()
+
+
+def warm_up(ctx: WorkerContext) -> int:
+    """Build this worker's pipeline ahead of its first task; returns the process id."""
+    _pipeline(ctx)
+    return os.getpid()
 
 
 def _header_of(product: Any):
@@ -173,7 +222,7 @@ def _run_exposure(task: ExposureTask, ctx: WorkerContext, adapter) -> TaskResult
 
 def _run_group(task: GroupTask, ctx: WorkerContext, adapter) -> TaskResult:
     pipe = _pipeline(ctx)
-    loaded = [(Path(raw), adapter.load_exposure_product(Path(prod))) for raw, prod in task.inputs]
+    loaded = [(Path(raw), load_product(adapter, Path(prod))) for raw, prod in task.inputs]
     with stamping(pipe, task.provenance) as written:
         summary = adapter.calibrate(pipe, loaded[0], loaded[1:])
     result = TaskResult(task.kind, task.name, products=list(written), summary=summary,
