@@ -65,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"ami3 demo: AB Dor calibrated by HD 37093 from {real}")
     else:
         science, calibrators = simulate_inputs(out / "simulated-inputs")
-        print(f"ami3 demo: no commissioning data found; simulated inputs in {out}")
+        why = "--simulated" if args.simulated else "no commissioning data found"
+        print(f"ami3 demo: {why}; simulated a binary and a calibrator in {out}")
     pipe = build_pipeline({"output_dir": str(out)})
     result = pipe.run_inputs(science, calibrators, progress=False)
     print(summary_table(result))
