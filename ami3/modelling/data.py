@@ -197,6 +197,13 @@ def _corrindx(table: Any, column: str, shape: tuple[int, int]) -> np.ndarray | N
     return np.where(start[:, None] > 0, idx, -1)
 
 
+def _usable(table: Any, shape: tuple[int, int], data: np.ndarray, err: np.ndarray,
+            target_id: int) -> np.ndarray:
+    """(nrows, nwave) bool: unflagged, finite, positive error, the wanted target."""
+    ok = ~_flag(table, shape) & np.isfinite(data) & np.isfinite(err) & (err > 0)
+    return ok & (np.asarray(table["TARGET_ID"]) == target_id)[:, None]
+
+
 def _flatten_v2(oif: Any, source: str, target_id: int) -> dict[str, np.ndarray]:
     parts: dict[str, list[np.ndarray]] = {k: [] for k in
                                           ("u", "v", "wave", "band", "v2", "err", "ci")}
@@ -205,8 +212,7 @@ def _flatten_v2(oif: Any, source: str, target_id: int) -> dict[str, np.ndarray]:
         n = len(table)
         shape = (n, wave.size)
         data, err = _col(table, "VIS2DATA", wave.size), _col(table, "VIS2ERR", wave.size)
-        ok = ~_flag(table, shape) & np.isfinite(data) & np.isfinite(err) & (err > 0)
-        ok &= (np.asarray(table["TARGET_ID"]) == target_id)[:, None]
+        ok = _usable(table, shape, data, err, target_id)
         ci = _corrindx(table, "CORRINDX_VIS2DATA", shape)
         parts["u"].append(np.broadcast_to(np.asarray(table["UCOORD"], float)[:, None], shape)[ok])
         parts["v"].append(np.broadcast_to(np.asarray(table["VCOORD"], float)[:, None], shape)[ok])
@@ -227,8 +233,7 @@ def _flatten_t3(oif: Any, source: str, target_id: int) -> dict[str, np.ndarray]:
         n = len(table)
         shape = (n, wave.size)
         cp, err = _col(table, "T3PHI", wave.size), _col(table, "T3PHIERR", wave.size)
-        ok = ~_flag(table, shape) & np.isfinite(cp) & np.isfinite(err) & (err > 0)
-        ok &= (np.asarray(table["TARGET_ID"]) == target_id)[:, None]
+        ok = _usable(table, shape, cp, err, target_id)
         snap_key = np.round(np.asarray(table["MJD"], float) * 86400.0, 1)
         _, snap = np.unique(snap_key, return_inverse=True)
         group = next_group + snap[:, None] * wave.size + np.arange(wave.size)[None, :]
@@ -262,8 +267,7 @@ def _flatten_q4(oif: Any, source: str, target_id: int) -> dict[str, np.ndarray]:
         n = len(table)
         shape = (n, wave.size)
         amp, err = _col(table, "Q4AMP", wave.size), _col(table, "Q4AMPERR", wave.size)
-        ok = ~_flag(table, shape) & np.isfinite(amp) & np.isfinite(err) & (err > 0) & (amp > 0)
-        ok &= (np.asarray(table["TARGET_ID"]) == target_id)[:, None]
+        ok = _usable(table, shape, amp, err, target_id) & (amp > 0)
         _, snap = np.unique(np.round(np.asarray(table["MJD"], float) * 86400.0, 1),
                             return_inverse=True)
         group = next_group + snap[:, None] * wave.size + np.arange(wave.size)[None, :]
