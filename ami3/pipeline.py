@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ami3.datamodels.calints import read_calints
+from ami3.datamodels.calints import Exposure, open_calints
 from ami3.errors import Ami3Error
 from ami3.runconfig import load_run_config
 from ami3.steps.badpix import BadPixStep
@@ -75,10 +75,28 @@ class Ami3Pipeline(Pipeline):
                  "clip": ClipStep, "calibrate": CalibrateStep, "fit": FitStep}
 
     def process_exposure(self, path: Path) -> Any:
-        """calints -> per-exposure observables through the four exposure steps."""
-        product: Any = read_calints(path)
-        for alias in EXPOSURE_STEPS:
-            product = self.steps[alias].run(product)
+        """calints -> per-exposure observables through the four exposure steps, streamed.
+
+        The cube stays on disk (``open_calints``) and each step reads it a chunk of
+        integrations at a time (its ``chunk`` parameter): badpix writes its corrected
+        chunks to a temporary file beside its product, crop cuts them as they are read,
+        extract measures them chunk by chunk; the whole-exposure numbers (median and mean
+        frames, the cut, the outlier threshold) come from extra passes over the chunks or
+        bands of pixels. Memory therefore does not grow with NINTS, and every product is
+        bit-identical to running the steps one by one on the cube in memory.
+        """
+        product: Any = open_calints(path)
+        exposures = [product]
+        try:
+            for alias in EXPOSURE_STEPS:
+                product = self.steps[alias].run(product)
+                if isinstance(product, Exposure):
+                    exposures.append(product)
+        finally:
+            for exposure in exposures:
+                exposure.close()  # removes the temporary files of the streamed cubes
+            del exposures
+            release_free_memory()
         return product
 
     def run_exposures(self, science: list[Path], calibrators: list[Path],
@@ -129,6 +147,21 @@ class Ami3Pipeline(Pipeline):
                    progress: bool = True) -> RunResult:
         outcomes = self.run_exposures(science, calibrators, progress)
         return RunResult(exposures=outcomes, science=self.calibrate_all(outcomes))
+
+
+def release_free_memory() -> None:
+    """Hand freed heap memory back to the system (glibc ``malloc_trim``; elsewhere a no-op).
+
+    The chunks of an exposure are freed when it is done, but glibc keeps most freed
+    blocks in its heap, so the resident size would stay at the high-water mark.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _frames(product: Any) -> str:

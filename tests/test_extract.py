@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from ami3.core.averaging import mean_observables
 from ami3.core.observables import ExtractOptions, extract_raw, search_mask
@@ -65,11 +66,27 @@ def test_point_source_noiseless_offset(tmp_path, method):
     assert np.abs(m.cp).max() <= 0.01
     # the PSF centre is found to << 0.01 pixel
     assert np.allclose(m.centres, [0.3, -0.2], atol=2e-3)
-    # closure amplitudes: 1e-3 aimed at; the model/simulator pupil discretisation leaves
-    # ~1.3e-3 on the two baselines along the hexagon's vertex direction
-    assert np.abs(m.ca - 1).max() <= 1.5e-3
+    # closure amplitudes within 1e-3 of 1 (measured 3.5e-4 dft, 2.6e-4 fft: the
+    # simulator's default 11-sample band against the model's 41)
+    assert np.abs(m.ca - 1).max() <= 1e-3
     # |V| normalised by the point-source transfer
-    assert np.allclose(np.abs(m.vis), 1.0, atol=4e-3)
+    assert np.allclose(np.abs(m.vis), 1.0, atol=1e-3)
+
+
+@pytest.mark.parametrize("method", ["dft", "fft"])
+def test_point_source_transfer_is_exact(tmp_path, method):
+    """The model point source behind the transfer is exact: against a simulation converged
+    to ~1e-5 (64 -> 256 tile points per hole and 11 -> 81 band samples move the
+    extracted closure amplitudes by 3e-4; 256 -> 512 and oversample 4 -> 8 by < 1e-5), the
+    point-source |V| and closure amplitudes are 1 to 1e-4 (measured 2e-5 dft, 1e-5 fft).
+    The former transfer (PSF from a 4x Fourier grid, i.e. wrapped every 276 pixels, and a
+    rasterised hole) was off by 1.3e-3 here."""
+    _, _, clean = _sim(tmp_path, "fine", nints=1, noiseless=True, offset_px=(0.3, -0.2),
+                       photons=1e7, pupil_samples=256, n_wavelengths=81)
+    m = extract_raw(clean, PS, "F480M", options=ExtractOptions(method=method),
+                    dtype=torch.float64)
+    assert np.abs(m.ca - 1).max() <= 1e-4
+    assert np.allclose(np.abs(m.vis), 1.0, atol=1e-4)
 
 
 # -- check 2 -------------------------------------------------------------------------------
@@ -205,3 +222,29 @@ def test_bad_pixels_are_counted(point):
     m = extract_raw(imgs, PS, "F480M")
     assert m.badfrac[1] == pytest.approx(69 / 69**2)
     assert m.usable.tolist() == [True, False, True]
+
+
+def test_exact_hexagon_transform_and_overlap():
+    """The analytic hole transform and autocorrelation behind the point-source model, against
+    brute-force sums over a 1000 x 1000 grid of the hexagon (flat sides top and bottom)."""
+    from ami3.core.mtf import hexagon_autocorrelation, hexagon_transform
+
+    f2f, n = 0.82, 1000
+    x = (np.arange(n) + 0.5) / n - 0.5  # metres, 1 mm cells
+    xx, yy = np.meshgrid(x, x)
+
+    def inside(px, py):
+        ok = np.ones(px.shape, bool)
+        for ang in np.deg2rad([90.0, 30.0, -30.0]):
+            ok &= np.abs(np.cos(ang) * px + np.sin(ang) * py) <= f2f / 2
+        return ok
+
+    hexa = inside(xx, yy)
+    for lag in [(0.1, 0.05), (0.3, -0.2), (0.0, 0.6), (0.7, 0.0), (0.2, 0.7)]:
+        brute = np.sum(hexa & inside(xx - lag[0], yy - lag[1])) / hexa.sum()
+        assert hexagon_autocorrelation(*lag, f2f) == pytest.approx(brute, abs=2e-3)
+    for u in [(0.0, 0.0), (0.3, 0.2), (1.1, -0.7), (0.0, 3.3), (4.1, 4.0)]:
+        brute = np.sum(hexa * np.cos(2 * np.pi * (xx * u[0] + yy * u[1]))) / n**2
+        assert hexagon_transform(*u, f2f) == pytest.approx(brute, abs=2e-6)
+    assert hexagon_autocorrelation(0.0, 0.0, f2f) == pytest.approx(1.0, abs=1e-15)
+    assert hexagon_autocorrelation(0.0, 0.83, f2f) == 0.0  # beyond the flat-to-flat width

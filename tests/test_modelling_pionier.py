@@ -53,3 +53,16 @@ def test_cli_fit_rejects_bad_observables(shared_data, tmp_path):
     rc = main(["fit", str(shared_data / PIONIER), "--output-dir", str(tmp_path),
                "--observables", "cp,t4"])
     assert rc == 2
+
+
+def test_cli_fit_v2_scale_switch(shared_data, tmp_path):
+    """``--v2-scale on`` fits one V2 factor per file (one dof fewer than ``off``; the
+    PIONIER default, auto, leaves it off for a resolved primary)."""
+    ndof = {}
+    for mode in ("auto", "on", "off"):
+        rc = main(["fit", str(shared_data / PIONIER), "--output-dir", str(tmp_path / mode),
+                   "--search-box", "0", "12", "-34", "-22", "--step", "2",
+                   "--v2-scale", mode])
+        assert rc == 0
+        ndof[mode] = json.loads((tmp_path / mode / "pionier_axcir_fit.json").read_text())["ndof"]
+    assert ndof["auto"] == ndof["off"] == ndof["on"] + 1

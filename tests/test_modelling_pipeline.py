@@ -110,3 +110,81 @@ def test_real_ab_dor_c_detected_and_joint_fit_resolves_aliases(abdor):
     near = [m for m in single.minima if np.hypot(m.dra - jb.dra_mas, m.ddec - jb.ddec_mas) < 10]
     assert near and near[0].chi2 - chi.min() < 3.0
     assert np.sum(chi - chi.min() < 3.0) >= 2
+
+
+# ------------------------------------------------------------------ issue 7, checks 2-3
+def _simulate_and_reduce(out, sci_params: dict, *, photons: float, nints: int, seed: int):
+    """One science exposure and its own calibrator (same visit) through the pipeline;
+    returns the paths of the calibrated and the uncalibrated science products."""
+    from ami3.pipeline import build_pipeline
+    from ami3.simulate import SimParams, simulate_exposure
+
+    common = dict(filter="F480M", nints=nints, photons=photons, visit_seed=seed,
+                  piston_rms_nm=10.0, roll_deg=11.0, offset_px=(0.2, -0.1))
+    cal, sci = out / "cal_calints.fits", out / "sci_calints.fits"
+    simulate_exposure(SimParams(scene="point", seed=seed + 1, is_psf=True, target_name="C",
+                                **common)).write(cal)
+    simulate_exposure(SimParams(seed=seed + 2, target_name="S", **sci_params,
+                                **common)).write(sci)
+    quiet = {a: {"save_results": False} for a in ("badpix", "crop", "extract")}
+    res = build_pipeline({"output_dir": str(out / "prod"), "steps": quiet}).run_inputs(
+        [sci], [cal], progress=False)
+    assert not res.failed, res.failed
+    return out / "prod" / "sci_caloi.fits", out / "prod" / "sci_oi.fits"
+
+
+@pytest.mark.slow
+def test_single_star_errors_and_limit_at_the_photon_floor(tmp_path):
+    """Check 3 at the issue's 1e7 x 100 photons, one realisation: the closure-phase errors
+    sit at (or just above) the facts-page floor, the search finds nothing above 3 sigma,
+    and the Absil 3-sigma CP limit at 200 mas is within 0.5 mag of the photon-noise
+    estimate of ``floor`` (formula + mask geometry, no fitting code)."""
+    from ami3.datamodels.oifits import read_oifits
+    from ami3.modelling import (
+        FitOptions,
+        detection_limits,
+        fit_companion,
+        load_fitdata,
+        make_grid,
+        make_terms,
+    )
+    from ami3.modelling.floor import photon_noise_limit, sigma_cp_photon
+
+    caloi, oi = _simulate_and_reduce(tmp_path, {"scene": "point"}, photons=1e7, nints=100,
+                                     seed=600)
+    floor = np.rad2deg(sigma_cp_photon(1e9))
+
+    def err(p):
+        return float(np.median(np.asarray(read_oifits(p).t3[0]["T3PHIERR"], float)))
+
+    assert 1.0 < err(oi) / floor < 1.25  # science exposure alone (measured 1.09)
+    assert 1.0 < err(caloi) / (np.sqrt(2) * floor) < 1.25  # minus an equal calibrator
+    data = load_fitdata(caloi)
+    assert fit_companion([data], FitOptions(residual_search=False)).best.nsigma < 3
+    terms = make_terms([data], {"cp"})
+    r = detection_limits(terms, make_grid(terms, sep_range=(185, 215), step=5.0),
+                         ndof=terms[0].whitener.ndof, chi2_base=terms[0].chi2_base())
+    lim = r.dmag(np.nanmedian(r.absil_map[0]))
+    est = photon_noise_limit(200.0, photons=1e9, calibrator_photons=1e9, wave=4.817e-6,
+                             rel_band=0.063).dmag_median
+    assert abs(lim - est) < 0.5, f"Absil {lim:.2f} mag vs photon-noise estimate {est:.2f}"
+
+
+@pytest.mark.slow
+def test_bright_binary_unbiased_through_the_window(tmp_path):
+    """Check 2's dmag-3 binary at 300 mas, 40x more photons than the issue's (errors then
+    ~20x below its ~0.07 mas and ~0.001 mag): the fit is unbiased at the 1e-4 level only
+    with the extraction window's per-baseline response and photocentre centring modelled
+    (the scalar attenuation alone gave -0.09 mas and -0.0015 mag)."""
+    from ami3.modelling import FitOptions, fit_companion, load_fitdata
+
+    sep, pa, dmag = 300.0, 250.0, 3.0
+    caloi, _ = _simulate_and_reduce(tmp_path, {"scene": "binary", "sep_mas": sep,
+                                               "pa_deg": pa, "dmag": dmag},
+                                    photons=1e11, nints=4, seed=700)
+    x, y = sep * np.sin(np.deg2rad(pa)), sep * np.cos(np.deg2rad(pa))
+    b = fit_companion([load_fitdata(caloi)], FitOptions(
+        box=(x - 150, x + 150, y - 150, y + 150), residual_search=False)).best
+    assert abs(b.sep_mas - sep) < 0.06
+    assert abs((b.pa_deg - pa + 180) % 360 - 180) < 0.01
+    assert abs(b.dmag[0] - dmag) < 5e-4

@@ -3,6 +3,8 @@ the brute-force model of test_modelling_util (simulator input)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from test_modelling_util import F430M, F480M, synthetic_oifits
@@ -33,7 +35,7 @@ def test_binary_recovered_within_errors_default_search():
     assert abs((b.pa_deg - PA + 180) % 360 - 180) < 2 * b.pa_err
     assert abs(b.dmag[0] - DMAG) < 2 * b.dmag_err[0]
     assert b.nsigma > 5
-    assert r.ndof == 36
+    assert r.ndof == 36 - 1  # 21 V2 + 15 independent CP, less the profiled V2 scale
     assert 0 <= b.pa_deg < 360
 
 
@@ -58,14 +60,24 @@ def test_one_sigma_intervals_are_honest():
 
 
 def test_single_star_gives_no_false_detections():
+    """The search significance (look-elsewhere corrected) of single stars stays below
+    3 sigma in >= 95 % of cases. The local one (chi2(3) at the best of the whole grid)
+    does so only while the absolute V2 level ties all positions together: with the V2
+    scale profiled the positions are more independent (N_eff ~11 instead of ~3), and
+    the best of them is locally above 3 sigma in ~13 % of cases, as the trials predict."""
     rng = np.random.default_rng(12)
-    sig = []
+    sig, sig_global, sig_abs = [], [], []
     for _ in range(30):
-        r = fit_companion([_data(rng, [])],
-                          FitOptions(sep_range=(60, 800), nrefine=3, residual_search=False))
+        d = _data(rng, [])
+        opts = FitOptions(sep_range=(60, 800), nrefine=3, residual_search=False)
+        r = fit_companion([d], opts)
         sig.append(r.best.nsigma)
-    sig = np.array(sig)
-    assert np.mean(sig > 3) <= 0.05, np.round(sig, 2)
+        sig_global.append(r.best.nsigma_global)
+        sig_abs.append(fit_companion([d], replace(opts, v2_scale=False)).best.nsigma)
+    sig_global, sig_abs = np.array(sig_global), np.array(sig_abs)
+    assert np.mean(sig_global > 3) <= 0.05, np.round(sig_global, 2)
+    assert np.mean(sig_abs > 3) <= 0.05, np.round(sig_abs, 2)
+    assert np.all(np.array(sig) >= sig_global - 1e-9)
 
 
 def _alias_offsets(wave):
@@ -114,7 +126,42 @@ def test_oi_corr_is_used_when_present():
     o = FitOptions(box=box, step=10.0, nrefine=1, residual_search=False)
     r1, r2 = fit_companion([d1], o), fit_companion([d2], o)
     assert r1.best.chi2 == pytest.approx(r2.best.chi2, rel=1e-6)
-    assert r1.ndof == r2.ndof == 36
+    assert r1.ndof == r2.ndof == 36 - 1  # less the profiled V2 scale
+
+
+def test_v2_calibration_scale_is_profiled_exactly():
+    """A common V2 calibration factor (transfer-function drift) changes nothing with the
+    profiled scale; without it the fit sees it; the profiled chi2 is the minimum over the
+    factor of the plain chi2."""
+    from scipy.optimize import minimize_scalar
+
+    from ami3.modelling import make_terms
+
+    d = _data(np.random.default_rng(16), _truth())
+    off = replace(d, v2=d.v2 * 1.02, v2_err=d.v2_err * 1.02)
+    dra, ddec = sep_pa_to_radec(SEP, PA)
+    o = FitOptions(box=(dra - 40, dra + 40, ddec - 40, ddec + 40), step=10.0, nrefine=1,
+                   residual_search=False)
+    r1, r2 = fit_companion([d], o), fit_companion([off], o)
+    assert r2.best.chi2 == pytest.approx(r1.best.chi2, rel=1e-6)
+    assert r2.best.flux_ratio == pytest.approx(r1.best.flux_ratio, rel=1e-5)
+    assert r2.best.dmag_err == pytest.approx(r1.best.dmag_err, rel=1e-5)
+    r3 = fit_companion([off], replace(o, v2_scale=False))
+    assert r3.best.chi2 > r2.best.chi2 + 100  # 2 % of V2 with errors ~0.4 %
+    (t1,), (t0,) = make_terms([off]), make_terms([off], v2_scale=False)
+    b = r2.best
+    vis = t1.model.scene(t1.base, np.array([b.dra_mas]), np.array([b.ddec_mas]),
+                         np.array([b.flux_ratio[0]]))
+    v2m, cpm = t1.model.split(vis)
+
+    def plain(s: float) -> float:
+        return float(np.sum(t0.whitener.whiten(t0.residual(s * v2m, cpm)) ** 2))
+
+    best = minimize_scalar(plain, bounds=(0.9, 1.1), method="bounded",
+                           options={"xatol": 1e-10})
+    assert float(np.sum(t1.whitened(vis) ** 2)) == pytest.approx(best.fun, rel=1e-8)
+    assert float(np.ravel(t1.profiled(vis).scale)[0]) == pytest.approx(best.x, abs=1e-7)
+    assert t1.ndof == t0.ndof - 1
 
 
 def test_second_companion_found_by_residual_search():

@@ -21,8 +21,9 @@ from typing import Any
 
 EXPOSURE_STEPS = ("badpix", "crop", "extract", "clip")
 GROUP_STEPS = ("calibrate", "fit")
-#: Imported once by the local engine's fork server, so workers start without re-importing.
-PRELOAD = ("ami3.pipeline",)
+#: Imported once by the local engine's fork server, so workers start without re-importing
+#: (scipy.special: imported by the clip step's first call).
+PRELOAD = ("ami3.pipeline", "scipy.special")
 
 
 @dataclass(frozen=True)

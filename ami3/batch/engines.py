@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -72,7 +73,8 @@ def _preload(adapter: str) -> list[str]:
     """Modules the fork server imports once for all workers (the adapter's PRELOAD)."""
     from ami3.batch.tasks import load_adapter
 
-    return ["ami3.batch.tasks", adapter, *getattr(load_adapter(adapter), "PRELOAD", ())]
+    return ["ami3.batch.tasks", "threadpoolctl", adapter,
+            *getattr(load_adapter(adapter), "PRELOAD", ())]
 
 
 class Engine:
@@ -112,9 +114,17 @@ class Engine:
 
 
 class ProcessEngine(Engine):
-    """``jobs`` local worker processes (forkserver, or spawn; never fork)."""
+    """``jobs`` local worker processes (forkserver, or spawn; never fork).
+
+    While the workers start (the fork server imports the pipeline's modules, seconds of
+    CPU), this process, which has them imported already, runs tasks itself, so that no
+    core idles; once every worker has built its pipeline, the workers run the rest.
+    """
 
     pool: ProcessPoolExecutor | None = None
+    _warmups: list = []
+    _starter: threading.Thread | None = None
+    _ready: threading.Event | None = None
 
     def _pool(self) -> ProcessPoolExecutor:
         if self.pool is None:
@@ -131,19 +141,43 @@ class ProcessEngine(Engine):
             self.pool = ProcessPoolExecutor(max_workers=self.spec.jobs, mp_context=context,
                                             initializer=_init_worker,
                                             initargs=(self.ctx.threads,))
+            self._warmups, self._starter = [], None
         return self.pool
 
     def start(self) -> None:
         """Start the fork server and the workers (each builds its pipeline) without waiting,
-        so that they get ready while this process plans the run."""
+        so that they get ready while this process plans the run (and runs tasks).
+
+        Starting blocks until the fork server has imported the pipeline's modules, so a
+        thread does it; this process submits nothing before that thread is done."""
+        if self._starter is not None:
+            return
         pool = self._pool()
-        for _ in range(self.spec.jobs):
-            pool.submit(warm_up, self.ctx)
+        ready = self._ready = threading.Event()
+
+        def submit_warm_ups() -> None:
+            try:
+                self._warmups = [pool.submit(warm_up, self.ctx) for _ in range(self.spec.jobs)]
+            except Exception as exc:  # noqa: BLE001 - tasks submitted later report it
+                log.debug("starting the workers failed: %s", exc)
+            finally:
+                ready.set()
+
+        self._starter = threading.Thread(target=submit_warm_ups, name="ami3-start-workers",
+                                         daemon=True)
+        self._starter.start()
+
+    def _starting(self) -> bool:
+        """True while some worker has not built its pipeline yet."""
+        return not self._ready.is_set() or any(not f.done() for f in self._warmups)
 
     def close(self) -> None:
+        if self._starter is not None:
+            self._starter.join()
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.pool = None
+        self._warmups, self._starter = [], None
         clear_product_cache()
         for var, value in getattr(self, "_saved_env", {}).items():
             if value is None:
@@ -155,11 +189,23 @@ class ProcessEngine(Engine):
     def run(self, tasks: Sequence, progress: Progress | None = None) -> list[TaskResult]:
         if not tasks:
             return []
-        pool = self._pool()
-        futures = {pool.submit(execute, task, self.ctx): i for i, task in enumerate(tasks)}
+        self.start()
+        pool = self.pool
+        todo = list(range(len(tasks)))[::-1]  # popped from the end: task order
+        futures: dict = {}
         results: dict[int, TaskResult] = {}
-        for future in as_completed(futures):
-            i = futures[future]
+
+        def submit() -> None:
+            i = todo.pop()
+            try:
+                futures[pool.submit(execute, tasks[i], self.ctx)] = i
+            except BrokenProcessPool:
+                results[i] = _failed(tasks[i], "a worker process died (killed or out of memory)")
+                if progress:
+                    progress(results[i])
+
+        def collect(future) -> None:
+            i = futures.pop(future)
             try:
                 results[i] = future.result()
             except BrokenProcessPool:
@@ -168,6 +214,23 @@ class ProcessEngine(Engine):
                 results[i] = _failed(tasks[i], f"worker error {type(exc).__name__}: {exc}")
             if progress:
                 progress(results[i])
+
+        while todo and self._starting():
+            while self._ready.is_set() and todo and len(futures) < self.spec.jobs:
+                submit()  # queued for the workers, which take them once ready
+            if todo:
+                i = todo.pop()
+                self._remember_threads()
+                results[i] = execute(tasks[i], self.ctx)
+                if progress:
+                    progress(results[i])
+            for future in [f for f in futures if f.done()]:
+                collect(future)
+        self._starter.join()
+        while todo:
+            submit()
+        for future in as_completed(list(futures)):
+            collect(future)
         if any(r.error and "worker process died" in r.error for r in results.values()):
             self.close()  # a broken pool cannot take more work; the next phase starts anew
         return [results[i] for i in range(len(tasks))]

@@ -33,6 +33,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--search-box", nargs=4, type=float, default=None,
                    metavar=("DRA1", "DRA2", "DDEC1", "DDEC2"),
                    help="search box in mas (overrides --sep-range)")
+    p.add_argument("--v2-scale", choices=("auto", "on", "off"), default="auto",
+                   help="fit a free V2 calibration factor per file (auto: on where the "
+                        "primary is unresolved, i.e. aperture masking)")
     from ami3.cli import add_verbose
 
     add_verbose(p)
@@ -47,6 +50,7 @@ def _observables(text: str) -> frozenset[str]:
 
 def run(args: argparse.Namespace) -> int:
     from ami3.modelling import FitOptions, fit_companion, load_fitdata
+    from ami3.modelling.fit import V2_SCALE_CHOICES
     from ami3.modelling.products import write_products
     from ami3.stpipe import product_stem
 
@@ -59,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     opts = FitOptions(observables=obs, sep_range=tuple(args.sep_range) if args.sep_range
                       else None, step=args.step,
                       box=tuple(args.search_box) if args.search_box else None,
-                      mcmc=args.mcmc, limits=args.limits)
+                      mcmc=args.mcmc, limits=args.limits,
+                      v2_scale=V2_SCALE_CHOICES[args.v2_scale])
     result = fit_companion(datas, opts)
     stem = args.name or product_stem(args.files[0])
     paths = write_products(result, Path(args.output_dir), stem)

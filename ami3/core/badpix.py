@@ -138,7 +138,7 @@ def bad_pixel_mask(sci: np.ndarray, dq: np.ndarray | None, bits: int = int(AMI_B
     """Bad pixels (nints, ny, nx) bool: ``dq & bits`` set, or SCI not finite."""
     bad = ~np.isfinite(sci)
     if dq is not None:
-        bad |= (np.asarray(dq).astype(np.uint32) & np.uint32(bits)) != 0
+        bad |= (np.asarray(dq, np.uint32) & np.uint32(bits)) != 0
     return bad
 
 
@@ -585,6 +585,66 @@ def _noise_weights(region: NullRegion, sigma: np.ndarray, edge: int,
                          torch.as_tensor(searched.ravel(), **kw))
 
 
+class BadPixCorrector:
+    """:func:`correct_bad_pixels` one block of integrations at a time, in order.
+
+    The blocks must be the exposure's consecutive ``options.chunk``-integration chunks
+    (the last may be shorter): the detection threshold is set by the first and kept for
+    the others, exactly as :func:`correct_bad_pixels` does over the whole cube. After the
+    last block ``n_iter`` and ``noise_scale`` describe the whole exposure.
+    """
+
+    def __init__(self, region: NullRegion, sigma: np.ndarray,
+                 options: BadPixOptions = BadPixOptions(), *,
+                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> None:
+        if region.fraction < MIN_NULL_FRACTION:
+            log.warning("the Fourier null region is only %.0f %% of the plane (undersampled "
+                        "band?): corrected pixel values are poorly constrained",
+                        100 * region.fraction)
+        if np.shape(sigma) != region.shape:
+            raise ValueError(f"sigma must be {region.shape}, got {np.shape(sigma)}")
+        self.region, self.options, self.device, self.dtype = region, options, device, dtype
+        self.proj = _projector(region, str(device), dtype)
+        self.noise = _noise_weights(region, sigma, options.edge, device, dtype)
+        self.threshold: float | None = None
+        self.n_iter = 0
+        self.done = 0  # integrations corrected so far
+
+    @property
+    def noise_scale(self) -> float:
+        return 1.0 if self.threshold is None else self.threshold / self.options.n_sigma
+
+    def __call__(self, images: np.ndarray, bad: np.ndarray) -> BadPixResult:
+        """Correct the next block ``images`` (m, ny, nx) with known-bad mask ``bad``."""
+        images = np.asarray(images)
+        if images.ndim != 3 or images.shape[1:] != self.region.shape:
+            raise ValueError(f"images must be (nints, {self.region.shape[0]}, "
+                             f"{self.region.shape[1]}), got {images.shape}; build the "
+                             "NullRegion for the window shape")
+        if len(images) > self.options.chunk:
+            raise ValueError(f"a block holds at most options.chunk = {self.options.chunk} "
+                             f"integrations, got {len(images)}")
+        bad_known = np.broadcast_to(np.asarray(bad, bool), images.shape)
+        flagged = np.isfinite(images, out=np.empty(images.shape, bool))
+        np.logical_not(flagged, out=flagged)
+        flagged |= bad_known
+        out = np.array(images, dtype=np.float32)
+        new = np.zeros(images.shape, bool)
+        inflation = np.ones(images.shape, np.float32)
+        state = _State(images, out, inflation, flagged, self.region, self.device, self.dtype)
+        n_iter, self.threshold = _correct_chunk(state, new, self.region, self.proj,
+                                                self.noise, self.options, self.threshold)
+        usable = state.finish(images)
+        self.n_iter = max(self.n_iter, n_iter)
+        for i in np.flatnonzero(~usable):
+            log.warning("integration %d: bad-pixel correction impossible: %s",
+                        self.done + i, state.reasons[i])
+        self.done += len(images)
+        return BadPixResult(images=out, bad=flagged, new=new, inflation=inflation,
+                            usable=usable, reasons=tuple(state.reasons), n_iter=n_iter,
+                            noise_scale=self.noise_scale)
+
+
 def correct_bad_pixels(images: np.ndarray, bad: np.ndarray, sigma: np.ndarray,
                        region: NullRegion, options: BadPixOptions = BadPixOptions(), *,
                        device: str | torch.device = "cpu",
@@ -603,44 +663,29 @@ def correct_bad_pixels(images: np.ndarray, bad: np.ndarray, sigma: np.ndarray,
 
     Returns
     -------
-    BadPixResult
+    BadPixResult (the chunks of :class:`BadPixCorrector`, joined)
     """
     images = np.asarray(images)
     if images.ndim != 3 or images.shape[1:] != region.shape:
         raise ValueError(f"images must be (nints, {region.shape[0]}, {region.shape[1]}), "
                          f"got {images.shape}; build the NullRegion for the window shape")
-    if region.fraction < MIN_NULL_FRACTION:
-        log.warning("the Fourier null region is only %.0f %% of the plane (undersampled "
-                    "band?): corrected pixel values are poorly constrained",
-                    100 * region.fraction)
     bad_known = np.broadcast_to(np.asarray(bad, bool), images.shape)
-    if np.shape(sigma) != region.shape:
-        raise ValueError(f"sigma must be {region.shape}, got {np.shape(sigma)}")
-    proj = _projector(region, str(device), dtype)
-    noise = _noise_weights(region, sigma, options.edge, device, dtype)
-    bad = np.isfinite(images, out=np.empty(images.shape, bool))
-    np.logical_not(bad, out=bad)
-    bad |= bad_known
-    out = np.array(images, dtype=np.float32)
-    new = np.zeros(images.shape, bool)
-    inflation = np.ones(images.shape, np.float32)
-    usable, reasons, n_iter, threshold = [], [], 0, None
-    for start in range(0, images.shape[0], options.chunk):
-        part = slice(start, start + options.chunk)
-        state = _State(images[part], out[part], inflation[part], bad[part], region,
-                       device, dtype)
-        chunk_iter, threshold = _correct_chunk(state, new[part], region, proj, noise,
-                                               options, threshold)
-        usable.append(state.finish(images[part]))
-        reasons += state.reasons
-        n_iter = max(n_iter, chunk_iter)
-    result = BadPixResult(images=out, bad=bad, new=new, inflation=inflation,
-                          usable=np.concatenate(usable) if usable else np.ones(0, bool),
-                          reasons=tuple(reasons), n_iter=n_iter,
-                          noise_scale=1.0 if threshold is None else threshold / options.n_sigma)
-    for i in np.flatnonzero(~result.usable):
-        log.warning("integration %d: bad-pixel correction impossible: %s", i, result.reasons[i])
-    return result
+    corrector = BadPixCorrector(region, sigma, options, device=device, dtype=dtype)
+    parts = [corrector(images[lo:lo + options.chunk], bad_known[lo:lo + options.chunk])
+             for lo in range(0, images.shape[0], options.chunk)]
+    if not parts:
+        empty = np.zeros(images.shape, bool)
+        return BadPixResult(images=np.array(images, np.float32), bad=empty, new=empty,
+                            inflation=np.ones(images.shape, np.float32),
+                            usable=np.ones(0, bool), reasons=(), n_iter=0, noise_scale=1.0)
+    return BadPixResult(
+        images=np.concatenate([p.images for p in parts]),
+        bad=np.concatenate([p.bad for p in parts]),
+        new=np.concatenate([p.new for p in parts]),
+        inflation=np.concatenate([p.inflation for p in parts]),
+        usable=np.concatenate([p.usable for p in parts]),
+        reasons=tuple(r for p in parts for r in p.reasons),
+        n_iter=corrector.n_iter, noise_scale=corrector.noise_scale)
 
 
 def _correct_chunk(state: _State, new_out: np.ndarray, region: NullRegion, proj: ZProjector,

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ami3.core.robust import nanmedian0
+from ami3.core.cubes import bands, chunks, columns, nanmedian_frame, nonfinite_count
 from ami3.errors import ProcessingError
 from ami3.instrument import PIXEL_SCALE_MAS, get_filter
 
@@ -94,6 +94,68 @@ class CutPlan:
         return self.size // 2
 
 
+@dataclass
+class FillPlan:
+    """How :func:`fill_nonfinite` fills a cube, known before any block of it is filled.
+
+    dtype : of the filled data (float32 for float32 input, else float64)
+    count : (ny, nx) int, integrations in which each pixel is not finite; None when every
+        value is finite (nothing to fill, the data pass as they are)
+    value : (ny * nx,) float64, the median frame where defined, else 0 (median fill); None
+        when only pixels bad in every integration exist (they become 0)
+    scale : (nints,) float64, each integration's flux over the median frame's
+    """
+
+    dtype: np.dtype
+    count: np.ndarray | None
+    value: np.ndarray | None = None
+    scale: np.ndarray | None = None
+
+    def apply(self, block: np.ndarray, rows: slice, pixels: slice = slice(None)
+              ) -> np.ndarray:
+        """Filled copy (``dtype``) of ``block``, the integrations ``rows`` of the cube:
+        whole frames (m, ny, nx), or pixels ``pixels`` of the flattened frames (m, w)."""
+        bad = ~np.isfinite(block)
+        data = np.array(block, dtype=self.dtype)
+        if self.value is None:
+            data[bad] = 0.0
+            return data
+        flat = data.reshape(len(data), -1)
+        ii, jj = np.nonzero(bad.reshape(len(data), -1))
+        flat[ii, jj] = self.value[pixels][jj] * self.scale[rows][ii]
+        return data
+
+
+def plan_fill(images, chunk: int = 256) -> FillPlan:
+    """The :class:`FillPlan` of a cube (array or file-backed), block by block.
+
+    A pixel bad in some integrations takes the per-pixel median over integrations scaled
+    to that integration's flux; a pixel bad in every integration becomes 0.
+    """
+    dtype = np.dtype(np.float32 if np.dtype(images.dtype) == np.float32 else np.float64)
+    count = nonfinite_count(images, chunk)
+    n = images.shape[0]
+    if count is None or not ((count > 0) & (count < n)).any():
+        return FillPlan(dtype, count)
+
+    def nan_bad(b: np.ndarray) -> np.ndarray:
+        out = np.array(b, dtype=dtype)
+        out[~np.isfinite(b)] = np.nan
+        return out
+
+    median = nanmedian_frame(images, nan_bad)
+    good = np.isfinite(median)
+    flux = np.empty(n)
+    for sl in chunks(n, chunk):
+        block = np.asarray(images[sl])
+        data = np.array(block, dtype=dtype)
+        data[~np.isfinite(block)] = 0.0  # every pixel of a ~good column is bad
+        flux[sl] = data.sum(axis=(1, 2), dtype=np.float64)
+    ref = float(np.sum(median[good]))
+    scale = flux / ref if ref > 0 else np.ones(n)
+    return FillPlan(dtype, count, np.where(good, median, 0.0).ravel(), scale)
+
+
 def fill_nonfinite(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Replace NaN/inf pixels for centring: the median frame's value, scaled, else zero.
 
@@ -101,28 +163,29 @@ def fill_nonfinite(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     of the filled pixels, or None when every pixel is finite: then the array is the input
     itself, else a copy, float32 for float32 input, else float64). A pixel bad in one
     integration takes the per-pixel median over integrations scaled to that integration's
-    flux; a pixel bad in every integration becomes 0.
+    flux; a pixel bad in every integration becomes 0 (see :class:`FillPlan`).
     """
     finite = np.isfinite(images)
     if finite.all():
         return images, None
-    bad = ~finite
-    del finite
-    dtype = np.float32 if np.asarray(images).dtype == np.float32 else np.float64
-    data = np.array(images, dtype=dtype)
-    if not (bad.any(axis=0) & ~bad.all(axis=0)).any():
-        data[bad] = 0.0  # only pixels bad in every integration (e.g. reference rows)
-        return data, bad
-    data[bad] = np.nan
-    median = nanmedian0(data)
-    good = np.isfinite(median)
-    data[bad] = 0.0  # every pixel of a ~good column is bad: sums are over good pixels
-    flux = data.sum(axis=(1, 2), dtype=np.float64)
-    ref = float(np.sum(median[good]))
-    scale = flux / ref if ref > 0 else np.ones(len(data))
-    ii, yy, xx = np.nonzero(bad)
-    data[ii, yy, xx] = np.where(good, median, 0.0)[yy, xx] * scale[ii]
-    return data, bad
+    return plan_fill(images, len(images)).apply(images, slice(None)), ~finite
+
+
+def mirror_frame(frame: np.ndarray, filled: np.ndarray, x: float, y: float,
+                 radius: float) -> np.ndarray | None:
+    """``frame`` (ny, nx) as float64 with its ``filled`` pixels within ``radius`` of (x, y)
+    re-filled by point reflection through (x, y) (cubic spline); None when there are none."""
+    from scipy.ndimage import map_coordinates
+
+    yy, xx = np.nonzero(filled)
+    near = np.hypot(xx - x, yy - y) < radius
+    yy, xx = yy[near], xx[near]
+    if not len(yy):
+        return None
+    out = np.array(frame, dtype=np.float64)
+    coords = np.stack([2 * y - yy, 2 * x - xx])
+    out[yy, xx] = map_coordinates(out, coords, order=3, mode="nearest")
+    return out
 
 
 def mirror_fill(images: np.ndarray, filled: np.ndarray, x: np.ndarray, y: np.ndarray,
@@ -135,17 +198,81 @@ def mirror_fill(images: np.ndarray, filled: np.ndarray, x: np.ndarray, y: np.nda
     An unaberrated PSF is centrosymmetric, so the reflected value (cubic-spline
     interpolated) is a far better guess than the median frame or zero.
     """
-    from scipy.ndimage import map_coordinates
-
     out = np.array(images, dtype=np.float64)
     for i in np.unique(np.nonzero(filled)[0]):
-        yy, xx = np.nonzero(filled[i])
-        near = np.hypot(xx - x[i], yy - y[i]) < radius
-        yy, xx = yy[near], xx[near]
-        if len(yy):
-            coords = np.stack([2 * y[i] - yy, 2 * x[i] - xx])
-            out[i, yy, xx] = map_coordinates(out[i], coords, order=3, mode="nearest")
+        frame = mirror_frame(out[i], filled[i], x[i], y[i], radius)
+        if frame is not None:
+            out[i] = frame
     return out
+
+
+class FilledCube:
+    """The float32 images centring measures: a cube filled by a :class:`FillPlan`, and
+    optionally mirror-filled (``mirror`` = (x, y, radius), (nints,) centres), read by
+    blocks of integrations or by bands of pixels. Mirror-filled frames are kept (up to
+    ``keep`` of them) or recomputed when needed."""
+
+    def __init__(self, images, fill: FillPlan, chunk: int,
+                 mirror: tuple[np.ndarray, np.ndarray, float] | None = None,
+                 keep: int = 256) -> None:
+        self.images, self.fill, self.shape = images, fill, tuple(images.shape)
+        self.mirror, self.frames, self.affected = mirror, {}, np.zeros(0, int)
+        if mirror is not None and fill.count is not None:
+            found = []
+            for sl in chunks(self.shape[0], chunk):
+                block = np.asarray(images[sl])
+                bad = ~np.isfinite(block)
+                for k in np.flatnonzero(bad.any(axis=(1, 2))):
+                    frame = self._mirrored(block[k:k + 1], bad[k], sl.start + k)
+                    if frame is not None:
+                        found.append(sl.start + k)
+                        if len(self.frames) < keep:
+                            self.frames[sl.start + k] = frame
+            self.affected = np.array(found, dtype=int)
+
+    def _mirrored(self, raw: np.ndarray, bad: np.ndarray, i: int) -> np.ndarray | None:
+        x, y, radius = self.mirror
+        frame = mirror_frame(self.fill.apply(raw, slice(i, i + 1))[0], bad, x[i], y[i], radius)
+        return None if frame is None else frame.astype(np.float32)
+
+    def _frame(self, i: int) -> np.ndarray:
+        if i in self.frames:
+            return self.frames[i]
+        raw = np.asarray(self.images[i:i + 1])
+        return self._mirrored(raw, ~np.isfinite(raw[0]), i)
+
+    def block(self, sl: slice) -> np.ndarray:
+        """Integrations ``sl``, (m, ny, nx) float32."""
+        raw = np.asarray(self.images[sl])
+        data = raw if self.fill.count is None else self.fill.apply(raw, sl)
+        data = np.ascontiguousarray(data, dtype=np.float32)
+        for i in self.affected[(self.affected >= sl.start) & (self.affected < sl.stop)]:
+            data[i - sl.start] = self._frame(int(i))
+        return data
+
+    def band(self, p0: int, p1: int, source=None) -> np.ndarray:
+        """Pixels p0:p1 of every flattened frame, (nints, p1 - p0) float32 (read from
+        ``source``, a band-major copy of the images, when given)."""
+        raw = columns(self.images if source is None else source, p0, p1)
+        data = raw if self.fill.count is None else self.fill.apply(raw, slice(None),
+                                                                   slice(p0, p1))
+        data = np.ascontiguousarray(data, dtype=np.float32)
+        for i in self.affected:
+            data[i] = self._frame(int(i)).reshape(-1)[p0:p1]
+        return data
+
+    def mean(self) -> torch.Tensor:
+        """Mean frame (1, ny, nx) float32, band by band (bit-identical to the whole)."""
+        todo = list(bands(self.shape, 12))
+        many = len(todo) > 1 and hasattr(self.images, "band_major")
+        source = self.images.band_major(todo) if many else None
+        try:
+            parts = [torch.from_numpy(self.band(p0, p1, source)).mean(dim=0)
+                     for p0, p1 in todo]
+        finally:
+            if source is not None:
+                source.close()
+        return torch.cat(parts).reshape((1,) + self.shape[1:])
 
 
 def coarse_centre(images: np.ndarray, smooth_px: float = 3.0) -> tuple[float, float]:
@@ -251,11 +378,11 @@ def _newton(img: torch.Tensor, start: tuple[float, float], freqs: torch.Tensor, 
     return cx, cy, resp, step
 
 
-def _warn_filled(filled: np.ndarray | None, cx: float, cy: float, radius: float) -> int:
-    """Log the filled pixels; return how many lie within ``radius`` of the centre."""
-    if filled is None:
+def _warn_filled(count: np.ndarray | None, cx: float, cy: float, radius: float) -> int:
+    """Log the filled pixels (``count``: (ny, nx) filled integrations per pixel, or None);
+    return how many lie within ``radius`` of the centre."""
+    if count is None:
         return 0
-    count = filled.sum(axis=0)
     yy, xx = np.nonzero(count)
     near = np.hypot(xx - cx, yy - cy) < radius
     n_near = int(count[yy[near], xx[near]].sum())
@@ -265,24 +392,28 @@ def _warn_filled(filled: np.ndarray | None, cx: float, cy: float, radius: float)
     return n_near
 
 
-def find_centres(images: np.ndarray | torch.Tensor, *, filter_name: str,
+def find_centres(images, *, filter_name: str,
                  pixel_scale_mas: tuple[float, float] = PIXEL_SCALE_MAS,
                  method: str = "fourier", window_sigma: float | None = None,
                  n_iter: int = 4, start: tuple[float, float] | None = None,
-                 refine_px: float = 0.1, threads: int | None = 1) -> Centres:
+                 refine_px: float = 0.1, threads: int | None = 1,
+                 chunk: int = 256) -> Centres:
     """PSF centre of every integration, pixels, to ~1e-3 pixel on a point source.
 
     The window is first converged (Newton, ``n_iter`` steps) on the mean frame; every
-    integration is then measured through that one window (a single matrix product) and
-    its raw offset mapped back with the window's response; integrations found farther
-    than ``refine_px`` from the mean centre are re-measured with their own windows
-    (up to ``n_iter`` passes). Filled pixels near the star are re-filled by point
-    reflection through the first centres (``mirror_fill``) and everything measured again.
+    integration is then measured through that one window (a matrix product per block of
+    ``chunk`` integrations) and its raw offset mapped back with the window's response;
+    integrations found farther than ``refine_px`` from the mean centre are re-measured
+    with their own windows (up to ``n_iter`` passes). Filled pixels near the star are
+    re-filled by point reflection through the first centres (``mirror_fill``) and
+    everything measured again. Memory is flat in NINTS for a file-backed cube: the
+    whole-exposure frames (median, mean) are computed band by band, exactly.
 
     Parameters
     ----------
-    images : (nints, ny, nx) float array or tensor, any flux unit; NaN/inf pixels are
-        filled (``fill_nonfinite``, then ``mirror_fill``), with a warning when near the star
+    images : (nints, ny, nx) float array or tensor, or a file-backed cube
+        (``ami3.core.cubes``), any flux unit; NaN/inf pixels are filled
+        (``fill_nonfinite``, then ``mirror_fill``), with a warning when near the star
     filter_name : NIRISS filter (sets the window and the frequencies of the fit)
     pixel_scale_mas : (x, y) mas/pixel
     method : ``"fourier"`` (phase slope, default) or ``"centroid"``
@@ -292,32 +423,34 @@ def find_centres(images: np.ndarray | torch.Tensor, *, filter_name: str,
     refine_px : offset from the mean centre beyond which an integration is re-measured
     threads : torch CPU threads while measuring (None: torch's setting); one is cheapest
         on small or shared machines
+    chunk : integrations measured together (the results depend on it only in the last
+        bits of float32 matrix products)
     """
     from ami3.core.observables import torch_threads
 
     with torch_threads(threads):
         return _find_centres(images, filter_name, pixel_scale_mas, method, window_sigma,
-                             n_iter, start, refine_px)
+                             n_iter, start, refine_px, max(int(chunk), 1))
 
 
 def _find_centres(images, filter_name: str, pixel_scale_mas: tuple[float, float], method: str,
                   window_sigma: float | None, n_iter: int, start: tuple[float, float] | None,
-                  refine_px: float) -> Centres:
+                  refine_px: float, chunk: int) -> Centres:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     arr = images.detach().cpu().numpy() if isinstance(images, torch.Tensor) else images
     if np.ndim(arr) != 3:
         raise ValueError(f"images must be (nints, ny, nx), got shape {np.shape(arr)}")
-    data, filled = fill_nonfinite(arr)
+    fill = plan_fill(arr, chunk)
     sigma = window_sigma or window_sigma_px(filter_name, pixel_scale_mas)
     freqs = torch.from_numpy(slope_frequencies(filter_name, pixel_scale_mas))
-    x, y, converged = _measure(data, start, freqs, sigma, method, n_iter, refine_px)
+    fit = dict(freqs=freqs, sigma=sigma, method=method, n_iter=n_iter, refine_px=refine_px,
+               chunk=chunk)
+    x, y, converged = _measure(FilledCube(arr, fill, chunk), start, **fit)
     x_med, y_med = float(np.nanmedian(x)), float(np.nanmedian(y))
-    if _warn_filled(filled, x_med, y_med, 2 * sigma):
-        data = mirror_fill(data, filled, np.nan_to_num(x, nan=x_med),
-                           np.nan_to_num(y, nan=y_med), 2 * sigma)
-        x, y, converged = _measure(data, (x_med, y_med), freqs, sigma, method, n_iter,
-                                   refine_px)
+    if _warn_filled(fill.count, x_med, y_med, 2 * sigma):
+        mirror = (np.nan_to_num(x, nan=x_med), np.nan_to_num(y, nan=y_med), 2 * sigma)
+        x, y, converged = _measure(FilledCube(arr, fill, chunk, mirror), (x_med, y_med), **fit)
     failed = ~(np.isfinite(x) & np.isfinite(y))
     if failed.all():
         raise ValueError("no PSF found (every centre is undefined: empty or flat frames?)")
@@ -326,22 +459,31 @@ def _find_centres(images, filter_name: str, pixel_scale_mas: tuple[float, float]
                     "median centre for them", int(failed.sum()))
         x[failed], y[failed] = np.median(x[~failed]), np.median(y[~failed])
         converged = converged & ~failed
-    n_filled = 0 if filled is None else int(filled.sum())
+    n_filled = 0 if fill.count is None else int(fill.count.sum())
     return Centres(x=x, y=y, method=method, n_filled=n_filled, converged=converged)
 
 
-def _measure(data: np.ndarray, start: tuple[float, float] | None, freqs: torch.Tensor,
-             sigma: float, method: str, n_iter: int,
-             refine_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centres (x, y) and convergence flags (nints,) of finite images (nints, ny, nx)."""
-    img = torch.from_numpy(np.ascontiguousarray(data, dtype=np.float32))
-    mean = img.mean(dim=0, keepdim=True)
+def _measure(data: FilledCube, start: tuple[float, float] | None, *, freqs: torch.Tensor,
+             sigma: float, method: str, n_iter: int, refine_px: float,
+             chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centres (x, y) and convergence flags (nints,) of the filled images."""
+    mean = data.mean()
     x_start, y_start = start if start is not None else coarse_centre(mean.numpy())
     cx, cy, resp, step = _newton(mean, (x_start, y_start), freqs, sigma, method, n_iter)
     inv = torch.linalg.inv(resp).T
+    out = [_measure_block(torch.from_numpy(data.block(sl)), cx, cy, inv, step < 1e-3, freqs,
+                          sigma, method, n_iter, refine_px)
+           for sl in chunks(data.shape[0], chunk)]
+    return tuple(np.concatenate([o[k] for o in out]) for k in range(3))
+
+
+def _measure_block(img: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor, inv: torch.Tensor,
+                   settled: bool, freqs: torch.Tensor, sigma: float, method: str, n_iter: int,
+                   refine_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centres of a block of images (m, ny, nx) through the mean frame's window (cx, cy)."""
     d = _raw_estimate(img, cx, cy, freqs, sigma, method) @ inv
     x, y = cx + d[:, 0], cy + d[:, 1]
-    converged = torch.full(x.shape, step < 1e-3)
+    converged = torch.full(x.shape, settled)
     idx = torch.nonzero(torch.hypot(d[:, 0], d[:, 1]) > refine_px)[:, 0]
     for _ in range(n_iter if len(idx) else 0):
         d = _raw_estimate(img[idx], x[idx], y[idx], freqs, sigma, method) @ inv

@@ -247,7 +247,7 @@ def clip_offsets(dx: np.ndarray, dy: np.ndarray, ok: np.ndarray, threshold: floa
     those sigmas, mapped to the Gaussian-equivalent tail of a Rayleigh distance judged
     against an estimated sigma (an F(2, 2(m - 1)) statistic).
     """
-    from scipy.stats import f as fdist
+    from scipy.special import fdtrc  # F(2, d) survival function (= scipy.stats.f.sf)
 
     dx, dy = np.asarray(dx, float), np.asarray(dy, float)
     use = ok.copy()
@@ -261,7 +261,7 @@ def clip_offsets(dx: np.ndarray, dy: np.ndarray, ok: np.ndarray, threshold: floa
             others = (np.sum(d[use] ** 2) - use * d ** 2) / np.maximum(m - use, 1)
             sigma, dof = np.sqrt(others / 2), m - 1.0
         ratio = (d / np.maximum(np.maximum(sigma, floor_px), 1e-300)) ** 2 / 2
-        tail = fdist.sf(ratio, 2, 2 * max(dof, 1.0))
+        tail = fdtrc(2, 2 * max(dof, 1.0), ratio)
         z = np.sqrt(2 * np.log(1 / np.clip(tail, 1e-300, 1.0)))  # Rayleigh-equivalent
         new_use = ok & (z <= threshold)
         if np.array_equal(new_use, use) or new_use.sum() < 3:

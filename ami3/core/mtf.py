@@ -3,7 +3,10 @@
 The optical transfer function is the autocorrelation of the pupil evaluated at the
 pupil-plane lag ``lambda * f``. We draw the detector-frame pupil (point-reflected holes,
 ``ami3.instrument.detector_hole_centres``) on a fine metric grid, autocorrelate it by FFT
-once, and interpolate at the lags of each detector Fourier pixel, averaging over the band.
+once, and interpolate at the lags of each detector Fourier pixel, averaging over the band
+(good to ~1e-3: enough for supports and weights). ``hexagon_transform`` and
+``hexagon_autocorrelation`` are the exact single-hole field transform and overlap, for
+models that must be right to ~1e-6 (the extraction's point-source transfer).
 
 Fourier-grid convention (numpy ``fft2`` order): for an image of shape (ny, nx) with pixel
 scales (sx, sy) rad/pixel, Fourier pixel (ky, kx) is the spatial frequency
@@ -32,6 +35,65 @@ def hexagon_vertices(centre: tuple[float, float], flat_to_flat: float) -> np.nda
     r = flat_to_flat / np.sqrt(3.0)  # centre-to-vertex
     ang = np.deg2rad(np.arange(6) * 60.0)
     return np.stack([centre[0] + r * np.cos(ang), centre[1] + r * np.sin(ang)], axis=1)
+
+
+def hexagon_transform(ux: np.ndarray, uy: np.ndarray, flat_to_flat: float,
+                      rotation_deg: float = 0.0) -> np.ndarray:
+    """Exact Fourier transform (m^2) of a centred hexagonal hole (flat sides top and bottom).
+
+    int_hex exp(-2 pi i (ux sx + uy sy)) d^2 s at pupil frequencies ``ux``, ``uy``
+    (cycles/m, broadcast together); real because the hexagon is centrally symmetric. By
+    the divergence theorem, with opposite edges paired: (4 / q^2) sum_j (q x e_j)
+    sinc(q . e_j) sin(q . m_j) over three edges (half-edge vectors e_j, mid-points m_j),
+    q = 2 pi u; the q -> 0 limit uses the second moment of the hexagon.
+    """
+    r = flat_to_flat / np.sqrt(3.0)
+    v = hexagon_vertices((0.0, 0.0), flat_to_flat)
+    if rotation_deg:
+        c, s = np.cos(np.deg2rad(rotation_deg)), np.sin(np.deg2rad(rotation_deg))
+        v = v @ np.array([[c, s], [-s, c]])
+    qx = 2.0 * np.pi * np.asarray(ux, dtype=float)
+    qy = 2.0 * np.pi * np.asarray(uy, dtype=float)
+    q2 = qx * qx + qy * qy
+    total = 0.0
+    for j in range(3):  # sines by angle addition: 1-D trig only when ux, uy span a grid
+        e, m = 0.5 * (v[j + 1] - v[j]), 0.5 * (v[j + 1] + v[j])
+        qe = qx * e[0] + qy * e[1]
+        sin_qe = np.sin(qx * e[0]) * np.cos(qy * e[1]) + np.cos(qx * e[0]) * np.sin(qy * e[1])
+        sin_qm = np.sin(qx * m[0]) * np.cos(qy * m[1]) + np.cos(qx * m[0]) * np.sin(qy * m[1])
+        tiny = np.abs(qe) < 1e-8
+        sinc = np.where(tiny, 1.0 - qe * qe / 6.0, sin_qe / np.where(tiny, 1.0, qe))
+        total = total + (qx * e[1] - qy * e[0]) * sinc * sin_qm
+    area = np.sqrt(3.0) / 2.0 * flat_to_flat**2
+    small = q2 * r * r < 1e-6
+    return np.where(small, area * (1.0 - q2 * 5.0 * r * r / 48.0),
+                    4.0 * total / np.where(small, 1.0, q2))
+
+
+def hexagon_autocorrelation(lx: np.ndarray, ly: np.ndarray, flat_to_flat: float,
+                            rotation_deg: float = 0.0) -> np.ndarray:
+    """Exact overlap of a hexagonal hole with its copy shifted by (lx, ly) m, over its area.
+
+    The hexagon is three strips |n_k . p| <= h (h = flat_to_flat / 2, normals at 90, 30
+    and -30 deg); its intersection with the shifted copy is, up to a translation, the
+    three strips of half-widths h - |n_k . l| / 2. With s = n_30 . p, t = n_-30 . p (so
+    n_90 . p = s - t, Jacobian sqrt(3) / 2) that area is the rectangle |s| <= b, |t| <= c
+    minus its two corners |s - t| > a. Piecewise quadratic, exact to rounding.
+    """
+    lx = np.asarray(lx, dtype=float)
+    ly = np.asarray(ly, dtype=float)
+    h = flat_to_flat / 2.0
+    a, b, c = (h - 0.5 * np.abs(np.cos(t) * lx + np.sin(t) * ly)
+               for t in np.deg2rad(np.array([90.0, 30.0, -30.0]) + rotation_deg))
+    inside = (a > 0) & (b > 0) & (c > 0)
+    a, b, c = (np.maximum(x, 0.0) for x in (a, b, c))
+
+    def ramp(x):  # int_{-inf}^{x} clip(z, 0, 2c) dz
+        return np.where(x <= 0, 0.0, np.where(x <= 2 * c, 0.5 * x * x, 2 * c * (x - c)))
+
+    corner = ramp(b - a + c) - ramp(-b - a + c)  # area of s - t > a inside the rectangle
+    st_area = 4.0 * b * c - 2.0 * corner
+    return np.where(inside, st_area / (0.75 * flat_to_flat**2), 0.0)
 
 
 def draw_pupil(hole_centres: np.ndarray, flat_to_flat: float,

@@ -28,7 +28,13 @@ from functools import lru_cache
 
 import numpy as np
 
-from ami3.core.mtf import MAS, autocorrelation, draw_pupil, nrm_mtf, splodge_mtf
+from ami3.core.mtf import (
+    MAS,
+    hexagon_autocorrelation,
+    hexagon_transform,
+    nrm_mtf,
+    splodge_mtf,
+)
 from ami3.instrument import Mask, baseline_pairs, detector_hole_centres, get_filter
 from ami3.instrument.orientation import cd_matrix
 
@@ -179,31 +185,18 @@ def grid_weights(geom: SplodgeGeometry, method: str) -> tuple[np.ndarray, np.nda
     return index, weight
 
 
-@lru_cache(maxsize=4)
-def _fine_hole_ac(flat_to_flat: float, n: int = 1024) -> tuple[np.ndarray, float]:
-    """Single-hole autocorrelation on a fine grid (2.4 m / n spacing), peak 1; and dx."""
-    dx = 2.4 / n
-    return autocorrelation(draw_pupil(np.zeros((1, 2)), flat_to_flat, n=n, dx=dx)), dx
-
-
 def point_source_otf(geom: SplodgeGeometry, m: int, *, n_wavelengths: int = 11) -> np.ndarray:
     """Band-averaged OTF (m, m), fft2 order, of the NRM at the image's pixel scale.
 
-    The sum of single-hole autocorrelations at zero lag (7 of them) and at +-each
-    baseline, over 7. Same physics as ``ami3.core.mtf.nrm_mtf``, but the hole is drawn on
-    a 2.3 mm grid (mtf's 3 cm pupil grid leaves ~1e-3 errors in the splodge peaks, which
-    would show in point-source closure amplitudes); each term is evaluated only in the box
-    where it is non-zero.
+    The sum of the exact single-hole autocorrelations (``ami3.core.mtf.
+    hexagon_autocorrelation``) at zero lag (7 of them) and at +-each baseline, over 7;
+    each term is evaluated only in the box where it is non-zero. Frequencies beyond the
+    grid's Nyquist are not folded (use :func:`model_point_source` for images).
     """
-    from scipy.ndimage import map_coordinates
-
-    ac, dx = _fine_hole_ac(geom.flat_to_flat)
-    c = ac.shape[0] // 2
     reach = geom.flat_to_flat * 2 / np.sqrt(3.0)  # vertex-to-vertex
     wl, wt = get_filter(geom.filter_name).transmission(n_wavelengths)
-    pairs = np.array(baseline_pairs(len(geom.holes)))
     centres = np.concatenate([[[0.0, 0.0]], geom.baselines, -geom.baselines])
-    mult = np.r_[len(geom.holes), np.ones(2 * len(pairs))]
+    mult = np.r_[len(geom.holes), np.ones(2 * len(geom.baselines))]
     otf = np.zeros((m, m))
     for lk, wk in zip(wl, wt, strict=True):
         lx = np.fft.fftfreq(m) / (geom.pixel_scale[0] * MAS) * lk
@@ -211,29 +204,63 @@ def point_source_otf(geom: SplodgeGeometry, m: int, *, n_wavelengths: int = 11) 
         for (bx, by), k in zip(centres, mult, strict=True):
             ix = np.flatnonzero(np.abs(lx - bx) < reach)
             iy = np.flatnonzero(np.abs(ly - by) < reach)
-            yy, xx = np.meshgrid((ly[iy] - by) / dx + c, (lx[ix] - bx) / dx + c, indexing="ij")
-            vals = map_coordinates(ac, [yy.ravel(), xx.ravel()], order=1, mode="constant")
-            otf[np.ix_(iy, ix)] += wk * k * vals.reshape(yy.shape)
+            otf[np.ix_(iy, ix)] += wk * k * hexagon_autocorrelation(
+                (lx[ix] - bx)[None, :], (ly[iy] - by)[:, None], geom.flat_to_flat,
+                geom.rotation_deg)
     return otf / otf[0, 0]
 
 
-def model_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = 11,
-                       pixel_mtf: bool = True) -> np.ndarray:
-    """Noiseless model PSF (ny, nx), centred on the cut's centre.
+#: Band samples of the model point source: the filter's midpoint rule converges as 1/n^2;
+#: 41 leaves ~3e-5 in |V| and the closure amplitudes (11 would leave ~4e-4).
+MODEL_WAVELENGTHS = 41
+#: Gauss-Legendre nodes per pixel axis for the pixel-box integral: 4 nodes give the
+#: point-source transfer within 1e-7 (F480M) and 8e-7 (F380M) of 6 nodes, at 0.4 s of
+#: CPU per plan instead of 0.95 s (3 nodes: 3e-5 and 1.2e-4).
+_PIXEL_NODES = 4
 
-    Pixel-centre samples of the band-averaged NRM PSF (:func:`point_source_otf` on a 4x
-    larger Fourier grid), times the pixel-box transfer sinc(fx) sinc(fy) when
-    ``pixel_mtf``. Used to normalise each method's response to a point source.
+
+def model_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = MODEL_WAVELENGTHS,
+                       pixel_mtf: bool = True) -> np.ndarray:
+    """Noiseless model PSF (ny, nx), fraction of the light per pixel, no aberrations.
+
+    Centred on the cut's centre ((nx - 1) / 2, (ny - 1) / 2) and evaluated in the image
+    plane from first principles, so nothing wraps round and aliasing (F277W) is kept:
+    the field of each wavelength is the exact hexagon transform
+    (``ami3.core.mtf.hexagon_transform``, hexagons rotated with the mask) times the sum
+    of the holes' phasors; the intensity |E|^2 / (lambda^2 N_holes A_hole) is integrated
+    over each pixel box by Gauss-Legendre quadrature (``pixel_mtf``; else sampled at the
+    pixel centres) and averaged over the filter's ``n_wavelengths`` band samples. Used to
+    normalise each method's response to a point source (cached; a copy is returned).
     """
-    ny, nx = geom.shape
-    m = 4 * max(ny, nx)
-    mtf = point_source_otf(geom, m, n_wavelengths=n_wavelengths)
-    f = np.fft.fftfreq(m)
-    otf = mtf * (np.outer(np.sinc(f), np.sinc(f)) if pixel_mtf else 1.0)
-    # place the centre at ((nx - 1) / 2, (ny - 1) / 2) of the cut: half-pixel for even sizes
-    ox = (nx - 1) / 2.0 - nx // 2
-    oy = (ny - 1) / 2.0 - ny // 2
-    ramp = np.exp(-2j * np.pi * (f[None, :] * ox + f[:, None] * oy))
-    psf = np.fft.fftshift(np.fft.ifft2(otf * ramp).real)
-    c = m // 2
-    return psf[c - ny // 2: c - ny // 2 + ny, c - nx // 2: c - nx // 2 + nx]
+    return _model_psf(tuple(geom.shape), tuple(geom.pixel_scale), geom.filter_name,
+                      float(geom.flat_to_flat), float(geom.rotation_deg),
+                      tuple(map(tuple, np.round(geom.holes, 12))), int(n_wavelengths),
+                      bool(pixel_mtf)).copy()
+
+
+@lru_cache(maxsize=16)
+def _model_psf(shape, pixel_scale, filter_name, flat_to_flat, rotation_deg, holes,
+               n_wavelengths, pixel_mtf) -> np.ndarray:
+    ny, nx = shape
+    t, wq = (np.polynomial.legendre.leggauss(_PIXEL_NODES) if pixel_mtf
+             else (np.zeros(1), np.full(1, 2.0)))
+    t, wq = t / 2.0, wq / 2.0
+    x = ((np.arange(nx) - (nx - 1) / 2.0)[:, None] + t).ravel()
+    y = ((np.arange(ny) - (ny - 1) / 2.0)[:, None] + t).ravel()
+    sx, sy = (p * MAS for p in pixel_scale)
+    h = np.asarray(holes)
+    norm = len(h) * np.sqrt(3.0) / 2.0 * flat_to_flat**2
+    wl, wt = get_filter(filter_name).transmission(n_wavelengths)
+    img = np.zeros((ny, nx))
+    for lk, wk in zip(wl, wt, strict=True):
+        ux, uy = x * sx / lk, y * sy / lk
+        phasors = np.exp(-2j * np.pi * np.outer(uy, h[:, 1])) @ np.exp(
+            -2j * np.pi * np.outer(h[:, 0], ux))
+        field2 = hexagon_transform(ux[None, :], uy[:, None], flat_to_flat, rotation_deg) ** 2
+        inten = field2 * (phasors.real**2 + phasors.imag**2)
+        img += wk / (lk * lk) * np.einsum("iajb,a,b->ij", inten.reshape(ny, len(t), nx, len(t)),
+                                          wq, wq)
+    img *= sx * sy / norm
+    img.setflags(write=False)
+    return img
+

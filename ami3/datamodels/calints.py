@@ -20,7 +20,8 @@ from astropy.io import fits
 from astropy.table import Table
 from astropy.time import Time
 
-from ami3.datamodels.io import atomic_write_hdulist
+from ami3.datamodels.io import atomic_write_hdulist, atomic_write_stream
+from ami3.datamodels.streaming import RawCube, is_lazy
 from ami3.errors import InputDataError
 from ami3.instrument import DQ, NIRISS_V3I_YANG_DEG, NIRISS_VPARITY, PIXEL_SCALE_MAS, aperture_pa
 from ami3.instrument.orientation import pixel_scale_from_cd
@@ -74,6 +75,9 @@ class Exposure:
     sci : (nints, ny, nx) float32 array, DN/s (NaN where unusable)
     err : (nints, ny, nx) float32 array or None, DN/s
     dq : (nints, ny, nx) uint32 array of JWST DQ bits
+
+    (each may instead be a file-backed cube read a block of integrations at a time,
+    ``ami3.datamodels.streaming``: see :func:`open_calints`)
     origin : (x0, y0) position of pixel [0, 0] in the original SUB80 frame
     tables : extra binary tables (e.g. per-integration centres) by EXTNAME
     """
@@ -103,24 +107,58 @@ class Exposure:
         """A copy with some fields replaced (arrays are not copied)."""
         return replace(self, **changes)
 
-    def to_hdulist(self) -> fits.HDUList:
-        """Standard layout: PRIMARY (headers) + SCI + ERR + DQ + extra tables."""
+    @property
+    def is_lazy(self) -> bool:
+        """True when some image is a file-backed cube (not in memory)."""
+        return any(is_lazy(a) for a in (self.sci, self.err, self.dq))
+
+    def _hdus(self) -> tuple[fits.HDUList, dict[int, object]]:
+        """The HDU list; file-backed cubes get zero-stride stand-ins, listed by HDU index."""
         primary = fits.PrimaryHDU(header=self.meta.header.copy())
         sci_header = self.meta.sci_header.copy()
         sci_header["ORIGINX"] = (self.origin[0], "x of pixel 0 in the SUB80 frame")
         sci_header["ORIGINY"] = (self.origin[1], "y of pixel 0 in the SUB80 frame")
-        # asarray: no copy of arrays that already have the right type
-        hdus = [primary, fits.ImageHDU(np.asarray(self.sci, np.float32), sci_header, name="SCI")]
-        if self.err is not None:
-            hdus.append(fits.ImageHDU(np.asarray(self.err, np.float32), name="ERR"))
-        hdus.append(fits.ImageHDU(np.asarray(self.dq, np.uint32), name="DQ"))
+        hdus, cubes = [primary], {}
+        images = [("SCI", self.sci, np.float32, sci_header), ("ERR", self.err, np.float32, None),
+                  ("DQ", self.dq, np.uint32, None)]
+        for name, arr, dtype, header in images:
+            if arr is None:
+                continue
+            if is_lazy(arr):
+                if arr.dtype != dtype:
+                    raise TypeError(f"{name} cube is {arr.dtype}, expected {np.dtype(dtype)}")
+                cubes[len(hdus)] = arr
+                arr = np.broadcast_to(np.zeros((), dtype), arr.shape)
+            # asarray: no copy of arrays that already have the right type
+            hdus.append(fits.ImageHDU(np.asarray(arr, dtype), header, name=name))
         for name, table in self.tables.items():
             hdus.append(fits.BinTableHDU(table, name=name))
-        return fits.HDUList(hdus)
+        return fits.HDUList(hdus), cubes
+
+    def to_hdulist(self) -> fits.HDUList:
+        """Standard layout: PRIMARY (headers) + SCI + ERR + DQ + extra tables (in memory)."""
+        if self.is_lazy:
+            return self.load().to_hdulist()
+        return self._hdus()[0]
+
+    def load(self) -> "Exposure":
+        """The same exposure with every image in memory."""
+        return self.replace(**{k: np.asarray(v) for k, v in
+                               (("sci", self.sci), ("err", self.err), ("dq", self.dq))
+                               if is_lazy(v)})
 
     def write(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
-        """Write atomically in the standard layout."""
-        return atomic_write_hdulist(self.to_hdulist(), path, overwrite=overwrite)
+        """Write atomically in the standard layout (file-backed cubes block by block)."""
+        hdul, cubes = self._hdus()
+        if cubes:
+            return atomic_write_stream(hdul, cubes, path, overwrite=overwrite)
+        return atomic_write_hdulist(hdul, path, overwrite=overwrite)
+
+    def close(self) -> None:
+        """Remove the temporary files of file-backed cubes (if any)."""
+        for arr in (self.sci, self.err, self.dq):
+            if is_lazy(arr) and hasattr(arr, "close"):
+                arr.close()
 
 
 def _open(path: Path) -> fits.HDUList:
@@ -293,3 +331,98 @@ def read_calints(path: str | os.PathLike) -> Exposure:
     log.info("%s: %s layout, %s %s, %d integrations%s", path.name, layout, meta.target,
              meta.filter, meta.nints, "" if err is not None else ", no ERR extension")
     return Exposure(sci=sci, err=err, dq=dq, meta=meta, origin=origin, tables=tables)
+
+
+class NonFiniteDQ:
+    """DQ cube read block by block: the file's DQ (or zeros) with DO_NOT_USE set where SCI
+    is not finite, as :func:`read_calints` makes it."""
+
+    ndim = 3
+    dtype = np.dtype(np.uint32)
+
+    def __init__(self, sci: RawCube, dq: RawCube | None) -> None:
+        self.sci, self.dq, self.shape = sci, dq, sci.shape
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        first, rest = (key[0], key[1:]) if isinstance(key, tuple) else (key, ())
+        dq = self.block(first, self.sci[first])
+        return dq[rest] if rest else dq
+
+    def block(self, first, sci: np.ndarray) -> np.ndarray:
+        """DQ of integrations ``first`` given their SCI ``sci`` (already read)."""
+        dq = self.dq[first] if self.dq is not None else np.zeros(sci.shape, np.uint32)
+        dq[~np.isfinite(sci)] |= np.uint32(DQ.DO_NOT_USE)
+        return dq
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        out = self[:]
+        return out if dtype is None else out.astype(dtype)
+
+
+#: (BITPIX, BZERO) of the images read block by block, and their numpy types.
+_LAZY_TYPES = {(-32, 0): np.float32, (32, 2147483648): np.uint32}
+
+
+def _lazy_image(hdu: fits.ImageHDU | fits.PrimaryHDU, path: Path, size: int,
+                want: type) -> RawCube | None:
+    """A RawCube of ``hdu``'s data when stored as ``want`` without scaling, else None."""
+    h = hdu.header
+    kind = _LAZY_TYPES.get((int(h.get("BITPIX", 0)), int(h.get("BZERO", 0))))
+    if kind is not want or float(h.get("BSCALE", 1)) != 1 or int(h.get("NAXIS", 0)) != 3:
+        return None
+    shape = tuple(int(h[f"NAXIS{k}"]) for k in (3, 2, 1))
+    offset = hdu.fileinfo()["datLoc"]
+    if offset + int(np.prod(shape)) * np.dtype(want).itemsize > size:
+        raise InputDataError(f"{path}: truncated FITS file (the data end early)")
+    return RawCube(path, offset, shape, want)
+
+
+def open_calints(path: str | os.PathLike, *, chunk: int = 16) -> Exposure:
+    """:func:`read_calints` with SCI, ERR and DQ left in the file, read a block at a time.
+
+    Same checks, metadata, tables and values as :func:`read_calints` (whose result
+    ``open_calints(path).load()`` equals), but memory does not grow with NINTS. Files whose
+    images are stored otherwise than float32 SCI/ERR and uint32 DQ of SCI's shape are read
+    whole (``read_calints``). ``chunk``: integrations per block of the all-NaN check.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputDataError(f"{path}: no such file")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            hdul = fits.open(path, memmap=False)
+            hdul.verify("silentfix")
+            len(hdul)  # read every header (not the data)
+    except (OSError, ValueError, TypeError, IndexError):
+        return read_calints(path)  # the whole reader says what is wrong
+    with hdul:
+        if any("truncated" in str(w.message) for w in caught):
+            raise InputDataError(f"{path}: truncated FITS file (the data end early)")
+        size = os.path.getsize(path)
+        sci_hdu = hdul["SCI"] if "SCI" in hdul and hdul.index_of("SCI") > 0 else hdul[0]
+        sci = _lazy_image(sci_hdu, path, size, np.float32)
+        layout = "extensions" if sci_hdu is not hdul[0] else "single-hdu"
+        err = dq = None
+        if sci is not None and layout == "extensions":
+            err = _lazy_image(hdul["ERR"], path, size, np.float32) if "ERR" in hdul else None
+            dq = _lazy_image(hdul["DQ"], path, size, np.uint32) if "DQ" in hdul else None
+        whole = (sci is None or ("ERR" in hdul and layout == "extensions" and err is None)
+                 or ("DQ" in hdul and layout == "extensions" and dq is None)
+                 or any(c is not None and c.shape != sci.shape for c in (err, dq)))
+        if whole:
+            return read_calints(path)
+        if not any(np.isfinite(sci[i:i + chunk]).any() for i in range(0, sci.nints, chunk)):
+            raise InputDataError(f"{path}: SCI is entirely NaN/inf")
+        primary, sci_h = hdul[0].header, sci_hdu.header
+        meta = _meta(path, layout, primary, sci_h, sci.nints)
+        tables = {h.name: Table.read(h) for h in hdul[1:] if isinstance(h, fits.BinTableHDU)}
+        origin = (int(sci_h.get("ORIGINX", 0)), int(sci_h.get("ORIGINY", 0)))
+    log.info("%s: %s layout, %s %s, %d integrations%s (read block by block)", path.name,
+             layout, meta.target, meta.filter, meta.nints,
+             "" if err is not None else ", no ERR extension")
+    return Exposure(sci=sci, err=err, dq=NonFiniteDQ(sci, dq), meta=meta, origin=origin,
+                    tables=tables)

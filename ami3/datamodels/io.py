@@ -12,6 +12,9 @@ from astropy.io import fits
 
 from ami3.errors import ProcessingError
 
+#: Integrations encoded and written at a time by :func:`atomic_write_stream`.
+STREAM_CHUNK = 64
+
 
 @contextmanager
 def atomic_output(path: str | os.PathLike, *, overwrite: bool = False,
@@ -50,9 +53,7 @@ def atomic_write_hdulist(
     :func:`file_date`, so with SOURCE_DATE_EPOCH set repeated writes are byte-identical.
     """
     path = Path(path)
-    for p in protect:
-        if Path(p).exists() and path.exists() and os.path.samefile(p, path):
-            raise ProcessingError(f"{path}: refusing to overwrite an input file")
+    _refuse_inputs(path, protect)
     stamp = file_date()
     hdul[0].header["DATE"] = (stamp, "UTC date this file was written")
     for hdu in hdul:
@@ -60,6 +61,84 @@ def atomic_write_hdulist(
     with atomic_output(path, overwrite=overwrite) as tmp:
         hdul.writeto(tmp, overwrite=True, checksum=False)
     return path
+
+
+def atomic_write_stream(
+    hdul: fits.HDUList, cubes: dict[int, object], path: str | os.PathLike, *,
+    overwrite: bool = False, protect: tuple[str | os.PathLike, ...] = (),
+) -> Path:
+    """As :func:`atomic_write_hdulist`, with some image HDUs' data streamed from cubes.
+
+    ``cubes`` maps an HDU index of ``hdul`` to a file-backed cube (``shape``, ``dtype``,
+    ``cube[i0:i1]``; see ``ami3.datamodels.streaming``) holding its data; that HDU's own
+    data must be a stand-in of the same shape and dtype (e.g. ``np.broadcast_to``) that
+    only fixes its header. The cube is encoded and written :data:`STREAM_CHUNK`
+    integrations at a time (a ``SpillCube`` is copied as bytes), so memory stays flat. The
+    file is byte-identical to :func:`atomic_write_hdulist` of the materialised list.
+    """
+    from ami3.datamodels.streaming import FitsCodec, SpillCube, fits_sum
+
+    path = Path(path)
+    _refuse_inputs(path, protect)
+    stamp = file_date()
+    when = f"HDU checksum updated {stamp}"
+    hdul[0].header["DATE"] = (stamp, "UTC date this file was written")
+    for i, hdu in enumerate(hdul):
+        if i not in cubes:
+            hdu.add_checksum(when=when)
+    hdul.update_extend()
+    with atomic_output(path, overwrite=overwrite) as tmp, open(tmp, "wb") as fh:
+        for i, hdu in enumerate(hdul):
+            if i not in cubes:
+                fh.write(_hdu_bytes(hdu))
+                continue
+            cube, start = cubes[i], fh.tell()
+            codec = FitsCodec(cube.dtype)
+            hdu.header["DATASUM"] = ("0", when)
+            hdu.header.set("CHECKSUM", "0" * 16, when, before="DATASUM")
+            size = len(hdu.header.tostring())
+            fh.write(b"\0" * size)  # the header, written once the data sum is known
+            if isinstance(cube, SpillCube):
+                cube.copy_to(fh)
+                datasum = cube.datasum
+            else:
+                datasum = 0
+                for lo in range(0, cube.shape[0], STREAM_CHUNK):
+                    raw = codec.encode(cube[lo:lo + STREAM_CHUNK])
+                    datasum = fits_sum(raw, datasum)
+                    fh.write(memoryview(raw).cast("B"))
+            nbytes = fh.tell() - start - size
+            fh.write(b"\0" * (-nbytes % 2880))
+            hdu.header["DATASUM"] = (str(datasum), when)
+            hdu.header["CHECKSUM"] = hdu._calculate_checksum(datasum)
+            header = hdu.header.tostring().encode("ascii")
+            if len(header) != size:  # pragma: no cover - fixed card count
+                raise ProcessingError(f"{path}: header of HDU {i} changed size")
+            end = fh.tell()
+            fh.seek(start)
+            fh.write(header)
+            fh.seek(end)
+    return path
+
+
+def _hdu_bytes(hdu) -> bytes:
+    """The bytes astropy writes for one (checksummed) HDU of a multi-HDU file."""
+    import io
+
+    if isinstance(hdu, fits.PrimaryHDU):
+        if hdu.data is not None:
+            raise ProcessingError("a streamed product's PRIMARY holds no data")
+        return hdu.header.tostring().encode("ascii")
+    buf = io.BytesIO()
+    lead = fits.PrimaryHDU()
+    fits.HDUList([lead, hdu]).writeto(buf, checksum=False)
+    return buf.getvalue()[len(lead.header.tostring()):]
+
+
+def _refuse_inputs(path: Path, protect: tuple[str | os.PathLike, ...]) -> None:
+    for p in protect:
+        if Path(p).exists() and path.exists() and os.path.samefile(p, path):
+            raise ProcessingError(f"{path}: refusing to overwrite an input file")
 
 
 def file_date() -> str:

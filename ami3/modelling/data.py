@@ -34,7 +34,8 @@ NFRAMES_KEY = "AMI3NFRM"
 
 @dataclass(frozen=True)
 class FovWindow:
-    """Image-plane window an extraction applied around the primary (for FoV attenuation).
+    """Image-plane window an extraction applied around the PSF centre it measured (the
+    scene's windowed photocentre, for ami3's extract step), for the FoV response.
 
     kind : {"none", "supergauss", "hanning", "tophat"}
     radius_mas : half-width at which a super-Gaussian falls to 1/e (or the Hanning /

@@ -28,6 +28,10 @@ log = logging.getLogger(__name__)
 LN10 = np.log(10.0)
 
 
+#: ``ami3 fit --v2-scale`` / ``steps.fit.v2_scale`` values -> ``FitOptions.v2_scale``.
+V2_SCALE_CHOICES = {"auto": None, "on": True, "off": False}
+
+
 @dataclass(frozen=True)
 class FitOptions:
     """Options of ``fit_companion`` (distances in mas).
@@ -37,7 +41,10 @@ class FitOptions:
     step; box : (dRA1, dRA2, dDec1, dDec2) search box (overrides sep_range); cov_model :
     "auto", "baseline" or "diagonal" (see ``stats``); fit_diameter : fit a UD primary
     (None: when V2 are used); smear : bandwidth smearing; nrefine : minima refined;
-    residual_search : look for a second companion; mcmc, limits : run them.
+    residual_search : look for a second companion; mcmc, limits : run them;
+    v2_scale : profile a free V2 calibration factor per file (``search`` module notes;
+    False trusts the absolute V2 calibration; None: for aperture masking, see
+    ``make_terms``).
     """
 
     observables: frozenset[str] = OBSERVABLES
@@ -55,6 +62,7 @@ class FitOptions:
     limits: bool = False
     limits_step: float | None = None  # default: search step, at most 50 cells across
     seed: int = 0
+    v2_scale: bool | None = None
 
 
 @dataclass
@@ -79,6 +87,8 @@ class Companion:
     diameter_mas: float
     chi2: float
     nsigma: float
+    #: ``nsigma`` corrected for the look-elsewhere effect of the search (its trials)
+    nsigma_global: float = float("nan")
 
     @property
     def sep_err(self) -> float:
@@ -115,6 +125,8 @@ class FitResult:
     limits: LimitsResult | None = None
     diameter_single_mas: float = 0.0
     notes: list[str] = field(default_factory=list)
+    #: (nfiles,) best-fit V2 calibration factor of each file (NaN: not profiled)
+    v2_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def companion_from_minimum(m: Minimum, ndof: int, npar: int) -> Companion:
@@ -133,6 +145,7 @@ def companion_from_minimum(m: Minimum, ndof: int, npar: int) -> Companion:
         sep_err_formal=float(np.sqrt(c_sp[0, 0])), pa_err_formal=float(np.sqrt(c_sp[1, 1])),
         flux_err_formal=ferr, dmag_err_formal=2.5 / LN10 * ferr / m.flux,
         error_scale=scale, diameter_mas=m.diameter_mas, chi2=m.chi2, nsigma=m.nsigma,
+        nsigma_global=m.nsigma_global,
     )
 
 
@@ -141,8 +154,9 @@ def _with_companion(terms: list[Term], m: Minimum) -> list[Term]:
     out = []
     for k, t in enumerate(terms):
         x, y = np.array([m.dra]), np.array([m.ddec])
-        f = m.flux[k] * t.model.attenuation(x, y)[0]
-        base = t.model.primary(m.diameter_mas) + f * t.model.phasor(x, y)[0]
+        e, g = t.model.unit_phasor(x, y)
+        f = m.flux[k] * g[0]  # apparent flux ratio (window on the primary)
+        base = t.model.primary(m.diameter_mas) + f * e[0]
         out.append(replace(t, base=base, n0=1.0 + f, diameter_mas=m.diameter_mas))
     return out
 
@@ -150,7 +164,8 @@ def _with_companion(terms: list[Term], m: Minimum) -> list[Term]:
 def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> FitResult:
     """Search for one companion jointly in ``datas`` (one position, one flux per file)."""
     terms = make_terms(datas, set(options.observables), cov_model=options.cov_model,
-                       fit_diameter=options.fit_diameter, smear=options.smear)
+                       fit_diameter=options.fit_diameter, smear=options.smear,
+                       v2_scale=options.v2_scale)
     fit_d = bool(terms[0].diameter_mas > 0 or options.fit_diameter) and any(
         t.whitener.use_v2 for t in terms)
     grid = make_grid(terms, sep_range=options.sep_range, step=options.step, box=options.box)
@@ -173,6 +188,10 @@ def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> F
              best.sep_mas, best.pa_deg, np.round(best.flux_ratio, 6), best.nsigma,
              out.chi2_red)
     with_comp = _with_companion(terms, res.minima[0])
+    out.v2_scale = np.array([float(np.ravel(t.profiled(t.base[None] / t.n0).scale)[0])
+                             if t.scaled else np.nan for t in with_comp])
+    if np.any(np.isfinite(out.v2_scale)):
+        log.info("V2 calibration factors (profiled): %s", np.round(out.v2_scale, 5))
     if options.residual_search:
         out.second = _second_companion(terms, with_comp, grid, res, npar)
     if options.mcmc:

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.stats import chi2 as chi2_dist
 from scipy.stats import norm
 
-from ami3.modelling.search import FLUX_MAX, FLUX_MIN, Grid, Term, fit_flux
+from ami3.modelling.search import FLUX_MAX, FLUX_MIN, Grid, Profile, Term, fit_flux
 
 log = logging.getLogger(__name__)
 
@@ -48,27 +48,30 @@ class LimitsResult:
         return -2.5 * np.log10(np.clip(flux, 1e-12, None))
 
 
-def _derivative_w(term: Term, vis: np.ndarray, e: np.ndarray, f: np.ndarray) -> np.ndarray:
+def _derivative_w(term: Term, vis: np.ndarray, e: np.ndarray, f: np.ndarray,
+                  prof: Profile) -> np.ndarray:
     from ami3.modelling.search import _flux_derivative
 
-    return term.whitener.whiten(_flux_derivative(term, vis, e, f))
+    return term.whitened_derivative(_flux_derivative(term, vis, e, f), prof)
 
 
 def absil_flux(term: Term, e: np.ndarray, threshold: float, *, newton: int = 4) -> np.ndarray:
     """Flux ratio (M,) at which chi2 rises by ``threshold`` over the base scene."""
     vis0 = np.broadcast_to(term.base / term.n0, e.shape)
-    r0 = term.whitened(vis0[:1])
+    p0 = term.profiled(vis0[:1])
+    r0 = p0.w
     chi0 = float(np.sum(r0 * r0))
-    j0 = _derivative_w(term, vis0, e, np.zeros(e.shape[0]))
+    j0 = _derivative_w(term, vis0, e, np.zeros(e.shape[0]), p0)
     a = np.maximum(np.sum(j0 * j0, axis=-1), 1e-300)
     b = np.sum(j0 * r0, axis=-1)
     f = (b + np.sqrt(b * b + a * threshold)) / a
     f = np.clip(f, FLUX_MIN, FLUX_MAX)
     for _ in range(newton):
         vis = (term.base + f[:, None] * e) / (term.n0 + f)[:, None]
-        rw = term.whitened(vis)
+        prof = term.profiled(vis)
+        rw = prof.w
         h = np.sum(rw * rw, axis=-1) - chi0 - threshold
-        dh = -2.0 * np.sum(_derivative_w(term, vis, e, f) * rw, axis=-1)
+        dh = -2.0 * np.sum(_derivative_w(term, vis, e, f, prof) * rw, axis=-1)
         f = np.clip(f - h / np.where(np.abs(dh) > 1e-300, dh, 1e-300), FLUX_MIN, FLUX_MAX)
     return f
 
@@ -87,8 +90,7 @@ def _recovered(term: Term, single: Term, d_v2: np.ndarray, d_cp: np.ndarray,
     v2i, cpi = term.model.binary(x, y, f, term.diameter_mas)
     lca = None
     if term.whitener.use_ca:
-        g = term.model.attenuation(x, y)
-        vis = (single.base + (f * g)[:, None] * term.model.phasor(x, y)) / (1 + f * g)[:, None]
+        vis = term.model.scene(single.base, x[:, None], y[:, None], f[:, None])
         lca = d_lca + term.model.split_ca(vis) - term.model.split_ca(single.base)
     inj = replace(single, v2=d_v2 * v2i / v2s, cp=d_cp + cpi - cps, lca=lca)
     r0 = inj.whitened(np.broadcast_to(single.base, (x.size, single.base.size)))
@@ -96,8 +98,7 @@ def _recovered(term: Term, single: Term, d_v2: np.ndarray, d_cp: np.ndarray,
     best = np.full(x.size, np.inf)
     fbest = np.zeros(x.size)
     for ox, oy in offs:
-        g = term.model.attenuation(x + ox, y + oy)
-        e = term.model.phasor(x + ox, y + oy) * g[:, None]
+        e, g = term.model.unit_phasor(x + ox, y + oy)
         f_app, c = fit_flux(inj, e)
         better = c < best
         best, fbest = np.where(better, c, best), np.where(better, f_app / g, fbest)
@@ -151,8 +152,8 @@ def detection_limits(terms: list[Term], grid: Grid, *, ndof: int, chi2_base: flo
     shape = (len(terms),) + xx.shape
     amap, imap = np.full(shape, np.nan), np.full(shape, np.nan)
     for k, t in enumerate(terms):
-        e = t.model.phasor(x, y) * t.model.attenuation(x, y)[:, None]
-        f_abs = absil_flux(t, e, thr_absil)
+        e, g = t.model.unit_phasor(x, y)
+        f_abs = absil_flux(t, e, thr_absil) / np.maximum(g, 1e-6)
         f_inj = injection_flux(t, x, y, threshold=thr_inj, start=f_abs, jitter=jitter)
         amap[k].ravel()[sel] = f_abs
         imap[k].ravel()[sel] = f_inj

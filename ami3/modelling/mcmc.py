@@ -2,7 +2,9 @@
 
 The likelihood is exp(-chi2 / (2 s)) with the whitened chi2 of ``stats`` and
 s = max(1, reduced chi2 of the best fit): errors are inflated where the data are
-dominated by systematics (real AMI data), never shrunk. Sampling is vectorised over
+dominated by systematics (real AMI data), never shrunk. A profiled V2 calibration scale
+(``search.Term.v2_scale``) is marginalised with a flat prior (profile times 1 / |b|,
+b the whitened model V2). Sampling is vectorised over
 walkers and seeded.
 """
 
@@ -56,17 +58,23 @@ def _log_prob(p: np.ndarray, terms: list[Term], fit_diameter: bool, scale: float
     if fit_diameter:
         ok &= (p[:, -1] >= 0) & (p[:, -1] <= dmax)
     chi2 = np.zeros(len(p))
+    lognorm = np.zeros(len(p))
     for k, t in enumerate(terms):
         base = np.broadcast_to(t.base, (len(p), t.base.size))
         if fit_diameter:
             diam = np.where(ok, p[:, -1], 0.0)
             base = base + (_ud(t, diam) - t.model.primary(t.diameter_mas))
-        g = t.model.attenuation(dra, ddec)
-        f = flux[:, k] * g
-        vis = (base + f[:, None] * t.model.phasor(dra, ddec)) / (t.n0 + f)[:, None]
-        w = t.whitened(vis)
-        chi2 += np.sum(w * w, axis=-1)
-    return np.where(ok, -0.5 * chi2 / scale, -np.inf)
+        if t.n0 == 1.0:  # primary only: the window follows the photocentre
+            vis = t.model.scene(base, dra[:, None], ddec[:, None], flux[:, k:k + 1])
+        else:
+            e, g = t.model.unit_phasor(dra, ddec)
+            f = flux[:, k] * g
+            vis = (base + f[:, None] * e) / (t.n0 + f)[:, None]
+        prof = t.profiled(vis)
+        chi2 += np.sum(prof.w * prof.w, axis=-1)
+        # the V2 scale is marginalised (flat prior), not just profiled: a factor 1 / |b|
+        lognorm += np.log(prof.norm)
+    return np.where(ok, -0.5 * chi2 / scale - lognorm, -np.inf)
 
 
 def _ud(term: Term, diam: np.ndarray) -> np.ndarray:

@@ -7,6 +7,9 @@ Sky convention (ami-facts): u east, v north (metres), offsets (dRA, dDec) in mas
 
 where the band average is exact for a top-hat band in wavenumber of width
 EFF_BAND / EFF_WAVE^2: E = exp(-2 pi i sigma0 p) sinc(dsigma p) with p = u dRA + v dDec.
+An image-plane window of the extraction (``FovWindow``) multiplies each companion term
+by its response (``SceneModel.scene``: per baseline, window on the photocentre, for
+exact-frequency products; a scalar ``fov_attenuation`` otherwise).
 Observables are formed from the band-averaged complex visibility: V2 = |V|^2 and
 CP = arg(V1 V2 V3) for the legs (u1, v1), (u2, v2), (-(u1 + u2), -(v1 + v2)).
 """
@@ -19,6 +22,12 @@ import numpy as np
 from scipy.special import j1
 
 from ami3.modelling.data import FitData, FovWindow
+from ami3.modelling.response import (
+    WindowResponse,
+    window_centre,
+    window_profile,
+    window_response,
+)
 
 MAS = np.pi / 180.0 / 3.6e6  # radians per mas
 
@@ -62,6 +71,10 @@ def fov_attenuation(sep_mas: np.ndarray, window: FovWindow, wave: float) -> np.n
     fringe-fitting extractor, whose model envelope is centred on the primary) the
     envelope weight enters once more.
 
+    This scalar is the approximation ``SceneModel`` uses when it cannot do better; for
+    exact-frequency products (``FitData.band_smeared`` False, one channel) it uses the
+    per-baseline response and photocentre centring of ``ami3.modelling.response``.
+
     sep_mas : (...) mas; wave : m. Returns (...) in (0, 1].
     """
     sep = np.asarray(sep_mas, float)
@@ -69,19 +82,6 @@ def fov_attenuation(sep_mas: np.ndarray, window: FovWindow, wave: float) -> np.n
         return np.ones_like(sep)
     prof_r, prof_g = _attenuation_profile(window, round(float(wave), 12))
     return np.interp(sep, prof_r, prof_g, right=prof_g[-1])
-
-
-def _window_profile(r: np.ndarray, window: FovWindow) -> np.ndarray:
-    if window.kind == "none":
-        return np.ones_like(r)
-    rr = r / max(window.radius_mas, 1e-9)
-    if window.kind == "supergauss":
-        return np.exp(-(rr**window.order))
-    if window.kind == "hanning":
-        return np.where(rr < 1, np.cos(0.5 * np.pi * np.minimum(rr, 1)) ** 2, 0.0)
-    if window.kind == "tophat":
-        return (rr <= 1).astype(float)
-    raise ValueError(f"unknown window kind {window.kind!r}; use none, supergauss, hanning, tophat")
 
 
 @lru_cache(maxsize=32)
@@ -96,9 +96,9 @@ def _attenuation_profile(window: FovWindow, wave: float) -> tuple[np.ndarray, np
     z = np.pi * rho / lam_d
     env = np.where(z < 1e-9, 1.0, (2 * j1(np.maximum(z, 1e-9)) / np.maximum(z, 1e-9)) ** 2)
     r_out = np.linspace(0.0, rmax, 64)
-    w0 = _window_profile(rho, window)
+    w0 = window_profile(rho, window)
     norm = np.sum(w0 * env)
-    g = np.array([np.sum(_window_profile(np.hypot(xx + r, yy), window) * env) for r in r_out])
+    g = np.array([np.sum(window_profile(np.hypot(xx + r, yy), window) * env) for r in r_out])
     g = g / norm
     if window.envelope:
         ze = np.pi * r_out / lam_d
@@ -139,6 +139,11 @@ class SceneModel:
         self.ica = inverse[n3:].reshape(4, self.nca)
         self._ud_cache: dict[float, np.ndarray] = {}
         self.wave0 = float(np.median(w)) if w.size else 1e-6
+        #: exact per-baseline window response (exact-frequency extractions in one channel)
+        self.response: WindowResponse | None = None
+        if not data.band_smeared and self.u.size and np.ptp(self.wave) == 0:
+            self.response = window_response(data.window, self.u, self.v, self.wave0,
+                                            float(np.median(self.band)))
 
     @property
     def npoints(self) -> int:
@@ -162,8 +167,46 @@ class SceneModel:
                                 smear=self.smear)
 
     def attenuation(self, dra: np.ndarray, ddec: np.ndarray) -> np.ndarray:
-        """FoV attenuation factor (...) for offsets (...) mas (1 without a window)."""
+        """FoV attenuation of the flux (...) for offsets (...) mas (1 without a window),
+        with the window centred on the primary."""
+        if self.response is not None:
+            return self.response.flux(dra, ddec)
         return fov_attenuation(np.hypot(dra, ddec), self.data.window, self.wave0)
+
+    def apparent_phasor(self, dra: np.ndarray, ddec: np.ndarray) -> np.ndarray:
+        """Companion phasors as extracted (..., npoints): ``phasor`` times the window's
+        per-baseline response (``response``) or its scalar attenuation, window centred on
+        the primary. With ``attenuation`` g: V = (A + f e) / (n0 + f g)."""
+        e = self.phasor(dra, ddec)
+        if self.response is not None:
+            return e * self.response.splodge(dra, ddec)
+        return e * self.attenuation(dra, ddec)[..., None]
+
+    def unit_phasor(self, dra: np.ndarray, ddec: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """(e (..., npoints), g (...)): the extracted companion per unit *apparent* flux
+        ratio f' = f g, so that V = (A + f' e) / (n0 + f') (window on the primary)."""
+        g = self.attenuation(dra, ddec)
+        return self.apparent_phasor(dra, ddec) / np.maximum(g, 1e-300)[..., None], g
+
+    def scene(self, prim: np.ndarray, dra: np.ndarray, ddec: np.ndarray,
+              flux: np.ndarray) -> np.ndarray:
+        """Normalised visibility (..., npoints) of a primary ``prim`` (npoints,) or
+        (..., npoints) plus companions at (dra, ddec) (..., k) mas with true flux ratios
+        (..., k), with the window centred on the scene's photocentre as the extraction
+        centres it (``response.window_centre``)."""
+        dra, ddec, flux = np.broadcast_arrays(*(np.asarray(x, float) for x in (dra, ddec, flux)))
+        e = self.phasor(dra, ddec)  # (..., k, npoints)
+        r = self.response
+        if r is None:
+            g = self.attenuation(dra, ddec) * flux
+            return (prim + np.einsum("...k,...kn->...n", g, e)) / (1.0 + g.sum(-1))[..., None]
+        c = window_centre(r, dra, ddec, flux)  # (..., 2)
+        tx, ty = dra - c[..., None, 0], ddec - c[..., None, 1]
+        num = prim * r.splodge(-c[..., 0], -c[..., 1]) + np.einsum(
+            "...k,...kn->...n", flux, e * r.splodge(tx, ty))
+        den = r.flux(-c[..., 0], -c[..., 1]) + np.sum(flux * r.flux(tx, ty), axis=-1)
+        return num / den[..., None]
 
     def split(self, vis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Complex visibility (..., npoints) -> (V2 (..., nv2), CP (..., ncp) rad)."""
@@ -204,14 +247,12 @@ class SceneModel:
                diameter_mas: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """V2 and CP for one companion per batch element: dra, ddec, flux (...)."""
         dra, ddec, flux = np.broadcast_arrays(*(np.asarray(x, float) for x in (dra, ddec, flux)))
-        comps = self.phasor(dra, ddec)[..., None, :]
-        f = (flux * self.attenuation(dra, ddec))[..., None]
-        return self.observables(self.primary(diameter_mas), comps, f)
+        vis = self.scene(self.primary(diameter_mas), dra[..., None], ddec[..., None],
+                         flux[..., None])
+        return self.split(vis)
 
     def multiple(self, dra: np.ndarray, ddec: np.ndarray, flux: np.ndarray,
                  diameter_mas: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """V2 and CP for several companions: dra, ddec, flux (ncomp,)."""
         dra, ddec, flux = (np.atleast_1d(np.asarray(x, float)) for x in (dra, ddec, flux))
-        comps = self.phasor(dra, ddec)
-        f = flux * self.attenuation(dra, ddec)
-        return self.observables(self.primary(diameter_mas), comps, f)
+        return self.split(self.scene(self.primary(diameter_mas), dra, ddec, flux))

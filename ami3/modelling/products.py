@@ -50,7 +50,8 @@ def result_dict(r: FitResult) -> dict:
         "sep_mas": b.sep_mas, "sep_err_mas": b.sep_err, "pa_deg": b.pa_deg,
         "pa_err_deg": b.pa_err, "flux_ratio": b.flux_ratio[0], "flux_ratio_err": b.flux_err[0],
         "dmag": b.dmag[0], "dmag_err": b.dmag_err[0], "dra_mas": b.dra_mas,
-        "ddec_mas": b.ddec_mas, "nsigma": b.nsigma, "chi2_red": r.chi2_red, "ndof": r.ndof,
+        "ddec_mas": b.ddec_mas, "nsigma": b.nsigma, "nsigma_global": b.nsigma_global,
+        "n_trials": r.search.n_eff, "chi2_red": r.chi2_red, "ndof": r.ndof,
         "observables": r.observables,
         "dmag_per_file": dict(zip(r.names, b.dmag.tolist(), strict=False)),
         "minima": [{"dra_mas": m.dra, "ddec_mas": m.ddec, "sep_mas": m.sep_pa[0],
@@ -64,6 +65,7 @@ def result_dict(r: FitResult) -> dict:
         "per_file": [{"file": n, "flux_ratio": f, "flux_ratio_err": fe, "dmag": d,
                       "dmag_err": de} for n, f, fe, d, de in
                      zip(r.names, b.flux_ratio, b.flux_err, b.dmag, b.dmag_err, strict=False)],
+        "v2_scale_per_file": dict(zip(r.names, r.v2_scale.tolist(), strict=False)),
         "chi2": chi2_best, "chi2_single": r.chi2_single, "diameter_mas": b.diameter_mas,
         "files": r.names, "ami3_version": ami3.__version__,
     }

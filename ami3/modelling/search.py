@@ -9,6 +9,23 @@ of one file with a companion of apparent flux ratio f at position x is
 with A the complex visibility of everything already in the scene (primary, earlier
 companions; total flux n0). At every grid cell f starts from the linear least-squares
 solution (whitened derivative at f = 0) and takes ``newton`` exact Gauss-Newton steps.
+
+V2 calibration scale (``Term.v2_scale``; by default for aperture masking, see
+``make_terms``): the calibrated V2 of one file share the error of one transfer function.
+The wavefront drifts between the target's and the calibrator's exposures, which no
+per-exposure error bar (and no calibrator scatter term, with one or two calibrators) can
+see, and within an exposure the frame-to-frame V2 errors share a common mode (simulated
+NIRISS: mean inter-baseline correlation ~0.09, i.e. the mean V2 level 1.6-1.7x noisier
+than the independent errors say; the rest of the 21 x 21 covariance is diagonal within
+its sampling noise). The mean level is exactly what a companion's contrast moves
+(mean V2 ~ 1 - 2 f), so taken at face value it makes flux errors too small. Every file
+therefore gets a free factor s on its model V2 (data ~ s V2_model), profiled
+analytically: with a the whitened residual at s = 1 and b the whitened model V2 (zeros
+elsewhere), the best s = 1 + a.b / b.b and the profiled whitened residual is the
+projection of a orthogonal to b (one degree of freedom fewer per file). Derivatives
+follow the envelope theorem: the Jacobian is taken at the best s and projected, so
+Gauss-Newton steps and the formal covariance are those of the joint fit with s
+marginalised (Schur complement).
 """
 
 from __future__ import annotations
@@ -23,13 +40,35 @@ from scipy.optimize import least_squares, minimize_scalar
 from ami3.instrument.orientation import radec_to_sep_pa
 from ami3.modelling.data import FitData
 from ami3.modelling.models import MAS, SceneModel
-from ami3.modelling.stats import OBSERVABLES, Whitener, build_whitener, nsigma
+from ami3.modelling.stats import (
+    OBSERVABLES,
+    Whitener,
+    build_whitener,
+    chi2_logsf,
+    nsigma,
+    nsigma_global,
+)
 
 log = logging.getLogger(__name__)
 
 FLUX_MIN, FLUX_MAX = 1e-7, 1.0
 #: Auto UD-diameter fitting only where lambda_min / B_max is below this (mas).
 AUTO_DIAMETER_RES_MAS = 20.0
+
+
+@dataclass
+class Profile:
+    """Whitened residuals with the V2 scale profiled (``Term.profiled``).
+
+    w : (..., ndof) whitened residuals at the best scale; scale : (...,) the best V2
+    factor; u : (..., ndof) unit whitened model-V2 direction (None: no scale);
+    norm : (...,) length of the whitened model V2 (the marginal likelihood's 1 / norm).
+    """
+
+    w: np.ndarray
+    scale: np.ndarray | float = 1.0
+    u: np.ndarray | None = None
+    norm: np.ndarray | float = 1.0
 
 
 @dataclass
@@ -45,16 +84,54 @@ class Term:
     v2: np.ndarray | None = None  # data actually fitted (may differ from data: injection)
     cp: np.ndarray | None = None
     lca: np.ndarray | None = None
+    #: profile a free V2 calibration factor of this file (module notes)
+    v2_scale: bool = True
+
+    @property
+    def scaled(self) -> bool:
+        """Whether a V2 scale is profiled (it needs V2 in the fit)."""
+        return self.v2_scale and self.whitener.use_v2
+
+    @property
+    def ndof(self) -> int:
+        """Degrees of freedom of the whitened residuals, less the profiled V2 scale."""
+        return self.whitener.ndof - int(self.scaled)
 
     def observables(self, vis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.model.split(vis)
 
-    def whitened(self, vis: np.ndarray) -> np.ndarray:
-        """Whitened residuals (..., ndof) of a normalised complex visibility (..., nuv)."""
+    def _pad_v2(self, v2: np.ndarray) -> np.ndarray:
+        """(..., n) residual-layout vector with ``v2`` in the V2 slots and zeros elsewhere."""
+        n_other = self.whitener.ncp + self.whitener.nca
+        return np.concatenate([v2, np.zeros(v2.shape[:-1] + (n_other,))], axis=-1)
+
+    def profiled(self, vis: np.ndarray) -> Profile:
+        """Whitened residuals (..., ndof) of a normalised complex visibility (..., nuv),
+        with the file's V2 scale profiled when ``scaled``."""
         v2, cp = self.model.split(vis)
         lca = self.model.split_ca(vis) if self.whitener.use_ca else None
-        r = self.residual(v2, cp, lca)
-        return self.whitener.whiten(r)
+        a = self.whitener.whiten(self.residual(v2, cp, lca))
+        if not self.scaled:
+            return Profile(a)
+        b = self.whitener.whiten(self._pad_v2(v2))
+        norm = np.maximum(np.linalg.norm(b, axis=-1), 1e-300)
+        u = b / norm[..., None]
+        ab = np.sum(a * u, axis=-1)
+        return Profile(a - ab[..., None] * u, 1.0 + ab / norm, u, norm)
+
+    def whitened(self, vis: np.ndarray) -> np.ndarray:
+        """Whitened (V2 scale profiled) residuals (..., ndof) of a visibility (..., nuv)."""
+        return self.profiled(vis).w
+
+    def whitened_derivative(self, deriv: np.ndarray, prof: Profile) -> np.ndarray:
+        """Whitened derivative (..., ndof) of the profiled residuals, from the derivative
+        (..., n) of the model observables (residual layout) at the state ``prof``."""
+        if prof.u is None:
+            return self.whitener.whiten(deriv)
+        d = np.array(deriv, dtype=float)
+        d[..., :self.whitener.nv2] *= np.asarray(prof.scale)[..., None]
+        j = self.whitener.whiten(d)
+        return j - np.sum(j * prof.u, axis=-1)[..., None] * prof.u
 
     def residual(self, v2: np.ndarray, cp: np.ndarray, lca: np.ndarray | None = None
                  ) -> np.ndarray:
@@ -76,8 +153,15 @@ class Term:
 
 def make_terms(datas: list[FitData], observables: set[str] = OBSERVABLES, *,
                cov_model: str = "auto", fit_diameter: bool | None = None,
-               smear: bool = True) -> list[Term]:
+               smear: bool = True, v2_scale: bool | None = None) -> list[Term]:
     """Terms with a single-star base and a UD diameter shared between files.
+
+    ``v2_scale`` profiles a free V2 calibration factor per file (module notes);
+    ``None`` (auto) does so where the primary is unresolved (lambda_min / B_max >=
+    ``AUTO_DIAMETER_RES_MAS``, aperture masking: one pupil, one wavefront, so its drift
+    between target and calibrator scales all V2 of a file alike). Long-baseline arrays
+    keep the absolute V2: there they carry the diameter, and their transfer function
+    differs from baseline to baseline (separate telescopes), not by one common factor.
 
     ``fit_diameter=None`` (auto) fits the diameter when V2 are used and the array can
     resolve a star (lambda_min / B_max < ``AUTO_DIAMETER_RES_MAS``, long-baseline
@@ -89,6 +173,10 @@ def make_terms(datas: list[FitData], observables: set[str] = OBSERVABLES, *,
         model = SceneModel(d, smear=smear and d.band_smeared)
         w = build_whitener(d, observables, cov_model=cov_model)
         terms.append(Term(d, model, w, model.primary(0.0).astype(complex), 1.0))
+    if v2_scale is None:
+        v2_scale = resolution_mas(terms) >= AUTO_DIAMETER_RES_MAS
+    for t in terms:
+        t.v2_scale = bool(v2_scale)
     if fit_diameter is None:
         fit_diameter = (any(t.whitener.use_v2 for t in terms)
                         and resolution_mas(terms) < AUTO_DIAMETER_RES_MAS)
@@ -143,14 +231,14 @@ def fit_flux(term: Term, e: np.ndarray, *, newton: int = 2, fmax: float = FLUX_M
     """
     f = np.zeros(e.shape[0])
     vis = np.broadcast_to(term.base / term.n0, e.shape)
-    rw = term.whitened(vis[:1])  # the same for every cell at f = 0
+    prof = term.profiled(vis[:1])  # the same for every cell at f = 0
     for _ in range(newton + 1):
-        jw = term.whitener.whiten(_flux_derivative(term, vis, e, f))
-        step = np.sum(jw * rw, axis=-1) / np.maximum(np.sum(jw * jw, axis=-1), 1e-300)
+        jw = term.whitened_derivative(_flux_derivative(term, vis, e, f), prof)
+        step = np.sum(jw * prof.w, axis=-1) / np.maximum(np.sum(jw * jw, axis=-1), 1e-300)
         f = np.clip(f + step, FLUX_MIN, fmax)
         vis = (term.base + f[:, None] * e) / (term.n0 + f)[:, None]
-        rw = term.whitened(vis)
-    return f, np.sum(rw * rw, axis=-1)
+        prof = term.profiled(vis)
+    return f, np.sum(prof.w * prof.w, axis=-1)
 
 
 def grid_chi2(terms: list[Term], dra: np.ndarray, ddec: np.ndarray, *, newton: int = 2,
@@ -162,11 +250,10 @@ def grid_chi2(terms: list[Term], dra: np.ndarray, ddec: np.ndarray, *, newton: i
     for s in range(0, dra.size, chunk):
         sl = slice(s, s + chunk)
         for k, t in enumerate(terms):
-            g = t.model.attenuation(dra[sl], ddec[sl])
-            e = t.model.phasor(dra[sl], ddec[sl])
-            f_app, c = fit_flux(t, e * g[:, None], newton=newton)
+            e, g = t.model.unit_phasor(dra[sl], ddec[sl])
+            f_app, c = fit_flux(t, e, newton=newton)
             chi2[sl] += c
-            flux[sl, k] = f_app
+            flux[sl, k] = f_app / np.maximum(g, 1e-6)
     return chi2, flux
 
 
@@ -249,6 +336,8 @@ class Minimum:
     diameter_mas: float = 0.0
     cov: np.ndarray | None = None  # formal covariance of [dra, ddec, flux..., (diam)]
     nsigma: float = 0.0
+    #: significance corrected for the search's effective number of trials
+    nsigma_global: float = 0.0
 
     @property
     def sep_pa(self) -> tuple[float, float]:
@@ -266,6 +355,7 @@ class SearchResult:
     chi2_single: float
     ndof: int
     minima: list[Minimum] = field(default_factory=list)
+    n_eff: float = 1.0  # effective number of independent trials of the grid
 
 
 def search(terms: list[Term], grid: Grid, *, nrefine: int = 10, fit_diameter: bool = False
@@ -285,7 +375,7 @@ def search(terms: list[Term], grid: Grid, *, nrefine: int = 10, fit_diameter: bo
     chi2_map = chi2_map.reshape(xx.shape)
     flux_map = flux_map.reshape(xx.shape + (len(terms),))
     chi2_single = sum(t.chi2_base() for t in terms)
-    ndof = sum(t.whitener.ndof for t in terms)
+    ndof = sum(t.ndof for t in terms)
     cand = local_minima(chi2_map, nrefine)
     minima = [refine(terms, float(xx[i, j]), float(yy[i, j]), flux_map[i, j],
                      fit_diameter=fit_diameter) for i, j in cand]
@@ -295,9 +385,46 @@ def search(terms: list[Term], grid: Grid, *, nrefine: int = 10, fit_diameter: bo
                  len(minima) - len(kept))
     minima = merge_minima(kept, 0.5 * resolution_mas(terms))
     npar = 2 + len(terms) + int(fit_diameter)
+    n_eff = trials_factor(terms, xx.ravel()[sel], yy.ravel()[sel])
     for m in minima:
-        m.nsigma = nsigma(chi2_single, m.chi2, 2 + len(terms), m.chi2 / max(ndof - npar, 1))
-    return SearchResult(grid, chi2_map, flux_map, chi2_single, ndof, minima)
+        red = m.chi2 / max(ndof - npar, 1)
+        m.nsigma = nsigma(chi2_single, m.chi2, 2 + len(terms), red)
+        m.nsigma_global = nsigma_global(chi2_single, m.chi2, 2 + len(terms), n_eff, red)
+    return SearchResult(grid, chi2_map, flux_map, chi2_single, ndof, minima, n_eff)
+
+
+#: Noise draws of the look-elsewhere calibration (``trials_factor``).
+TRIALS_DRAWS = 1000
+
+
+def trials_factor(terms: list[Term], dra: np.ndarray, ddec: np.ndarray, *,
+                  ndraw: int = TRIALS_DRAWS, seed: int = 0, chunk: int = 256) -> float:
+    """Effective number of independent trials of a search over positions (M,) mas.
+
+    Under the null hypothesis (the base scene, whitened residuals n ~ N(0, I)) and to
+    first order in the flux, the best Delta chi2 at a position is the sum over files of
+    max(0, j.n)^2 / |j|^2 (j: the whitened flux derivative at f = 0; fluxes are >= 0).
+    Its maximum over the grid is drawn ``ndraw`` times (seeded); N_eff is the number of
+    independent trials whose 95 % point, with the local tail of chi2(2 + nfiles) that
+    ``nsigma`` uses, is the simulated one: 1 - (1 - p_local(t95))^N_eff = 0.05.
+    """
+    if dra.size == 0:
+        return 1.0
+    rng = np.random.default_rng(seed)
+    noise = [rng.standard_normal((ndraw, t.whitener.ndof)).astype(np.float32) for t in terms]
+    prof = [t.profiled(t.base[None] / t.n0) for t in terms]
+    best = np.zeros(ndraw)
+    for s in range(0, dra.size, chunk):
+        tot = np.zeros((ndraw, min(chunk, dra.size - s)), np.float32)
+        for t, n, p in zip(terms, noise, prof, strict=True):
+            e, _ = t.model.unit_phasor(dra[s:s + chunk], ddec[s:s + chunk])
+            vis = np.broadcast_to(t.base / t.n0, e.shape)
+            j = t.whitened_derivative(_flux_derivative(t, vis, e, np.zeros(e.shape[0])), p)
+            j = j / np.maximum(np.linalg.norm(j, axis=-1, keepdims=True), 1e-300)
+            tot += np.maximum(n @ j.T.astype(np.float32), 0.0) ** 2
+        best = np.maximum(best, tot.max(axis=1))
+    p95 = float(np.exp(chi2_logsf(np.quantile(best, 0.95), 2 + len(terms))))
+    return max(1.0, float(np.log(0.95) / np.log1p(-min(p95, 0.5))))
 
 
 def local_minima(chi2_map: np.ndarray, n: int) -> list[tuple[int, int]]:
@@ -326,18 +453,21 @@ def _joint_residuals(p: np.ndarray, terms: list[Term], fit_diameter: bool) -> np
         base = t.base
         if fit_diameter:
             base = base + (t.model.primary(p[-1]) - t.model.primary(t.diameter_mas))
-        g = t.model.attenuation(np.array([dra]), np.array([ddec]))[0]
-        e = t.model.phasor(np.array([dra]), np.array([ddec]))[0]
-        vis = (base + flux[k] * g * e) / (t.n0 + flux[k] * g)
+        x, y = np.array([dra]), np.array([ddec])
+        if t.n0 == 1.0:  # primary only: the window follows the photocentre
+            vis = t.model.scene(base, x, y, flux[k:k + 1])
+        else:
+            e, g = t.model.unit_phasor(x, y)
+            vis = (base + flux[k] * g[0] * e[0]) / (t.n0 + flux[k] * g[0])
         out.append(t.whitened(vis))
     return np.concatenate(out)
 
 
-def refine(terms: list[Term], dra: float, ddec: float, flux_app: np.ndarray, *,
+def refine(terms: list[Term], dra: float, ddec: float, flux0: np.ndarray, *,
            fit_diameter: bool = False) -> Minimum:
-    """Local least-squares fit of (dRA, dDec, flux per file[, UD diameter])."""
-    g0 = np.array([t.model.attenuation(np.array([dra]), np.array([ddec]))[0] for t in terms])
-    f0 = np.clip(np.asarray(flux_app) / np.maximum(g0, 1e-6), 2 * FLUX_MIN, 0.99)
+    """Local least-squares fit of (dRA, dDec, true flux per file[, UD diameter]) from
+    the start (dra, ddec, flux0)."""
+    f0 = np.clip(np.asarray(flux0, float), 2 * FLUX_MIN, 0.99)
     p0 = [dra, ddec, *f0]
     lo = [-np.inf, -np.inf] + [FLUX_MIN] * len(terms)
     hi = [np.inf, np.inf] + [FLUX_MAX] * len(terms)
@@ -363,10 +493,7 @@ def _multi_residuals(p: np.ndarray, terms: list[Term], ncomp: int) -> np.ndarray
     q = p.reshape(ncomp, 2 + nf)
     out = []
     for k, t in enumerate(terms):
-        g = t.model.attenuation(q[:, 0], q[:, 1])
-        f = q[:, 2 + k] * g
-        e = t.model.phasor(q[:, 0], q[:, 1])
-        vis = (t.model.primary(t.diameter_mas) + f @ e) / (1.0 + f.sum())
+        vis = t.model.scene(t.model.primary(t.diameter_mas), q[:, 0], q[:, 1], q[:, 2 + k])
         out.append(t.whitened(vis))
     return np.concatenate(out)
 

@@ -308,3 +308,18 @@ def nsigma(chi2_null: float, chi2_alt: float, dof_diff: int, chi2_red_alt: float
     """
     d = max(chi2_null - chi2_alt, 0.0) / max(chi2_red_alt, 1.0)
     return float(sigma_from_logp(chi2_logsf(d, dof_diff)))
+
+
+def nsigma_global(chi2_null: float, chi2_alt: float, dof_diff: int, n_eff: float,
+                  chi2_red_alt: float = 1.0) -> float:
+    """``nsigma`` corrected for a search over ``n_eff`` effectively independent trials:
+    p_global = 1 - (1 - p_local)^n_eff (look-elsewhere effect of a grid search)."""
+    d = max(chi2_null - chi2_alt, 0.0) / max(chi2_red_alt, 1.0)
+    logp = float(chi2_logsf(d, dof_diff))
+    n = max(float(n_eff), 1.0)
+    if logp > -30.0:
+        p = min(float(np.exp(logp)), 1.0 - 1e-16)
+        logp = float(np.log(-np.expm1(n * np.log1p(-p))))
+    else:
+        logp = logp + float(np.log(n))
+    return float(sigma_from_logp(min(logp, 0.0)))

@@ -9,7 +9,7 @@ USABLE = False in ``BADPIX``, for frame selection downstream.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -17,14 +17,16 @@ from astropy.table import Table
 from scipy.ndimage import maximum_filter, uniform_filter
 
 from ami3.core.badpix import (
+    BadPixCorrector,
     BadPixOptions,
     BadPixResult,
     bad_pixel_mask,
-    correct_bad_pixels,
     null_region,
 )
+from ami3.core.cubes import chunks, nanmedian_frame
 from ami3.core.robust import nanmedian0
 from ami3.datamodels.calints import Exposure, read_calints
+from ami3.datamodels.streaming import SpillCube, is_lazy
 from ami3.errors import ConfigError, InputDataError
 from ami3.instrument import DQ, GAIN, READ_NOISE_E, SUB80_REFERENCE_ROWS
 from ami3.instrument.detector import AMI_BAD_BITS
@@ -49,19 +51,34 @@ def window_slices(image: np.ndarray, size: int, first_row: int) -> tuple[slice, 
     return slice(y0, y0 + size), slice(x0, x0 + size)
 
 
+def _window_median(cube, win: tuple[slice, slice], transform) -> np.ndarray:
+    """nanmedian0 over integrations of ``transform`` of the window ``win`` of ``cube``
+    (in memory: of the window only; file-backed: band by band, then the window)."""
+    if is_lazy(cube):
+        return nanmedian_frame(cube, transform)[win]
+    return nanmedian0(transform(cube[(slice(None),) + win]))
+
+
+def _finite_positive_sq(err: np.ndarray) -> np.ndarray:
+    err = err.astype(float)
+    return np.where(np.isfinite(err) & (err > 0), err, np.nan) ** 2
+
+
+def _finite(sci: np.ndarray) -> np.ndarray:
+    sci = sci.astype(float)
+    return np.where(np.isfinite(sci), sci, np.nan)
+
+
 def expected_noise(exposure: Exposure, win: tuple[slice, slice]) -> np.ndarray:
     """Per-pixel noise (ny, nx) DN/s in the window: median ERR, else a Poisson+read model.
 
     Missing ERR values (bad pixels) take the largest value of their 5x5 neighbourhood.
     """
-    sci = exposure.sci[(slice(None),) + win].astype(float)
     if exposure.err is not None:
-        err = exposure.err[(slice(None),) + win].astype(float)
-        err = np.where(np.isfinite(err) & (err > 0), err, np.nan)
-        var = nanmedian0(err ** 2)
+        var = _window_median(exposure.err, win, _finite_positive_sq)
     else:
         t = max(exposure.meta.ngroups, 1) * exposure.meta.tframe * GAIN
-        level = nanmedian0(np.where(np.isfinite(sci), sci, np.nan))
+        level = _window_median(exposure.sci, win, _finite)
         var = np.maximum(np.nan_to_num(level), 0.0) / t + (READ_NOISE_E / t) ** 2
     sigma = np.sqrt(var)
     missing = ~np.isfinite(sigma)
@@ -72,20 +89,101 @@ def expected_noise(exposure: Exposure, win: tuple[slice, slice]) -> np.ndarray:
     return sigma
 
 
-def badpix_table(result: BadPixResult, win: tuple[slice, slice], origin: tuple[int, int],
-                 options: BadPixOptions) -> Table:
+@dataclass
+class BadPixCounts:
+    """Per-integration counts of a corrected exposure, gathered chunk by chunk.
+
+    n_flagged, n_corrected, n_new : (nints,) int; usable : (nints,) bool
+    """
+
+    n_flagged: list = field(default_factory=list)
+    n_corrected: list = field(default_factory=list)
+    n_new: list = field(default_factory=list)
+    usable: list = field(default_factory=list)
+
+    def add(self, result: BadPixResult) -> None:
+        for name in ("n_flagged", "n_corrected", "n_new", "usable"):
+            getattr(self, name).append(getattr(result, name))
+
+    def array(self, name: str) -> np.ndarray:
+        parts = getattr(self, name)
+        return np.concatenate(parts) if parts else np.zeros(0, bool if name == "usable" else int)
+
+
+def badpix_table(counts: BadPixCounts | BadPixResult, win: tuple[slice, slice],
+                 origin: tuple[int, int], options: BadPixOptions, noise_scale: float,
+                 n_iter: int) -> Table:
     """The BADPIX table: per-integration counts and usability."""
+    if isinstance(counts, BadPixResult):
+        whole = counts
+        counts = BadPixCounts()
+        counts.add(whole)
+    usable = counts.array("usable")
     table = Table()
-    table["INT"] = np.arange(len(result.usable), dtype=np.int32)
-    table["N_FLAGGED"] = result.n_flagged.astype(np.int32)
-    table["N_CORRECTED"] = result.n_corrected.astype(np.int32)
-    table["N_NEW"] = result.n_new.astype(np.int32)
-    table["USABLE"] = result.usable.astype(bool)
+    table["INT"] = np.arange(len(usable), dtype=np.int32)
+    table["N_FLAGGED"] = counts.array("n_flagged").astype(np.int32)
+    table["N_CORRECTED"] = counts.array("n_corrected").astype(np.int32)
+    table["N_NEW"] = counts.array("n_new").astype(np.int32)
+    table["USABLE"] = usable.astype(bool)
     table.meta.update({"WINX0": win[1].start + origin[0], "WINY0": win[0].start + origin[1],
                        "WINSIZE": win[0].stop - win[0].start, "NSIGMA": options.n_sigma,
-                       "NOISESCL": round(float(result.noise_scale), 4),
-                       "NITER": result.n_iter})
+                       "NOISESCL": round(float(noise_scale), 4), "NITER": n_iter})
     return table
+
+
+def apply_correction(sci: np.ndarray, err: np.ndarray | None, dq: np.ndarray,
+                     result: BadPixResult, win: tuple[slice, slice], sigma: np.ndarray) -> None:
+    """Write a chunk's correction into its (m, ny, nx) SCI, ERR, DQ in place.
+
+    Corrected window pixels replace SCI; new outliers get OUTLIER; unusable integrations
+    get DO_NOT_USE and NaN SCI/ERR; ERR of corrected pixels is ``sigma`` x inflation.
+    """
+    cube = (slice(None),) + win
+    sci[cube] = result.images
+    dq[cube][result.new] |= np.uint32(DQ.OUTLIER)
+    dq[~result.usable] |= np.uint32(DQ.DO_NOT_USE)
+    sci[~result.usable] = np.nan  # DO_NOT_USE pixels are NaN (jwst convention)
+    if err is not None:
+        ii, yy, xx = np.nonzero((result.bad | result.new) & result.usable[:, None, None])
+        err[cube][ii, yy, xx] = sigma[yy, xx] * result.inflation[ii, yy, xx]  # float64 product
+        err[~result.usable] = np.nan
+
+
+class _Sink:
+    """Where the corrected chunks go: arrays for an in-memory exposure, temporary
+    files (``SpillCube``) for a file-backed one."""
+
+    def __init__(self, exposure: Exposure, folder) -> None:
+        self.lazy = exposure.is_lazy
+        shape = exposure.sci.shape
+        kinds = {"sci": np.float32, "err": np.float32, "dq": np.uint32}
+        self.out = {}
+        for name, dtype in kinds.items():
+            if getattr(exposure, name) is None:
+                self.out[name] = None
+            elif self.lazy:
+                self.out[name] = SpillCube(shape, dtype, folder, prefix=f".ami3_badpix_{name}_")
+            else:
+                self.out[name] = np.empty(shape, dtype)
+
+    def read(self, exposure: Exposure, sl: slice) -> dict[str, np.ndarray | None]:
+        """Writable (copied when in memory) SCI, ERR, DQ of integrations ``sl``."""
+        def get(a):
+            if a is None:
+                return None
+            return np.asarray(a[sl]) if is_lazy(a) else np.array(a[sl])
+        sci = get(exposure.sci)
+        dq = exposure.dq.block(sl, sci) if hasattr(exposure.dq, "block") else get(exposure.dq)
+        return {"sci": sci, "err": get(exposure.err), "dq": dq}
+
+    def write(self, sl: slice, arrays: dict[str, np.ndarray | None]) -> None:
+        for name, out in self.out.items():
+            if out is None:
+                continue
+            if self.lazy:
+                out.append(arrays[name], consume=True)
+            else:
+                out[sl] = arrays[name]
 
 
 def _dq_bits(names: list[str]) -> int:
@@ -129,6 +227,9 @@ class BadPixStep(Step):
         Param("window", int, 69, "side of the working window around the star, pixels",
               bounds=(16, 80)),
         Param("device", str, "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
+        Param("chunk", int, 256, "integrations corrected together: memory grows with it, "
+              "not with NINTS (the outlier threshold is set on the first chunk)",
+              bounds=(1, 100000)),
         Param("save_plots", bool, False, "write a before/after PNG of one integration"),
     )
 
@@ -137,52 +238,64 @@ class BadPixStep(Step):
         if not exposure.meta.filter:
             raise InputDataError(f"{name}: FILTER keyword absent; the null region needs it")
         first_row = max(0, SUB80_REFERENCE_ROWS - exposure.origin[1])
-        win = window_slices(nanmedian0(exposure.sci), self.window, first_row)
+        win = window_slices(nanmedian_frame(exposure.sci), self.window, first_row)
         region = null_region((win[0].stop - win[0].start, win[1].stop - win[1].start),
                              exposure.meta.pixel_scale, exposure.meta.filter,
                              threshold=self.threshold, dilate=self.dilate)
-        cube = (slice(None),) + win
         options = BadPixOptions(n_sigma=self.n_sigma, max_iter=self.max_iter,
-                                detect=self.max_iter > 0)
-        bad = bad_pixel_mask(exposure.sci[cube], exposure.dq[cube], _dq_bits(self.dq_bits))
+                                detect=self.max_iter > 0, chunk=self.chunk)
+        bits = _dq_bits(self.dq_bits)
         sigma = expected_noise(exposure, win)
-        result = correct_bad_pixels(exposure.sci[cube], bad, sigma, region, options,
-                                    device=_device(self.device))
-        product = self._product(exposure, result, win, sigma, options)
+        corrector = BadPixCorrector(region, sigma, options, device=_device(self.device))
+        folder = self.resolved_output_dir
+        if exposure.is_lazy:
+            folder.mkdir(parents=True, exist_ok=True)
+        sink, counts, pick = _Sink(exposure, folder), BadPixCounts(), _PlotPick()
+        cube = (slice(None),) + win
+        for sl in chunks(exposure.nints, self.chunk):
+            arrays = sink.read(exposure, sl)
+            window = arrays["sci"][cube]
+            result = corrector(window, bad_pixel_mask(window, arrays["dq"][cube], bits))
+            counts.add(result)
+            if self.save_plots:
+                pick.offer(sl.start, window, result)
+            apply_correction(arrays["sci"], arrays["err"], arrays["dq"], result, win, sigma)
+            sink.write(sl, arrays)
+        meta = replace(exposure.meta, header=exposure.meta.header.copy(),
+                       sci_header=exposure.meta.sci_header.copy())
+        tables = {**exposure.tables, "BADPIX": badpix_table(
+            counts, win, exposure.origin, options, corrector.noise_scale, corrector.n_iter)}
+        product = exposure.replace(meta=meta, tables=tables, **sink.out)
+        usable = counts.array("usable")
         self.log.info("%s: %d-pixel window at (%d, %d); |Z| = %.1f %% of the plane; "
                       "%d flagged, %d new, %d/%d integrations usable", name,
                       win[0].stop - win[0].start, win[1].start, win[0].start,
-                      100 * region.fraction, int(result.n_flagged.sum()),
-                      int(result.n_new.sum()), int(result.usable.sum()), len(result.usable))
+                      100 * region.fraction, int(counts.array("n_flagged").sum()),
+                      int(counts.array("n_new").sum()), int(usable.sum()), len(usable))
         if self.save_plots:
-            self._plot(exposure.sci[cube], result, name)
+            self._plot(pick, name)
         return product
 
-    def _product(self, exposure: Exposure, result: BadPixResult, win: tuple[slice, slice],
-                 sigma: np.ndarray, options: BadPixOptions) -> Exposure:
-        cube = (slice(None),) + win
-        sci, dq = exposure.sci.copy(), exposure.dq.copy()
-        sci[cube] = result.images
-        dq[cube] |= np.where(result.new, np.uint32(DQ.OUTLIER), np.uint32(0))
-        dq[~result.usable] |= np.uint32(DQ.DO_NOT_USE)
-        sci[~result.usable] = np.nan  # DO_NOT_USE pixels are NaN (jwst convention)
-        err = None
-        if exposure.err is not None:
-            err = exposure.err.copy()
-            fixed = (result.bad | result.new) & result.usable[:, None, None]
-            err[cube] = np.where(fixed, sigma[None] * result.inflation, err[cube])
-            err[~result.usable] = np.nan
-        meta = replace(exposure.meta, header=exposure.meta.header.copy(),
-                       sci_header=exposure.meta.sci_header.copy())
-        tables = {**exposure.tables,
-                  "BADPIX": badpix_table(result, win, exposure.origin, options)}
-        return exposure.replace(sci=sci, err=err, dq=dq, meta=meta, tables=tables)
-
-    def _plot(self, window: np.ndarray, result: BadPixResult, name: str) -> None:
+    def _plot(self, pick: "_PlotPick", name: str) -> None:
         from ami3.plotting.badpix import plot_badpix
 
-        counts = (result.bad | result.new).sum(axis=(1, 2)) * result.usable
-        i = int(np.argmax(counts)) if counts.any() else 0
-        path = plot_badpix(window[i], result.images[i], result.bad[i], result.new[i],
+        i = pick.index
+        path = plot_badpix(pick.window, pick.images, pick.bad, pick.new,
                            self.plot_path(f"badpix_int{i}"), title=f"{name}: integration {i}")
         self.log.info("wrote %s", path)
+
+
+class _PlotPick:
+    """The integration with the most corrected pixels (the first such; 0 if none)."""
+
+    def __init__(self) -> None:
+        self.best, self.index = -1, 0
+        self.window = self.images = self.bad = self.new = None
+
+    def offer(self, start: int, window: np.ndarray, result: BadPixResult) -> None:
+        counts = (result.bad | result.new).sum(axis=(1, 2)) * result.usable
+        k = int(np.argmax(counts))
+        if counts[k] > self.best and (counts[k] > 0 or self.best < 0):
+            self.best, self.index = int(counts[k]), start + k
+            self.window, self.images = window[k].copy(), result.images[k].copy()
+            self.bad, self.new = result.bad[k].copy(), result.new[k].copy()

@@ -8,7 +8,9 @@ import numpy as np
 from astropy.table import Table
 
 from ami3.core.centring import METHODS, CutPlan, cut, find_centres, plan_cuts
+from ami3.core.cubes import chunks
 from ami3.datamodels.calints import Exposure, read_calints
+from ami3.datamodels.streaming import is_lazy
 from ami3.errors import InputDataError, ProcessingError
 from ami3.stpipe import Param, Step
 
@@ -36,6 +38,51 @@ def centres_table(plan: CutPlan, x: np.ndarray, y: np.ndarray, origin: tuple[int
     return table
 
 
+class CutCube:
+    """The cut-outs of a file-backed cube, cut block by block when read (``cut``)."""
+
+    ndim = 3
+
+    def __init__(self, cube, plan: CutPlan) -> None:
+        self.cube, self.plan, self.dtype = cube, plan, cube.dtype
+        self.shape = (cube.shape[0], plan.size, plan.size)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        first, rest = (key[0], key[1:]) if isinstance(key, tuple) else (key, ())
+        if isinstance(first, (int, np.integer)):
+            i = int(first) + (self.shape[0] if first < 0 else 0)
+            return self[i:i + 1][(0,) + rest]
+        if not isinstance(first, slice) or first.step not in (None, 1):
+            raise TypeError("a file-backed cube is read by slices of integrations")
+        i0, i1, _ = first.indices(self.shape[0])
+        sl = slice(i0, max(i0, i1))
+        p = self.plan
+        sub = CutPlan(x0=p.x0[sl], y0=p.y0[sl], dx=p.dx[sl], dy=p.dy[sl], size=p.size)
+        out = cut(np.asarray(self.cube[sl]), sub) if sl.stop > sl.start else \
+            np.empty((0, p.size, p.size), self.dtype)
+        return out[rest] if rest else out
+
+    def band_major(self, bands: list[tuple[int, int]]):
+        from ami3.datamodels.streaming import BandMajor
+
+        return BandMajor(self, bands)
+
+    def columns(self, p0: int, p1: int) -> np.ndarray:
+        return np.concatenate([self[sl].reshape(sl.stop - sl.start, -1)[:, p0:p1]
+                               for sl in chunks(self.shape[0], 256)])
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        out = self[:]
+        return out if dtype is None else out.astype(dtype)
+
+
+def _cut(cube, plan: CutPlan):
+    return CutCube(cube, plan) if is_lazy(cube) else cut(cube, plan)
+
+
 def cropped_exposure(exposure: Exposure, plan: CutPlan, table: Table) -> Exposure:
     """A new Exposure holding the cut-outs, with origin, CRPIX and tables updated."""
     x0, y0 = int(plan.x0[0]), int(plan.y0[0])
@@ -46,8 +93,8 @@ def cropped_exposure(exposure: Exposure, plan: CutPlan, table: Table) -> Exposur
     meta = replace(exposure.meta, header=exposure.meta.header.copy(), sci_header=sci_header)
     tables = {**exposure.tables, "CENTRES": table}
     return exposure.replace(
-        sci=cut(exposure.sci, plan), dq=cut(exposure.dq, plan), meta=meta, tables=tables,
-        err=None if exposure.err is None else cut(exposure.err, plan),
+        sci=_cut(exposure.sci, plan), dq=_cut(exposure.dq, plan), meta=meta, tables=tables,
+        err=None if exposure.err is None else _cut(exposure.err, plan),
         origin=(exposure.origin[0] + x0, exposure.origin[1] + y0))
 
 
@@ -77,6 +124,8 @@ class CropStep(Step):
               bounds=(1, 20)),
         Param("window_sigma", float, None, "Gaussian window sigma for centring, pixels "
               '("" = 0.8 lambda / hole width)', bounds=(2.0, 80.0), nullable=True),
+        Param("chunk", int, 256, "integrations centred together (memory grows with it, not "
+              "with NINTS)", bounds=(1, 100000)),
     )
 
     def process(self, exposure: Exposure) -> Exposure:
@@ -85,7 +134,7 @@ class CropStep(Step):
             centres = find_centres(exposure.sci, filter_name=exposure.meta.filter,
                                    pixel_scale_mas=exposure.meta.pixel_scale,
                                    method=self.method, window_sigma=self.window_sigma,
-                                   n_iter=self.n_iter)
+                                   n_iter=self.n_iter, chunk=self.chunk)
         except ValueError as exc:
             raise InputDataError(f"{name}: cannot centre ({exc})") from None
         if not centres.converged.all():

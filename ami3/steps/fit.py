@@ -36,6 +36,8 @@ class FitStep(Step):
               item=float),
         Param("mcmc", bool, False, "emcee posteriors and a corner plot"),
         Param("limits", bool, False, "3-sigma detection limits (Absil, injection-recovery)"),
+        Param("v2_scale", str, "auto", "free V2 calibration factor per file: auto (on where "
+              "the primary is unresolved), on, off", choices=("auto", "on", "off")),
     )
 
     def options(self) -> FitOptions:
@@ -49,7 +51,9 @@ class FitStep(Step):
             raise ConfigError(f"steps.fit.sep_range {self.sep_range}: give [min, max] in mas")
         if self.search_box and len(self.search_box) != 4:
             raise ConfigError(f"steps.fit.search_box {self.search_box}: give 4 numbers in mas")
-        return FitOptions(observables=obs,
+        from ami3.modelling.fit import V2_SCALE_CHOICES
+
+        return FitOptions(observables=obs, v2_scale=V2_SCALE_CHOICES[self.v2_scale],
                           sep_range=tuple(self.sep_range) if self.sep_range else None,
                           step=self.step or None,
                           box=tuple(self.search_box) if self.search_box else None,

@@ -1,0 +1,94 @@
+"""Whole-exposure statistics of image cubes in bounded memory (blocks of integrations or of
+pixels), exact: the same numbers as the in-memory computation.
+
+A cube is an ``(nints, ny, nx)`` numpy array or any object with ``shape`` and slicing by
+integrations (``cube[i0:i1]`` -> array), such as the file-backed cubes of
+``ami3.datamodels.streaming``; an optional ``columns(p0, p1)`` method returns pixels
+``p0:p1`` of the flattened frames of every integration, ``(nints, p1 - p0)``.
+
+Per-pixel statistics over integrations are computed by bands of pixels whose edges fall
+on multiples of :data:`BAND_ALIGN` in the flattened frame: torch's vectorised reduction
+over the first axis then adds each pixel's values in the same order as over the whole
+frame, so a band-wise mean is bit-identical to ``images.mean(dim=0)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+from ami3.core.robust import nanmedian0
+
+#: Band edges (pixels of the flattened frame) are multiples of this.
+BAND_ALIGN = 64
+#: Working memory aimed at per band, bytes (a band holds a few arrays of nints x width).
+BAND_BYTES = 8 << 20
+
+
+def is_array(cube) -> bool:
+    return isinstance(cube, np.ndarray)
+
+
+def chunks(n: int, size: int) -> Iterator[slice]:
+    """Slices of ``size`` integrations (the last shorter) covering ``0:n``."""
+    size = max(int(size), 1)
+    for lo in range(0, n, size):
+        yield slice(lo, min(n, lo + size))
+
+
+def bands(shape: tuple[int, int, int], bytes_per_value: int = 24) -> Iterator[tuple[int, int]]:
+    """Pixel ranges (p0, p1) of the flattened frame, aligned to BAND_ALIGN, each holding
+    about BAND_BYTES of ``nints`` x width x ``bytes_per_value``."""
+    n, npix = shape[0], shape[1] * shape[2]
+    width = BAND_BYTES // max(1, n * bytes_per_value) // BAND_ALIGN * BAND_ALIGN
+    width = max(BAND_ALIGN, width)
+    for p0 in range(0, npix, width):
+        yield p0, min(npix, p0 + width)
+
+
+def columns(cube, p0: int, p1: int) -> np.ndarray:
+    """Pixels p0:p1 of every integration's flattened frame, (nints, p1 - p0)."""
+    if hasattr(cube, "columns"):
+        return cube.columns(p0, p1)
+    return np.asarray(cube).reshape(cube.shape[0], -1)[:, p0:p1]
+
+
+def band_map(cube, fn: Callable[[np.ndarray, int, int], np.ndarray],
+             bytes_per_value: int = 24) -> np.ndarray:
+    """``fn(columns(cube, p0, p1), p0, p1)`` -> (p1 - p0,) over all bands, as (ny, nx).
+
+    A file-backed cube offering ``band_major(bands)`` (a band-major temporary copy) is
+    read through it when there are several bands, so the cube is read once, not per band.
+    """
+    todo = list(bands(cube.shape, bytes_per_value))
+    source = cube.band_major(todo) if len(todo) > 1 and hasattr(cube, "band_major") else cube
+    try:
+        parts = [np.asarray(fn(columns(source, p0, p1), p0, p1)) for p0, p1 in todo]
+    finally:
+        if source is not cube:
+            source.close()
+    return np.concatenate(parts).reshape(cube.shape[1:])
+
+
+def nanmedian_frame(cube, transform: Callable[[np.ndarray], np.ndarray] | None = None
+                    ) -> np.ndarray:
+    """``nanmedian0(transform(cube))`` (ny, nx) float64, in memory or band by band.
+
+    ``transform`` must act element by element (e.g. NaN where not finite, squaring).
+    """
+    if is_array(cube):
+        return nanmedian0(cube if transform is None else transform(cube))
+    return band_map(cube, lambda b, p0, p1: nanmedian0(b if transform is None else
+                                                       transform(b)))
+
+
+def nonfinite_count(cube, chunk: int) -> np.ndarray | None:
+    """Per pixel, the number of integrations where it is not finite (ny, nx) int64; None
+    when every value of the cube is finite."""
+    count = None
+    for sl in chunks(cube.shape[0], chunk):
+        bad = ~np.isfinite(np.asarray(cube[sl]))
+        if bad.any():
+            count = bad.sum(axis=0) if count is None else count + bad.sum(axis=0)
+    return count

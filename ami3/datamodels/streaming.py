@@ -1,0 +1,264 @@
+"""File-backed image cubes read a block of integrations at a time (memory flat in NINTS).
+
+A *cube* here is any object with ``shape`` (nints, ny, nx), ``dtype``, ``ndim`` and
+``cube[i0:i1]`` giving a native-byte-order numpy array of those integrations; ami3's
+science functions accept such a cube wherever they take an ``(nints, ny, nx)`` array
+(``ami3.core.cubes``). Two kinds live here:
+
+- :class:`RawCube`: the data unit of a FITS image HDU (a calints SCI/ERR/DQ, or a product
+  being written), read with ``pread`` (no memory map: mapped file pages would count in the
+  resident size);
+- :class:`SpillCube`: a temporary file a step appends its output chunks to (FITS-encoded,
+  so saving it is a byte copy, and with the running FITS DATASUM).
+
+``columns(p0, p1)`` reads pixels ``p0:p1`` of the flattened frame of every integration,
+for per-pixel statistics over a whole exposure (medians, means) in bounded memory.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+#: Bytes read per ``columns`` call and integration block (the block is re-read per band).
+_BLOCK_BYTES = 1 << 20
+
+
+class FitsCodec:
+    """Native array <-> FITS data bytes for one BITPIX (uint via BZERO = 2**(bits-1))."""
+
+    def __init__(self, dtype: np.dtype | type) -> None:
+        self.dtype = np.dtype(dtype).newbyteorder("=")
+        kind, size = self.dtype.kind, self.dtype.itemsize
+        if kind == "f":
+            self.raw, self.offset = np.dtype(f">f{size}"), None
+        elif kind == "u" and size > 1:
+            self.raw, self.offset = np.dtype(f">i{size}"), np.uint64(1) << np.uint64(8 * size - 1)
+        elif kind in "iu":
+            self.raw, self.offset = np.dtype(f">{kind}{size}"), None
+        elif kind == "b":
+            self.raw, self.offset = np.dtype("u1"), None
+        else:
+            raise TypeError(f"no FITS encoding for {self.dtype}")
+
+    def encode(self, arr: np.ndarray, consume: bool = False) -> np.ndarray:
+        """FITS bytes (big-endian) of ``arr``: a new array, or ``arr``'s own buffer
+        converted in place when ``consume`` (and it is a writable native array)."""
+        inplace = (consume and isinstance(arr, np.ndarray) and arr.dtype == self.dtype
+                   and arr.flags.c_contiguous and arr.flags.writeable)
+        if not inplace:
+            arr = np.array(arr, dtype=self.dtype)
+        if self.offset is not None:  # v - 2**(b-1) as a signed int == flip the top bit
+            arr ^= self.dtype.type(self.offset)
+        signed = arr.view(self.raw.newbyteorder("="))
+        return signed.byteswap(inplace=True).view(self.raw)
+
+    def decode(self, raw: np.ndarray) -> np.ndarray:
+        """Native array of FITS bytes ``raw`` (a buffer of dtype ``self.raw``; reused)."""
+        native = raw.byteswap(inplace=True).view(self.raw.newbyteorder("="))
+        if self.offset is not None:
+            out = native.view(self.dtype)
+            out ^= self.dtype.type(self.offset)
+            return out
+        return native.view(self.dtype) if native.dtype == self.dtype else native
+
+
+class RawCube:
+    """A (nints, ny, nx) array stored as FITS data bytes at ``offset`` of ``path``."""
+
+    ndim = 3
+
+    def __init__(self, path: str | os.PathLike, offset: int, shape: tuple[int, int, int],
+                 dtype: np.dtype | type) -> None:
+        self.path, self.offset = Path(path), int(offset)
+        self.shape = tuple(int(s) for s in shape)
+        self.codec = FitsCodec(dtype)
+        self.dtype = self.codec.dtype
+
+    @property
+    def nints(self) -> int:
+        return self.shape[0]
+
+    @property
+    def frame_bytes(self) -> int:
+        return self.shape[1] * self.shape[2] * self.codec.raw.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _read(self, i0: int, i1: int) -> np.ndarray:
+        raw = np.empty((i1 - i0,) + self.shape[1:], dtype=self.codec.raw)
+        if i1 > i0:
+            with open(self.path, "rb") as fh:
+                fh.seek(self.offset + i0 * self.frame_bytes)
+                n = fh.readinto(memoryview(raw).cast("B"))
+            if n != raw.nbytes:
+                raise OSError(f"{self.path}: truncated FITS file (the data end early)")
+        return self.codec.decode(raw)
+
+    def __getitem__(self, key):
+        """``cube[i0:i1]`` (a step-1 slice of integrations), or any numpy index after it."""
+        first, rest = (key[0], key[1:]) if isinstance(key, tuple) else (key, ())
+        if isinstance(first, (int, np.integer)):
+            i = int(first) + (self.shape[0] if first < 0 else 0)
+            if not 0 <= i < self.shape[0]:
+                raise IndexError(f"integration {first} out of range for {self.shape[0]}")
+            out = self._read(i, i + 1)[0]
+        elif isinstance(first, slice) and first.step in (None, 1):
+            i0, i1, _ = first.indices(self.shape[0])
+            out = self._read(i0, max(i0, i1))
+        else:
+            raise TypeError("a file-backed cube is read by slices of integrations "
+                            "(cube[i0:i1])")
+        return out[rest] if rest else out
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        """The whole cube in memory (what the streaming path avoids; for small cubes)."""
+        out = self[:]
+        return out if dtype is None else out.astype(dtype)
+
+    def band_major(self, bands: list[tuple[int, int]]) -> "BandMajor":
+        """A band-major temporary copy, for many :meth:`columns` calls (close it)."""
+        return BandMajor(self, bands)
+
+    def columns(self, p0: int, p1: int) -> np.ndarray:
+        """Pixels ``p0:p1`` of the flattened frames, (nints, p1 - p0) native array."""
+        n, npix = self.shape[0], self.shape[1] * self.shape[2]
+        item = self.codec.raw.itemsize
+        out = np.empty((n, p1 - p0), dtype=self.codec.raw)
+        block = max(1, _BLOCK_BYTES // max(self.frame_bytes, 1))
+        with open(self.path, "rb") as fh:
+            buf = np.empty((block, npix), dtype=self.codec.raw)
+            for i0 in range(0, n, block):
+                i1 = min(n, i0 + block)
+                # read only the span covering p0:p1 of every frame of the block
+                span = (i1 - i0 - 1) * npix + (p1 - p0)
+                fh.seek(self.offset + (i0 * npix + p0) * item)
+                flat = buf.reshape(-1)[:span]
+                if fh.readinto(memoryview(flat).cast("B")) != flat.nbytes:
+                    raise OSError(f"{self.path}: truncated FITS file (the data end early)")
+                rows = np.lib.stride_tricks.as_strided(
+                    flat, shape=(i1 - i0, p1 - p0), strides=(npix * item, item))
+                out[i0:i1] = rows
+        return self.codec.decode(out)
+
+
+class BandMajor:
+    """A temporary band-major copy of a cube: pixels ``p0:p1`` of every integration lie
+    together, so each band of :meth:`columns` is one read (made with one pass over the
+    cube by blocks of integrations; the file is in the system's temporary folder)."""
+
+    def __init__(self, cube, bands: list[tuple[int, int]], block_bytes: int = _BLOCK_BYTES
+                 ) -> None:
+        n, npix = cube.shape[0], cube.shape[1] * cube.shape[2]
+        self.dtype, self.n = np.dtype(cube.dtype), n
+        item = self.dtype.itemsize
+        self.offsets, off = {}, 0
+        for p0, p1 in bands:
+            self.offsets[(p0, p1)] = off
+            off += n * (p1 - p0) * item
+        self._fh = tempfile.TemporaryFile(prefix=".ami3_bands_")  # noqa: SIM115 (close())
+        block = max(1, block_bytes // max(1, npix * item))
+        for i0 in range(0, n, block):
+            flat = np.asarray(cube[i0:i0 + block]).reshape(-1, npix)
+            for (p0, p1), start in self.offsets.items():
+                part = np.ascontiguousarray(flat[:, p0:p1], dtype=self.dtype)
+                os.pwrite(self._fh.fileno(), memoryview(part).cast("B"),
+                          start + i0 * (p1 - p0) * item)
+
+    def columns(self, p0: int, p1: int) -> np.ndarray:
+        out = np.empty((self.n, p1 - p0), self.dtype)
+        got = os.preadv(self._fh.fileno(), [memoryview(out).cast("B")], self.offsets[(p0, p1)])
+        if got != out.nbytes:  # pragma: no cover
+            raise OSError("short read of a temporary band file")
+        return out
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+class SpillCube(RawCube):
+    """A cube written chunk by chunk (in order) to a temporary file, then read back.
+
+    The bytes are FITS-encoded and the running ones-complement sum (FITS DATASUM) is
+    kept, so a FITS product of the cube is a header plus a byte copy. The file is removed
+    by :meth:`close` (or when the object is collected).
+    """
+
+    def __init__(self, shape: tuple[int, int, int], dtype: np.dtype | type,
+                 folder: str | os.PathLike | None = None, prefix: str = ".ami3_spill_") -> None:
+        fd, name = tempfile.mkstemp(prefix=prefix, suffix=".raw", dir=folder)
+        os.close(fd)
+        super().__init__(name, 0, shape, dtype)
+        self.written = 0
+        self.datasum = 0
+        self._fh = open(name, "r+b")  # noqa: SIM115 (closed by close())
+
+    def append(self, chunk: np.ndarray, consume: bool = False) -> None:
+        """Write the next integrations (m, ny, nx); ``consume``: ``chunk`` may be
+        overwritten (encoded in place, no copy)."""
+        if tuple(chunk.shape[1:]) != self.shape[1:] or self.written + len(chunk) > self.shape[0]:
+            raise ValueError(f"chunk {chunk.shape} does not continue a {self.shape} cube at "
+                             f"{self.written}")
+        raw = self.codec.encode(chunk, consume)
+        self.datasum = fits_sum(raw, self.datasum)
+        self._fh.write(memoryview(raw).cast("B"))
+        self.written += len(chunk)
+
+    def _read(self, i0: int, i1: int) -> np.ndarray:
+        if i1 > self.written:
+            raise IndexError(f"integrations {i0}:{i1} not written yet ({self.written})")
+        self._fh.flush()
+        return super()._read(i0, i1)
+
+    def columns(self, p0: int, p1: int) -> np.ndarray:
+        self._fh.flush()
+        return super().columns(p0, p1)
+
+    def copy_to(self, fh) -> None:
+        """Append the whole cube's bytes to the open binary file ``fh``."""
+        if self.written != self.shape[0]:
+            raise ValueError(f"cube incomplete: {self.written} of {self.shape[0]} written")
+        self._fh.flush()
+        fh.flush()
+        with open(self.path, "rb") as src:
+            size, done = os.fstat(src.fileno()).st_size, 0
+            while done < size:
+                sent = os.sendfile(fh.fileno(), src.fileno(), done, size - done)
+                if sent == 0:
+                    raise OSError(f"{self.path}: short copy")
+                done += sent
+        fh.seek(0, os.SEEK_END)
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+        if self.path.exists():
+            self.path.unlink()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+
+def fits_sum(raw: np.ndarray, sum32: int = 0) -> int:
+    """Ones-complement 32-bit sum (FITS DATASUM) of FITS bytes ``raw``, continuing ``sum32``.
+
+    ``raw`` must hold a multiple of 4 bytes (whole 32-bit words), as every 32- and 64-bit
+    image chunk does.
+    """
+    words = np.ascontiguousarray(raw).reshape(-1).view(">u4")
+    s = int(np.uint32(sum32)) + int(words.sum(dtype="u8"))
+    while s >> 32:
+        s = (s & 0xFFFFFFFF) + (s >> 32)
+    return s
+
+
+def is_lazy(arr) -> bool:
+    """True for a file-backed cube (anything not a numpy array)."""
+    return arr is not None and not isinstance(arr, np.ndarray)

@@ -1,0 +1,191 @@
+"""Per-baseline response of a windowed exact-frequency extraction to off-axis sources.
+
+An extraction that multiplies the image by a window w centred at c (the PSF centre it
+measured, i.e. the windowed photocentre of the scene) and takes the transform at the
+splodge centres k_b = (u, v) / lambda0 records, for a unit point source at offset s,
+
+    Z_b(s - c) e^{-2 pi i k_b.s},  Z_b(t) = sum_y H_b(y) w(y + t),  H_b = PSF e^{-2 pi i k_b.y}
+
+and a zero-frequency (flux) term D(s - c) = sum_y PSF(y) w(y + t). Normalised by a point
+source at the window centre, a scene of sources f_k at s_k (primary: f = 1, s = 0) gives
+
+    V_b = sum_k f_k rho_b(s_k - c) e^{-2 pi i k_b.s_k} / sum_k f_k G(s_k - c),
+    rho_b = Z_b / Z_b(0),  G = D / D(0).
+
+A scalar attenuation (``models.fov_attenuation``) is the approximation rho_b = G and
+c = 0. The exact rho_b differs from G per baseline (for the ami3 default window, radius
+24 px, at 300 mas in F480M by ~0.1 % in amplitude and ~2e-3 rad in phase): the window
+mixes neighbouring frequencies of the polychromatic splodge, whose fringe rate changes
+across the band, and leaks a little of the neighbouring splodges. For a bright companion
+the window centre c moves to the photocentre (dmag 3 at 300 mas: 17 mas), which raises
+its apparent flux by ~0.2 %. At 1e9 photons both exceed the statistical errors.
+
+The PSF model is polychromatic (top-hat band, ``nwave`` wavelengths), the hole envelope
+an Airy pattern of the hexagon's area (as ``fov_attenuation``), fringes of every baseline
+of the file at unit visibility, no wavefront errors; all maps are computed once per
+geometry by FFT convolution on a sky grid and interpolated bilinearly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.special import j1
+
+from ami3.modelling.data import FovWindow
+
+MAS = np.pi / 180.0 / 3.6e6  # radians per mas
+#: Window value below which it counts as zero when sizing the maps.
+WINDOW_EPS = 1e-10
+
+
+@dataclass(frozen=True)
+class WindowResponse:
+    """Maps on a square grid of offsets t = source - window centre (mas, east/north).
+
+    axis : (n,) mas (both axes); rho : (npoints, n, n) complex; gain : (n, n);
+    moment : (2, n, n) windowed first moment of a unit source about the window centre,
+    mas, in units of the on-axis windowed flux. Offsets beyond the grid see no light.
+    """
+
+    axis: np.ndarray
+    rho: np.ndarray
+    gain: np.ndarray
+    moment: np.ndarray
+
+    def _weights(self, dra: np.ndarray, ddec: np.ndarray):
+        a, h = self.axis, self.axis[1] - self.axis[0]
+        fx, fy = (np.asarray(dra, float) - a[0]) / h, (np.asarray(ddec, float) - a[0]) / h
+        inside = (fx >= 0) & (fy >= 0) & (fx <= a.size - 1) & (fy <= a.size - 1)
+        j0 = np.clip(np.floor(fx).astype(int), 0, a.size - 2)
+        i0 = np.clip(np.floor(fy).astype(int), 0, a.size - 2)
+        tx, ty = np.clip(fx - j0, 0, 1), np.clip(fy - i0, 0, 1)
+        w = [(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty]
+        idx = [(i0, j0), (i0, j0 + 1), (i0 + 1, j0), (i0 + 1, j0 + 1)]
+        return [wk * inside for wk in w], idx
+
+    def _interp(self, maps: np.ndarray, dra, ddec) -> np.ndarray:
+        """Bilinear values (..., m) of maps (m, n, n) at offsets (...)."""
+        w, idx = self._weights(dra, ddec)
+        return sum(wk[..., None] * np.moveaxis(maps[:, i, j], 0, -1)
+                   for wk, (i, j) in zip(w, idx, strict=True))
+
+    def splodge(self, dra: np.ndarray, ddec: np.ndarray) -> np.ndarray:
+        """rho_b (..., npoints) complex at offsets (...) mas from the window centre."""
+        return self._interp(self.rho, dra, ddec)
+
+    def flux(self, dra: np.ndarray, ddec: np.ndarray) -> np.ndarray:
+        """G (...) at offsets (...) mas from the window centre."""
+        return self._interp(self.gain[None], dra, ddec)[..., 0]
+
+    def first_moment(self, dra: np.ndarray, ddec: np.ndarray) -> np.ndarray:
+        """Windowed first moment (..., 2) mas of unit sources at offsets (...)."""
+        return self._interp(self.moment, dra, ddec)
+
+
+def window_profile(r: np.ndarray, window: FovWindow) -> np.ndarray:
+    """Window value at radii ``r`` (mas)."""
+    if window.kind == "none":
+        return np.ones_like(r)
+    rr = r / max(window.radius_mas, 1e-9)
+    if window.kind == "supergauss":
+        return np.exp(-(rr**window.order))
+    if window.kind == "hanning":
+        return np.where(rr < 1, np.cos(0.5 * np.pi * np.minimum(rr, 1)) ** 2, 0.0)
+    if window.kind == "tophat":
+        return (rr <= 1).astype(float)
+    raise ValueError(f"unknown window kind {window.kind!r}; use none, supergauss, hanning, tophat")
+
+
+def window_extent_mas(window: FovWindow) -> float:
+    """Radius (mas) beyond which the window is zero (< ``WINDOW_EPS``)."""
+    if window.kind == "supergauss":
+        return window.radius_mas * (-np.log(WINDOW_EPS)) ** (1.0 / window.order)
+    return window.radius_mas
+
+
+def _psf(x: np.ndarray, y: np.ndarray, u: np.ndarray, v: np.ndarray, waves: np.ndarray,
+         hole_m: float) -> np.ndarray:
+    """Polychromatic PSF (ny, nx) at sky offsets x, y (rad) with fringes of baselines u, v."""
+    n_holes = 0.5 * (1.0 + np.sqrt(1.0 + 8.0 * u.size))
+    d_eq = hole_m * np.sqrt(2.0 * np.sqrt(3.0) / np.pi)
+    rho = np.hypot(x[None, :], y[:, None])
+    out = np.zeros_like(rho)
+    for lam in waves:
+        z = np.maximum(np.pi * rho * d_eq / lam, 1e-9)
+        env = np.where(z < 1e-8, 1.0, (2.0 * j1(z) / z) ** 2)
+        ex = np.exp(2j * np.pi * np.outer(u, x) / lam)  # (nb, nx)
+        ey = np.exp(2j * np.pi * np.outer(v, y) / lam)  # (nb, ny)
+        fringes = np.real(np.einsum("by,bx->yx", ey, ex))
+        out += env * (n_holes + 2.0 * fringes)
+    return out / waves.size
+
+
+@lru_cache(maxsize=16)
+def _response_cached(window: FovWindow, uv: tuple[tuple[float, float], ...], wave: float,
+                     rel_band: float, nwave: int) -> WindowResponse:
+    u, v = (np.array(c) for c in zip(*uv, strict=True))
+    lam_min = wave * (1.0 - 0.5 * rel_band)
+    bmax = float(np.max(np.hypot(u, v)))
+    step = 0.2 * lam_min / bmax / MAS  # mas: H_b holds frequencies up to 2 B_max / lambda
+    ext = window_extent_mas(window)
+    half = int(np.ceil(2.0 * ext / step))
+    axis = np.arange(-half, half + 1) * step
+    x = axis * MAS
+    waves = wave * (1.0 + rel_band * ((np.arange(nwave) + 0.5) / nwave - 0.5))
+    psf = _psf(x, x, u, v, waves, window.hole_m)
+    win = window_profile(np.hypot(axis[None, :], axis[:, None]), window)
+    fw = np.fft.fft2(np.fft.ifftshift(win))
+
+    def corr(h: np.ndarray, kernel_ft: np.ndarray = fw) -> np.ndarray:
+        """sum_y h(y) k(y + t) for symmetric k (odd k: negate), t on the centre grid."""
+        c = np.fft.fftshift(np.fft.ifft2(np.fft.fft2(np.fft.ifftshift(h)) * kernel_ft))
+        return c[::-1, ::-1]  # conv(h, k)(-t)
+
+    keep = slice(half - int(np.ceil(ext / step)), half + int(np.ceil(ext / step)) + 1)
+    d = np.real(corr(psf))
+    d0 = d[half, half]
+    rho = np.empty((u.size,) + d[keep, keep].shape, complex)
+    for b in range(u.size):
+        hb = psf * np.exp(-2j * np.pi * (u[b] * x[None, :] + v[b] * x[:, None]) / wave)
+        z = corr(hb)
+        rho[b] = z[keep, keep] / z[half, half]
+    moment = np.stack([-np.real(corr(psf, np.fft.fft2(np.fft.ifftshift(win * q))))
+                       for q in (axis[None, :] + 0 * axis[:, None],
+                                 axis[:, None] + 0 * axis[None, :])])
+    return WindowResponse(axis[keep], rho, d[keep, keep] / d0, moment[:, keep, keep] / d0)
+
+
+def window_response(window: FovWindow, u: np.ndarray, v: np.ndarray, wave: float,
+                    band: float, *, nwave: int = 11) -> WindowResponse | None:
+    """Response maps of ``window`` for the points (u, v) m at ``wave`` (band ``band``), m.
+
+    None for no window or a fringe-fitting extractor (their envelope weighting is not a
+    windowed transform).
+    """
+    if window.kind == "none" or window.envelope or window.radius_mas <= 0 or u.size == 0:
+        return None
+    uv = tuple((round(float(a), 9), round(float(b), 9)) for a, b in zip(u, v, strict=True))
+    return _response_cached(window, uv, round(float(wave), 15), round(float(band / wave), 9),
+                            int(nwave))
+
+
+def window_centre(resp: WindowResponse, dra: np.ndarray, ddec: np.ndarray,
+                  flux: np.ndarray, *, niter: int = 3) -> np.ndarray:
+    """Window centre (..., 2) mas the extraction finds: the windowed photocentre of a
+    unit primary at 0 and companions at (dra, ddec) (..., k) with flux ratios (..., k)."""
+    flux = np.asarray(flux, float)
+    c = np.zeros(flux.shape[:-1] + (2,))
+    pos = np.stack(np.broadcast_arrays(np.asarray(dra, float), np.asarray(ddec, float)), -1)
+    for _ in range(niter):
+        t = pos - c[..., None, :]
+        m = resp.first_moment(t[..., 0], t[..., 1])  # (..., k, 2)
+        g = resp.flux(t[..., 0], t[..., 1])
+        m0 = resp.first_moment(-c[..., 0], -c[..., 1])
+        g0 = resp.flux(-c[..., 0], -c[..., 1])
+        num = m0 + np.sum(flux[..., None] * m, axis=-2)
+        den = g0 + np.sum(flux * g, axis=-1)
+        c = c + num / den[..., None]
+    return c
