@@ -103,14 +103,16 @@ class Engine:
             # torch's default when it is imported during the run (physical cores ~ cpus)
             self._threads_before = _torch_threads() or os.cpu_count() or 1
 
-    def run(self, tasks: Sequence, progress: Progress | None = None) -> list[TaskResult]:
-        results = []
+    def run_here(self, task, progress: Progress | None = None) -> TaskResult:
+        """Run one task in this process."""
         self._remember_threads()
-        for task in tasks:
-            results.append(execute(task, self.ctx))
-            if progress:
-                progress(results[-1])
-        return results
+        result = execute(task, self.ctx)
+        if progress:
+            progress(result)
+        return result
+
+    def run(self, tasks: Sequence, progress: Progress | None = None) -> list[TaskResult]:
+        return [self.run_here(task, progress) for task in tasks]
 
 
 class ProcessEngine(Engine):
@@ -121,10 +123,12 @@ class ProcessEngine(Engine):
     core idles; once every worker has built its pipeline, the workers run the rest.
     """
 
-    pool: ProcessPoolExecutor | None = None
-    _warmups: list = []
-    _starter: threading.Thread | None = None
-    _ready: threading.Event | None = None
+    def __init__(self, spec: EngineSpec, ctx: WorkerContext) -> None:
+        super().__init__(spec, ctx)
+        self.pool: ProcessPoolExecutor | None = None
+        self._warmups: list = []
+        self._starter: threading.Thread | None = None
+        self._ready: threading.Event | None = None
 
     def _pool(self) -> ProcessPoolExecutor:
         if self.pool is None:
@@ -220,10 +224,7 @@ class ProcessEngine(Engine):
                 submit()  # queued for the workers, which take them once ready
             if todo:
                 i = todo.pop()
-                self._remember_threads()
-                results[i] = execute(tasks[i], self.ctx)
-                if progress:
-                    progress(results[i])
+                results[i] = self.run_here(tasks[i], progress)
             for future in [f for f in futures if f.done()]:
                 collect(future)
         self._starter.join()

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ami3.core.averaging import closure_amplitudes
+from ami3.core.cubes import chunks
 from ami3.core.splodges import (
     GRID_METHODS,
     METHODS,
@@ -361,8 +362,7 @@ def _spread(c: np.ndarray) -> float:
 
 def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n_iter):
     out = {k: [] for k in ("vis", "v2", "bias", "bis", "dc", "c", "bad")}
-    for lo in range(0, np.shape(images)[0], max(int(chunk), 1)):
-        sl = slice(lo, lo + max(int(chunk), 1))
+    for sl in chunks(np.shape(images)[0], chunk):
         img, bad = _clean(images[sl], device, dtype)
         if window_centre is not None:
             raw = measure_chunk_fixed(img, window_centre, plan)

@@ -21,7 +21,7 @@ from astropy.table import Table
 from astropy.time import Time
 
 from ami3.datamodels.io import atomic_write_hdulist, atomic_write_stream
-from ami3.datamodels.streaming import RawCube, is_lazy
+from ami3.datamodels.streaming import IntegrationCube, RawCube, is_lazy
 from ami3.errors import InputDataError
 from ami3.instrument import DQ, NIRISS_V3I_YANG_DEG, NIRISS_VPARITY, PIXEL_SCALE_MAS, aperture_pa
 from ami3.instrument.orientation import pixel_scale_from_cd
@@ -295,6 +295,19 @@ def _native(data: np.ndarray, dtype: type) -> np.ndarray:
     return np.array(arr, dtype=target)
 
 
+def _tables_and_origin(hdul: fits.HDUList, sci_h: fits.Header
+                       ) -> tuple[dict[str, Table], tuple[int, int]]:
+    """The extra binary tables by EXTNAME, and the cube's origin in the SUB80 frame."""
+    tables = {h.name: Table.read(h) for h in hdul[1:] if isinstance(h, fits.BinTableHDU)}
+    return tables, (int(sci_h.get("ORIGINX", 0)), int(sci_h.get("ORIGINY", 0)))
+
+
+def _log_read(path: Path, layout: str, meta: ExposureMeta, has_err: bool,
+              how: str = "") -> None:
+    log.info("%s: %s layout, %s %s, %d integrations%s%s", path.name, layout, meta.target,
+             meta.filter, meta.nints, "" if has_err else ", no ERR extension", how)
+
+
 def read_calints(path: str | os.PathLike) -> Exposure:
     """Read a NIRISS AMI calints file (either layout) or an ami3 image product.
 
@@ -323,43 +336,31 @@ def read_calints(path: str | os.PathLike) -> Exposure:
             dq = np.zeros(sci.shape, dtype=np.uint32)
         dq[nonfinite] |= np.uint32(DQ.DO_NOT_USE)
         del nonfinite
-        tables = {h.name: Table.read(h) for h in hdul[1:] if isinstance(h, fits.BinTableHDU)}
-        origin = (int(sci_h.get("ORIGINX", 0)), int(sci_h.get("ORIGINY", 0)))
+        tables, origin = _tables_and_origin(hdul, sci_h)
     for arr, name in ((err, "ERR"), (dq, "DQ")):
         if arr is not None and arr.shape != sci.shape:
             raise InputDataError(f"{path}: {name} shape {arr.shape} differs from SCI {sci.shape}")
-    log.info("%s: %s layout, %s %s, %d integrations%s", path.name, layout, meta.target,
-             meta.filter, meta.nints, "" if err is not None else ", no ERR extension")
+    _log_read(path, layout, meta, err is not None)
     return Exposure(sci=sci, err=err, dq=dq, meta=meta, origin=origin, tables=tables)
 
 
-class NonFiniteDQ:
+class NonFiniteDQ(IntegrationCube):
     """DQ cube read block by block: the file's DQ (or zeros) with DO_NOT_USE set where SCI
     is not finite, as :func:`read_calints` makes it."""
 
-    ndim = 3
     dtype = np.dtype(np.uint32)
 
     def __init__(self, sci: RawCube, dq: RawCube | None) -> None:
         self.sci, self.dq, self.shape = sci, dq, sci.shape
 
-    def __len__(self) -> int:
-        return self.shape[0]
-
-    def __getitem__(self, key):
-        first, rest = (key[0], key[1:]) if isinstance(key, tuple) else (key, ())
-        dq = self.block(first, self.sci[first])
-        return dq[rest] if rest else dq
+    def _read(self, i0: int, i1: int) -> np.ndarray:
+        return self.block(slice(i0, i1), self.sci[i0:i1])
 
     def block(self, first, sci: np.ndarray) -> np.ndarray:
         """DQ of integrations ``first`` given their SCI ``sci`` (already read)."""
         dq = self.dq[first] if self.dq is not None else np.zeros(sci.shape, np.uint32)
         dq[~np.isfinite(sci)] |= np.uint32(DQ.DO_NOT_USE)
         return dq
-
-    def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        out = self[:]
-        return out if dtype is None else out.astype(dtype)
 
 
 #: (BITPIX, BZERO) of the images read block by block, and their numpy types.
@@ -419,10 +420,7 @@ def open_calints(path: str | os.PathLike, *, chunk: int = 16) -> Exposure:
             raise InputDataError(f"{path}: SCI is entirely NaN/inf")
         primary, sci_h = hdul[0].header, sci_hdu.header
         meta = _meta(path, layout, primary, sci_h, sci.nints)
-        tables = {h.name: Table.read(h) for h in hdul[1:] if isinstance(h, fits.BinTableHDU)}
-        origin = (int(sci_h.get("ORIGINX", 0)), int(sci_h.get("ORIGINY", 0)))
-    log.info("%s: %s layout, %s %s, %d integrations%s (read block by block)", path.name,
-             layout, meta.target, meta.filter, meta.nints,
-             "" if err is not None else ", no ERR extension")
+        tables, origin = _tables_and_origin(hdul, sci_h)
+    _log_read(path, layout, meta, err is not None, " (read block by block)")
     return Exposure(sci=sci, err=err, dq=NonFiniteDQ(sci, dq), meta=meta, origin=origin,
                     tables=tables)

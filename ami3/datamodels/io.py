@@ -53,11 +53,9 @@ def atomic_write_hdulist(
     :func:`file_date`, so with SOURCE_DATE_EPOCH set repeated writes are byte-identical.
     """
     path = Path(path)
-    _refuse_inputs(path, protect)
-    stamp = file_date()
-    hdul[0].header["DATE"] = (stamp, "UTC date this file was written")
+    when = _stamp(hdul, path, protect)
     for hdu in hdul:
-        hdu.add_checksum(when=f"HDU checksum updated {stamp}")
+        hdu.add_checksum(when=when)
     with atomic_output(path, overwrite=overwrite) as tmp:
         hdul.writeto(tmp, overwrite=True, checksum=False)
     return path
@@ -79,10 +77,7 @@ def atomic_write_stream(
     from ami3.datamodels.streaming import FitsCodec, SpillCube, fits_sum
 
     path = Path(path)
-    _refuse_inputs(path, protect)
-    stamp = file_date()
-    when = f"HDU checksum updated {stamp}"
-    hdul[0].header["DATE"] = (stamp, "UTC date this file was written")
+    when = _stamp(hdul, path, protect)
     for i, hdu in enumerate(hdul):
         if i not in cubes:
             hdu.add_checksum(when=when)
@@ -133,6 +128,14 @@ def _hdu_bytes(hdu) -> bytes:
     lead = fits.PrimaryHDU()
     fits.HDUList([lead, hdu]).writeto(buf, checksum=False)
     return buf.getvalue()[len(lead.header.tostring()):]
+
+
+def _stamp(hdul: fits.HDUList, path: Path, protect: tuple[str | os.PathLike, ...]) -> str:
+    """Refuse to overwrite an input, set the primary DATE; the CHECKSUM comment to use."""
+    _refuse_inputs(path, protect)
+    stamp = file_date()
+    hdul[0].header["DATE"] = (stamp, "UTC date this file was written")
+    return f"HDU checksum updated {stamp}"
 
 
 def _refuse_inputs(path: Path, protect: tuple[str | os.PathLike, ...]) -> None:

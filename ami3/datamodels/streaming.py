@@ -66,38 +66,22 @@ class FitsCodec:
         return native.view(self.dtype) if native.dtype == self.dtype else native
 
 
-class RawCube:
-    """A (nints, ny, nx) array stored as FITS data bytes at ``offset`` of ``path``."""
+class IntegrationCube:
+    """Base of the file-backed cubes: ``shape`` (nints, ny, nx) and ``dtype``, read by
+    slices of integrations through the subclass's ``_read(i0, i1)``."""
 
     ndim = 3
+    shape: tuple[int, int, int]
 
-    def __init__(self, path: str | os.PathLike, offset: int, shape: tuple[int, int, int],
-                 dtype: np.dtype | type) -> None:
-        self.path, self.offset = Path(path), int(offset)
-        self.shape = tuple(int(s) for s in shape)
-        self.codec = FitsCodec(dtype)
-        self.dtype = self.codec.dtype
+    def _read(self, i0: int, i1: int) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
 
     @property
     def nints(self) -> int:
         return self.shape[0]
 
-    @property
-    def frame_bytes(self) -> int:
-        return self.shape[1] * self.shape[2] * self.codec.raw.itemsize
-
     def __len__(self) -> int:
         return self.shape[0]
-
-    def _read(self, i0: int, i1: int) -> np.ndarray:
-        raw = np.empty((i1 - i0,) + self.shape[1:], dtype=self.codec.raw)
-        if i1 > i0:
-            with open(self.path, "rb") as fh:
-                fh.seek(self.offset + i0 * self.frame_bytes)
-                n = fh.readinto(memoryview(raw).cast("B"))
-            if n != raw.nbytes:
-                raise OSError(f"{self.path}: truncated FITS file (the data end early)")
-        return self.codec.decode(raw)
 
     def __getitem__(self, key):
         """``cube[i0:i1]`` (a step-1 slice of integrations), or any numpy index after it."""
@@ -121,8 +105,33 @@ class RawCube:
         return out if dtype is None else out.astype(dtype)
 
     def band_major(self, bands: list[tuple[int, int]]) -> "BandMajor":
-        """A band-major temporary copy, for many :meth:`columns` calls (close it)."""
+        """A band-major temporary copy, for many ``columns`` calls (close it)."""
         return BandMajor(self, bands)
+
+
+class RawCube(IntegrationCube):
+    """A (nints, ny, nx) array stored as FITS data bytes at ``offset`` of ``path``."""
+
+    def __init__(self, path: str | os.PathLike, offset: int, shape: tuple[int, int, int],
+                 dtype: np.dtype | type) -> None:
+        self.path, self.offset = Path(path), int(offset)
+        self.shape = tuple(int(s) for s in shape)
+        self.codec = FitsCodec(dtype)
+        self.dtype = self.codec.dtype
+
+    @property
+    def frame_bytes(self) -> int:
+        return self.shape[1] * self.shape[2] * self.codec.raw.itemsize
+
+    def _read(self, i0: int, i1: int) -> np.ndarray:
+        raw = np.empty((i1 - i0,) + self.shape[1:], dtype=self.codec.raw)
+        if i1 > i0:
+            with open(self.path, "rb") as fh:
+                fh.seek(self.offset + i0 * self.frame_bytes)
+                n = fh.readinto(memoryview(raw).cast("B"))
+            if n != raw.nbytes:
+                raise OSError(f"{self.path}: truncated FITS file (the data end early)")
+        return self.codec.decode(raw)
 
     def columns(self, p0: int, p1: int) -> np.ndarray:
         """Pixels ``p0:p1`` of the flattened frames, (nints, p1 - p0) native array."""

@@ -10,7 +10,7 @@ from astropy.table import Table
 from ami3.core.centring import METHODS, CutPlan, cut, find_centres, plan_cuts
 from ami3.core.cubes import chunks
 from ami3.datamodels.calints import Exposure, read_calints
-from ami3.datamodels.streaming import is_lazy
+from ami3.datamodels.streaming import IntegrationCube, is_lazy
 from ami3.errors import InputDataError, ProcessingError
 from ami3.stpipe import Param, Step
 
@@ -38,45 +38,23 @@ def centres_table(plan: CutPlan, x: np.ndarray, y: np.ndarray, origin: tuple[int
     return table
 
 
-class CutCube:
+class CutCube(IntegrationCube):
     """The cut-outs of a file-backed cube, cut block by block when read (``cut``)."""
-
-    ndim = 3
 
     def __init__(self, cube, plan: CutPlan) -> None:
         self.cube, self.plan, self.dtype = cube, plan, cube.dtype
         self.shape = (cube.shape[0], plan.size, plan.size)
 
-    def __len__(self) -> int:
-        return self.shape[0]
-
-    def __getitem__(self, key):
-        first, rest = (key[0], key[1:]) if isinstance(key, tuple) else (key, ())
-        if isinstance(first, (int, np.integer)):
-            i = int(first) + (self.shape[0] if first < 0 else 0)
-            return self[i:i + 1][(0,) + rest]
-        if not isinstance(first, slice) or first.step not in (None, 1):
-            raise TypeError("a file-backed cube is read by slices of integrations")
-        i0, i1, _ = first.indices(self.shape[0])
-        sl = slice(i0, max(i0, i1))
-        p = self.plan
+    def _read(self, i0: int, i1: int) -> np.ndarray:
+        if i1 <= i0:
+            return np.empty((0, self.plan.size, self.plan.size), self.dtype)
+        p, sl = self.plan, slice(i0, i1)
         sub = CutPlan(x0=p.x0[sl], y0=p.y0[sl], dx=p.dx[sl], dy=p.dy[sl], size=p.size)
-        out = cut(np.asarray(self.cube[sl]), sub) if sl.stop > sl.start else \
-            np.empty((0, p.size, p.size), self.dtype)
-        return out[rest] if rest else out
-
-    def band_major(self, bands: list[tuple[int, int]]):
-        from ami3.datamodels.streaming import BandMajor
-
-        return BandMajor(self, bands)
+        return cut(np.asarray(self.cube[sl]), sub)
 
     def columns(self, p0: int, p1: int) -> np.ndarray:
         return np.concatenate([self[sl].reshape(sl.stop - sl.start, -1)[:, p0:p1]
                                for sl in chunks(self.shape[0], 256)])
-
-    def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        out = self[:]
-        return out if dtype is None else out.astype(dtype)
 
 
 def _cut(cube, plan: CutPlan):
