@@ -3,7 +3,8 @@
 Usage: ``PYTHONPATH=. python benchmarks/vs_amical.py [--nints 1000] [--files 4]
 [--skip-speed] [--skip-amical] [--realisations 10] [--photons 1e6 1e8] [--noiseless]
 [--tgt-offset DX DY] [--cal-offset DX DY] [--jitter PX] [--read-noise TGT CAL]
-[--piston-nm NM] [--drift-nm NM] [--flat-error F] [--json PATH]``, or
+[--piston-nm NM] [--drift-nm NM] [--flat-error F] [--response] [--no-cache]
+[--json PATH]``, or
 ``... --measure-real [DIR]`` to re-measure the realistic defaults below from the real
 program-1093 calints (``../shared/data/jwst-1093``).
 
@@ -21,7 +22,20 @@ calibrated CP residuals.) Printed, side by side:
   calibrator, 35 triangles, deg) for 100 integrations of each ``--photons`` level
   (photons per integration), mean +- scatter (standard deviation) over
   ``--realisations`` independent pairs; with ``--noiseless`` also for noiseless pairs,
-  whose rms is each tool's systematic floor under the chosen conditions.
+  whose rms is each tool's systematic floor under the chosen conditions. Next to them:
+  the mean +- standard error over pairs of the per-pair ratio ami3/AMICAL, and the
+  photon-noise floor of the calibrated closure phases (``ami3.modelling.floor.
+  sigma_cp_photon`` of 100 x photons, times sqrt(2) for target and calibrator; read
+  noise and the light outside the 69 x 69 cut not included);
+- with ``--response``: each tool's companion response, the calibrated closure phases of
+  noiseless dmag-5 binaries (65-390 mas, the target's conditions) against the noiseless
+  calibrator, rms over the truth's rms (analytic band-smeared binary at ami3's u, v). A
+  point-source CP rms can be lowered by an extraction that also shrinks a companion's
+  signal (a narrow image-plane window); noise / response is the fair comparison.
+
+AMICAL's closure phases of a file are cached in ``_work/amical_cache.json`` (keyed by the
+worker code and the file's name, size and mtime; ``--no-cache`` ignores it): AMICAL does
+not change between runs, ami3 does and always runs.
 
 Observing conditions of the precision pairs. The defaults are what the real F480M
 commissioning cubes show (ami3's Fourier centring, ``--measure-real``); the old idealised
@@ -135,7 +149,8 @@ for path in sys.argv[1:]:
     m = step.mean
     out["files"].append({"path": path, "seconds": t2 - t0, "crop_s": t1 - t0, "extract_s": t2 - t1,
                          "nints": exp.nints, "cp": m.cp.tolist(), "e_cp": m.cp_err.tolist(),
-                         "rss_above_import_mb": rss() - base})
+                         "u": m.u.tolist(), "v": m.v.tolist(), "wave": m.wavelength,
+                         "band": m.bandwidth, "rss_above_import_mb": rss() - base})
 out["wall_s"] = time.perf_counter() - t_start
 print("AMI3_JSON " + json.dumps(out))
 '''
@@ -232,6 +247,29 @@ def run_worker(python: str, code: str, tag: str, paths: list[Path], env=None) ->
     return out
 
 
+CACHE = WORK / "amical_cache.json"
+
+
+def _cache_key(code: str, path: Path) -> str:
+    st = path.stat()
+    return hashlib.sha1(f"{code}|{path.name}|{st.st_size}|{st.st_mtime_ns}".encode()).hexdigest()
+
+
+def run_cached(python: str, code: str, tag: str, paths: list[Path], env=None,
+               use_cache: bool = True) -> dict:
+    """:func:`run_worker` that reuses the per-file results cached under ``_work``."""
+    cache = json.loads(CACHE.read_text()) if use_cache and CACHE.exists() else {}
+    keys = [_cache_key(code, Path(p)) for p in paths]
+    todo = [p for p, k in zip(paths, keys, strict=True) if k not in cache]
+    if todo:
+        res = run_worker(python, code, tag, todo, env=env)
+        for p, f in zip(todo, res["files"], strict=True):
+            cache[_cache_key(code, Path(p))] = f
+        if use_cache:
+            CACHE.write_text(json.dumps(cache))
+    return {"files": [cache[k] for k in keys]}
+
+
 def summary(res: dict) -> tuple[float, float, float]:
     files = res["files"]
     n = sum(f["nints"] for f in files)
@@ -245,6 +283,65 @@ def calibrated_rms(res: dict) -> list[float]:
     cps = [np.asarray(f["cp"], float) for f in res["files"]]
     return [float(np.sqrt(np.mean((t - c) ** 2))) for t, c in zip(cps[::2], cps[1::2],
                                                                   strict=True)]
+
+
+def pair_ratio(num: list[float], den: list[float]) -> str:
+    """'mean +- standard error' over pairs of the per-pair ratio num / den."""
+    r = np.asarray(num) / np.asarray(den)
+    return f"{r.mean():.3f} +- {r.std(ddof=1) / np.sqrt(len(r)) if len(r) > 1 else 0:.3f}"
+
+
+def photon_floor_deg(photons: float) -> float:
+    """Calibrated CP photon floor (deg): target and calibrator, PREC_NINTS integrations."""
+    from ami3.modelling.floor import sigma_cp_photon
+
+    return float(np.rad2deg(sigma_cp_photon(photons * PREC_NINTS)) * np.sqrt(2.0))
+
+
+#: (sep mas, PA deg) of the noiseless dmag-5 binaries of the companion-response row.
+RESPONSE_POSITIONS = ((100, 20), (100, 200), (150, 75), (200, 130), (200, 310), (250, 10),
+                      (300, 250), (350, 160))
+RESPONSE_DMAG = 5.0
+
+
+def response_files(cond: Conditions) -> list[Path]:
+    """Noiseless calibrator (realisation 0), then the binary targets (10 integrations)."""
+    from ami3.simulate import simulate_exposure
+
+    files = [precision_pair(cond, "noiseless", 0)[1]]
+    for sep, pa in RESPONSE_POSITIONS:
+        params = cond.sim_params("tgt", 1e6, 0, noiseless=True).replace(
+            scene="binary", sep_mas=float(sep), pa_deg=float(pa), dmag=RESPONSE_DMAG, nints=10)
+        key = hashlib.sha1(json.dumps(params.to_dict(), sort_keys=True).encode()).hexdigest()
+        p = WORK / f"resp_bin_{sep}_{pa}_{key[:10]}_calints.fits"
+        if not p.exists():
+            simulate_exposure(params).write(p)
+        files.append(p)
+    return files
+
+
+def truth_cp(u: np.ndarray, v: np.ndarray, wave: float, band: float) -> np.ndarray:
+    """Closure phases (npos, 35) deg of the response binaries at baselines u, v (21,) m."""
+    from ami3.instrument.mask import triangle_baselines
+    from ami3.modelling.models import companion_phasor
+
+    idx, _ = triangle_baselines(7)
+    out = []
+    for sep, pa in RESPONSE_POSITIONS:
+        e = companion_phasor(u, v, np.full(21, wave), np.full(21, band),
+                             sep * np.sin(np.deg2rad(pa)), sep * np.cos(np.deg2rad(pa)))
+        ph = np.angle(1 + 10 ** (-0.4 * RESPONSE_DMAG) * e)
+        out.append(np.rad2deg(ph[idx[:, 0]] + ph[idx[:, 1]] - ph[idx[:, 2]]))
+    return np.array(out)
+
+
+def companion_response(res: dict, truth: np.ndarray) -> float:
+    """rms over binaries and triangles of (binary - calibrator) CP over the truth's rms.
+
+    Triangle order and sign conventions drop out of the rms, so any tool compares."""
+    cps = [np.asarray(f["cp"], float) for f in res["files"]]
+    d = np.array([c - cps[0] for c in cps[1:]])
+    return float(np.sqrt(np.mean(d**2)) / np.sqrt(np.mean(truth**2)))
 
 
 def mean_scatter(values: list[float]) -> str:
@@ -345,6 +442,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--flat-error", type=float, default=0.0, help="static flat error rms")
     ap.add_argument("--read-noise", type=float, nargs=2, default=REAL_READ_NOISE_E,
                     metavar=("TGT", "CAL"), help="read noise per pixel per integration, e-")
+    ap.add_argument("--response", action="store_true",
+                    help="also measure each tool's companion response (noiseless binaries)")
+    ap.add_argument("--no-cache", action="store_true",
+                    help="rerun AMICAL on every file (ignore _work/amical_cache.json)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--measure-real", type=Path, nargs="?", const=REAL_DATA, default=None,
                     metavar="DIR", help="measure centres/jitter of the real calints and exit")
@@ -356,13 +457,17 @@ def print_precision(cond: Conditions, results: dict[str, dict[str, list[float]]]
     print(f"calibrated CP rms (deg), {PREC_NINTS} integrations, point-source target and "
           f"calibrator, mean +- scatter over {n} pairs; conditions: {asdict(cond)}")
     tools = list(next(iter(results.values())))
+    both = len(tools) == 2
     print(f"{'photons/int':<12}" + "".join(f"{t:>22}" for t in tools)
-          + ("  AMICAL/ami3" if len(tools) == 2 else ""))
+          + (f"  AMICAL/ami3 {'ami3/AMICAL (pairs)':>20}" if both else "")
+          + f"  {'photon floor':>12}")
     for level, res in results.items():
         line = f"{level:<12}" + "".join(f"{mean_scatter(res[t]):>22}" for t in tools)
-        if len(tools) == 2:
-            line += f"  {np.mean(res['AMICAL']) / np.mean(res['ami3']):11.2f}"
-        print(line)
+        if both:
+            line += (f"  {np.mean(res['AMICAL']) / np.mean(res['ami3']):11.2f} "
+                     f"{pair_ratio(res['ami3'], res['AMICAL']):>20}")
+        floor = "" if level == "noiseless" else f"{photon_floor_deg(float(level)):.5f}"
+        print(line + f"  {floor:>12}")
 
 
 def main() -> None:
@@ -378,6 +483,13 @@ def main() -> None:
     rows = {"ami3": (sys.executable, AMI3_WORKER, "AMI3", env)}
     if not args.skip_amical:
         rows["AMICAL"] = (str(ensure_amical()), AMICAL_WORKER, "AMICAL", None)
+
+    def precision_run(name: str, files: list[Path]) -> dict:
+        py, code, tag, e = rows[name]
+        if name == "AMICAL":
+            return run_cached(py, code, tag, files, env=e, use_cache=not args.no_cache)
+        return run_worker(py, code, tag, files, env=e)
+
     out: dict = {"conditions": asdict(cond), "realisations": args.realisations}
     if not args.skip_speed:
         speed = speed_cubes(args.nints, args.files)
@@ -392,10 +504,20 @@ def main() -> None:
     results: dict[str, dict[str, list[float]]] = {}
     for level in levels:
         files = [p for k in range(args.realisations) for p in precision_pair(cond, level, k)]
-        results[level] = {name: calibrated_rms(run_worker(py, code, tag, files, env=e))
-                          for name, (py, code, tag, e) in rows.items()}
-    print_precision(cond, results, args.realisations)
+        results[level] = {name: calibrated_rms(precision_run(name, files)) for name in rows}
+    if results:
+        print_precision(cond, results, args.realisations)
     out["cp_rms_deg"] = results
+    if args.response:
+        files = response_files(cond)
+        res = {name: precision_run(name, files) for name in rows}
+        f0 = res["ami3"]["files"][1]
+        truth = truth_cp(np.asarray(f0["u"]), np.asarray(f0["v"]), f0["wave"], f0["band"])
+        out["response"] = {name: companion_response(r, truth) for name, r in res.items()}
+        print(f"companion response (noiseless dmag {RESPONSE_DMAG:g} binaries, "
+              f"{len(RESPONSE_POSITIONS)} positions 100-350 mas; CP rms over the truth's "
+              f"rms {np.sqrt(np.mean(truth**2)):.3f} deg): "
+              + ", ".join(f"{k} {v:.4f}" for k, v in out["response"].items()))
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
 

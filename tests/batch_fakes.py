@@ -8,6 +8,7 @@ an exposure's CP = its values; a calibrated CP = science values - mean of the ca
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,9 +110,13 @@ class ExtractStep(Step):
 
     class_alias = "extract"
     default_suffix = "rawoi"
-    spec = (Param("delay", float, 0.0, "seconds to sleep (to make runs measurable)"),)
+    spec = (Param("delay", float, 0.0, "seconds to sleep (to make runs measurable)"),
+            Param("die_outside", int, 0, "kill any process but the one with this id (to "
+                  "test lost workers; 0: never)"))
 
     def process(self, exposure):
+        if self.die_outside and os.getpid() != self.die_outside:
+            os._exit(9)
         time.sleep(self.delay)
         blocks = exposure.sci.reshape(exposure.nints, NCP, -1).astype(np.float64)
         cp = blocks.mean(axis=(0, 2))

@@ -260,6 +260,31 @@ def test_bad_inputs_are_reported_and_the_rest_processed(tmp_path, fakes, capsys)
             calibrated_truth(truth, name), atol=1e-4)
 
 
+def test_a_dead_worker_fails_only_its_tasks(tmp_path, fakes):
+    """A worker killed mid-run (as by the OOM killer) fails the tasks it held; this
+    process runs the rest, and a rerun completes the batch with the right products."""
+    truth = make_archive(tmp_path / "in")
+    cfg = load_run_config(write_config(tmp_path / "run.toml", "in", "out", delay=0.3), [],
+                          None)
+    cfg.pipeline.setdefault("steps", {}).setdefault("extract", {})["die_outside"] = os.getpid()
+    first = run_batch(cfg, BatchOptions(jobs=2, adapter=fakes))
+    died = [i for i in first.failed if i.kind == "exposure"]
+    assert 1 <= len(died) <= 2, [i.line() for i in first.failed]  # those the worker held
+    assert all("worker process died" in i.reason for i in died)
+    # the only other failures: groups left with no calibrator
+    assert all("every calibrator failed" in i.reason for i in first.failed if i not in died)
+    # every exposure has an item; a science exposure that failed has no group item
+    lost_science = sum("sci_" in i.name for i in died)
+    assert len(first.processed) + len(first.failed) == 18 - lost_science
+    second = run_batch(load_run_config(tmp_path / "run.toml", [], None),
+                       BatchOptions(jobs=2, adapter=fakes))
+    assert not second.failed and len(second.processed) >= len(died)
+    for name in (n for n in truth if "sci_" in n):
+        np.testing.assert_allclose(
+            read_cp(tmp_path / "out" / name.replace("calints", "caloi")),
+            calibrated_truth(truth, name), atol=1e-4)
+
+
 # -- check 2: SIGKILL halfway, rerun -------------------------------------------------------
 LAUNCH = ("import sys; sys.path.insert(0, {tests!r}); import ami3.batch.tasks as t; "
           "t.DEFAULT_ADAPTER = 'batch_fakes'; from ami3.cli import main; "

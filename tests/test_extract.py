@@ -13,6 +13,7 @@ from ami3.datamodels.calints import read_calints
 from ami3.instrument import Mask
 from ami3.instrument.mask import triangle_baselines
 from ami3.instrument.orientation import sep_pa_to_radec
+from ami3.modelling.floor import sigma_cp_photon
 from ami3.simulate import SimParams, simulate_exposure
 
 PS = (65.3249, 65.7226)
@@ -182,6 +183,18 @@ def test_cp_noise_scales_without_floor(point):
         rms.append(np.median(np.std(m.cp, axis=0, ddof=1)))
     scaled = np.array(rms) * np.sqrt(photons)
     assert np.all(np.abs(scaled / scaled[0] - 1) < 0.2), scaled / scaled[0]
+
+
+def test_cp_noise_reaches_photon_floor(point):
+    """The default extraction is photon-efficient: its per-integration CP scatter at 1e8
+    photons in the cut (no read noise) is within a few per cent of the Ireland (2013)
+    floor. Measured 1.05 (the window's weighting; no window: 1.02-1.03); an extraction
+    that drops photons fails (a 16-pixel super-Gaussian window: 1.12)."""
+    clean = point[1]
+    m = extract_raw(_noisy(clean, 1e8, 60, seed=11), PS, "F480M")
+    rms = np.sqrt(np.mean(np.var(m.cp, axis=0, ddof=1)))
+    ratio = rms / np.rad2deg(sigma_cp_photon(1e8))
+    assert 0.95 <= ratio <= 1.08, ratio
 
 
 # -- check 5 -------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
+import torch
 
 from ami3.core.centring import find_centres
 from ami3.datamodels.calints import open_calints, read_calints
@@ -68,7 +69,15 @@ def test_streamed_chain_equals_in_memory_steps(calints, tmp_path, monkeypatch, c
 def test_open_calints_reads_what_read_calints_reads(calints):
     whole, lazy = read_calints(calints), open_calints(calints)
     assert lazy.is_lazy and lazy.origin == whole.origin
-    assert lazy.tables.keys() == whole.tables.keys()
+    assert list(lazy.tables) == list(whole.tables) and len(whole.tables) > 0
+    for name, table in whole.tables.items():  # read on first use, as read_calints reads it
+        got = lazy.tables[name]
+        assert got.meta == table.meta and got.colnames == table.colnames
+        for c in table.colnames:  # masked entries (TRUTH's NaN) and values alike
+            a, b = np.ma.getdata(got[c]), np.ma.getdata(table[c])
+            assert np.array_equal(np.ma.getmaskarray(got[c]), np.ma.getmaskarray(table[c]))
+            assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f") and a.dtype == b.dtype
+        assert lazy.tables[name] is got  # read once
     assert repr(lazy.meta) == repr(whole.meta) and lazy.meta.header == whole.meta.header
     for name in ("sci", "err", "dq"):
         a, b = getattr(whole, name), getattr(lazy, name)
@@ -77,6 +86,20 @@ def test_open_calints_reads_what_read_calints_reads(calints):
     assert np.array_equal(lazy.sci.columns(128, 700), whole.sci.reshape(30, -1)[:, 128:700],
                           equal_nan=True)
     assert np.array_equal(lazy.load().dq, whole.dq)
+
+
+def test_streamed_crop_product_is_byte_identical(calints, tmp_path, monkeypatch):
+    """crop straight on the file-backed exposure (as vs_amical runs it): cut read by
+    windows, tables read on first use (when written), same product bytes."""
+    from ami3.datamodels.calints import FileTables
+    from ami3.steps.crop import CropStep
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", EPOCH)
+    lazy, whole = CropStep.call(open_calints(calints)), CropStep.call(read_calints(calints))
+    assert isinstance(lazy.tables, FileTables) and list(lazy.tables) == list(whole.tables)
+    lazy.write(tmp_path / "a.fits")
+    whole.write(tmp_path / "b.fits")
+    assert filecmp.cmp(tmp_path / "a.fits", tmp_path / "b.fits", shallow=False)
 
 
 def test_streamed_write_is_byte_identical(calints, tmp_path, monkeypatch):
@@ -104,6 +127,33 @@ def test_file_backed_centres_equal_in_memory_with_filled_frames(calints):
     assert a.n_filled == b.n_filled > 14 * 14
     for name in ("x", "y", "converged"):
         assert np.array_equal(getattr(a, name), getattr(b, name))
+
+
+def test_file_backed_centres_equal_in_memory_with_dead_rows(tmp_path):
+    """Only pixels bad in every integration (the reference rows): zero fill without a
+    median, the mean frame from the one scan, same bits as the array; that mean is the
+    filled blocks' sum, and the mean of the filled cube."""
+    from dataclasses import replace
+
+    from ami3.core.centring import FilledCube, plan_fill
+    from ami3.core.cubes import SUM_BLOCK
+
+    path = _write(tmp_path / "dead_nis_calints.fits", 40, seed=5, defects=False)
+    whole, lazy = read_calints(path), open_calints(path)
+    kw = dict(filter_name="F480M", pixel_scale_mas=whole.meta.pixel_scale, chunk=7)
+    a, b = find_centres(whole.sci, **kw), find_centres(lazy.sci, **kw)
+    assert a.n_filled == b.n_filled == 40 * 4 * 80  # the reference rows only
+    for name in ("x", "y", "converged"):
+        assert np.array_equal(getattr(a, name), getattr(b, name))
+    fill = plan_fill(lazy.sci)
+    assert fill.value is None and fill.total is not None
+    assert np.array_equal(fill.total, plan_fill(whole.sci).total)
+    mean = FilledCube(lazy.sci, fill, 2 * SUM_BLOCK).mean()
+    blocks = FilledCube(lazy.sci, replace(fill, total=None), 2 * SUM_BLOCK).mean()
+    assert torch.equal(mean, blocks)
+    truth = np.where(np.isfinite(whole.sci), whole.sci, 0.0).astype(np.float64).mean(axis=0)
+    # float32 partial sums of SUM_BLOCK frames and a float32 result
+    np.testing.assert_allclose(mean[0].numpy(), truth, rtol=1e-6, atol=1e-6 * np.abs(truth).max())
 
 
 def _traced_peak(path, out) -> int:

@@ -13,7 +13,7 @@ import multiprocessing
 import os
 import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
@@ -77,6 +77,41 @@ def _preload(adapter: str) -> list[str]:
             *getattr(load_adapter(adapter), "PRELOAD", ())]
 
 
+def worker_context(adapter: str, threads: int):
+    """The multiprocessing context of local workers: forkserver where there is one (else
+    spawn; never fork), its server started now if it is not running, without waiting.
+
+    The server imports the pipeline's modules once (``_preload``: seconds of CPU) and
+    every worker forks from it; started early (:func:`prestart`), it imports them while
+    this process does the same. Its BLAS/OpenMP libraries load with ``threads`` threads.
+    """
+    methods = multiprocessing.get_all_start_methods()
+    if "forkserver" not in methods:
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    from multiprocessing import forkserver
+
+    saved = {v: os.environ.get(v) for v in THREAD_VARS}
+    os.environ.update({v: str(threads) for v in THREAD_VARS})
+    try:
+        context.set_forkserver_preload(_preload(adapter))
+        forkserver.ensure_running()  # a no-op when it runs already
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+    return context
+
+
+def prestart(spec: EngineSpec, adapter: str) -> None:
+    """Start what ``spec``'s workers fork from now, ahead of the run's own imports (local
+    engine with several jobs; nothing otherwise)."""
+    if spec.backend == "local" and spec.jobs > 1:
+        worker_context(adapter, spec.threads)
+
+
 class Engine:
     """Runs tasks in this process, one after the other."""
 
@@ -116,12 +151,18 @@ class Engine:
 
 
 class ProcessEngine(Engine):
-    """``jobs`` local worker processes (forkserver, or spawn; never fork).
+    """``jobs`` tasks at a time: this process and ``jobs - 1`` local worker processes
+    (forkserver, or spawn; never fork).
 
-    While the workers start (the fork server imports the pipeline's modules, seconds of
-    CPU), this process, which has them imported already, runs tasks itself, so that no
-    core idles; once every worker has built its pipeline, the workers run the rest.
+    This process has the pipeline's modules imported and its plans built as it goes, so
+    it works too: it runs tasks itself from the start (while the fork server imports the
+    pipeline's modules, seconds of CPU, and the workers build their pipelines) to the
+    end, keeping each worker supplied with the next task between its own. One process
+    fewer to start means one fewer set of extraction plans and parsed calibrators.
     """
+
+    #: tasks queued per worker beyond the one it runs, so it never waits for this process
+    AHEAD = 2
 
     def __init__(self, spec: EngineSpec, ctx: WorkerContext) -> None:
         super().__init__(spec, ctx)
@@ -130,21 +171,21 @@ class ProcessEngine(Engine):
         self._starter: threading.Thread | None = None
         self._ready: threading.Event | None = None
 
+    @property
+    def workers(self) -> int:
+        """Worker processes besides this one."""
+        return max(self.spec.jobs - 1, 1)
+
     def _pool(self) -> ProcessPoolExecutor:
         if self.pool is None:
-            methods = multiprocessing.get_all_start_methods()
-            context = multiprocessing.get_context(
-                "forkserver" if "forkserver" in methods else "spawn")
-            if context.get_start_method() == "forkserver":
-                # workers fork from a server that imported these once (much faster starts)
-                context.set_forkserver_preload(_preload(self.ctx.adapter))
-            # BLAS/OpenMP read these when loaded: the fork server (started by the first
-            # submit) loads them with the workers' thread count
+            # BLAS/OpenMP read these when loaded: spawned workers (no fork server) load
+            # them with the workers' thread count
             self._saved_env = {v: os.environ.get(v) for v in THREAD_VARS}
             os.environ.update({v: str(self.ctx.threads) for v in THREAD_VARS})
-            self.pool = ProcessPoolExecutor(max_workers=self.spec.jobs, mp_context=context,
-                                            initializer=_init_worker,
-                                            initargs=(self.ctx.threads,))
+            self.pool = ProcessPoolExecutor(
+                max_workers=self.workers, mp_context=worker_context(self.ctx.adapter,
+                                                                    self.ctx.threads),
+                initializer=_init_worker, initargs=(self.ctx.threads,))
             self._warmups, self._starter = [], None
         return self.pool
 
@@ -161,7 +202,7 @@ class ProcessEngine(Engine):
 
         def submit_warm_ups() -> None:
             try:
-                self._warmups = [pool.submit(warm_up, self.ctx) for _ in range(self.spec.jobs)]
+                self._warmups = [pool.submit(warm_up, self.ctx) for _ in range(self.workers)]
             except Exception as exc:  # noqa: BLE001 - tasks submitted later report it
                 log.debug("starting the workers failed: %s", exc)
             finally:
@@ -170,10 +211,6 @@ class ProcessEngine(Engine):
         self._starter = threading.Thread(target=submit_warm_ups, name="ami3-start-workers",
                                          daemon=True)
         self._starter.start()
-
-    def _starting(self) -> bool:
-        """True while some worker has not built its pipeline yet."""
-        return not self._ready.is_set() or any(not f.done() for f in self._warmups)
 
     def close(self) -> None:
         if self._starter is not None:
@@ -198,41 +235,42 @@ class ProcessEngine(Engine):
         todo = list(range(len(tasks)))[::-1]  # popped from the end: task order
         futures: dict = {}
         results: dict[int, TaskResult] = {}
+        broken = False
 
-        def submit() -> None:
-            i = todo.pop()
-            try:
-                futures[pool.submit(execute, tasks[i], self.ctx)] = i
-            except BrokenProcessPool:
-                results[i] = _failed(tasks[i], "a worker process died (killed or out of memory)")
-                if progress:
-                    progress(results[i])
+        def supply() -> None:
+            nonlocal broken
+            while (not broken and todo and self._ready.is_set()
+                   and len(futures) < self.AHEAD * self.workers):
+                try:
+                    futures[pool.submit(execute, tasks[todo[-1]], self.ctx)] = todo[-1]
+                except BrokenProcessPool:
+                    broken = True  # this process runs the rest
+                else:
+                    todo.pop()
 
         def collect(future) -> None:
+            nonlocal broken
             i = futures.pop(future)
             try:
                 results[i] = future.result()
             except BrokenProcessPool:
+                broken = True
                 results[i] = _failed(tasks[i], "a worker process died (killed or out of memory)")
             except Exception as exc:  # noqa: BLE001 - a lost task is reported, not fatal
                 results[i] = _failed(tasks[i], f"worker error {type(exc).__name__}: {exc}")
             if progress:
                 progress(results[i])
 
-        while todo and self._starting():
-            while self._ready.is_set() and todo and len(futures) < self.spec.jobs:
-                submit()  # queued for the workers, which take them once ready
-            if todo:
+        while todo or futures:
+            supply()
+            if todo:  # this process takes the next task (the workers have theirs queued)
                 i = todo.pop()
                 results[i] = self.run_here(tasks[i], progress)
+            elif futures:
+                wait(list(futures), return_when=FIRST_COMPLETED)
             for future in [f for f in futures if f.done()]:
                 collect(future)
-        self._starter.join()
-        while todo:
-            submit()
-        for future in as_completed(list(futures)):
-            collect(future)
-        if any(r.error and "worker process died" in r.error for r in results.values()):
+        if broken:
             self.close()  # a broken pool cannot take more work; the next phase starts anew
         return [results[i] for i in range(len(tasks))]
 

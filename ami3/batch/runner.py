@@ -7,6 +7,7 @@ go on; ``BatchResult.failed`` is non-empty when anything failed (``ami3 run`` ex
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Mapping
@@ -14,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ami3.batch.engines import BACKENDS, EngineSpec, open_engine
+from ami3.batch.engines import BACKENDS, EngineSpec, open_engine, prestart
 from ami3.batch.lock import RunLock, remove_stale_temporaries
 from ami3.batch.plan import BatchPlan, PlannedGroup, group_task, key_steps, make_plan
 from ami3.batch.report import ReportItem, write_report
@@ -105,6 +106,8 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
     t0 = time.perf_counter()
     adapter = load_adapter(options.adapter)
     spec = engine_spec(cfg.execution, options)
+    if not options.dry_run:
+        prestart(spec, options.adapter)  # the workers' server imports while this process does
     config, pipeline = batch_pipeline_config(cfg, adapter)
     if options.dry_run:
         plan = make_plan(cfg, pipeline, adapter, force=options.force)
@@ -137,13 +140,16 @@ def _run_phases(plan: BatchPlan, pipeline, engine, progress) -> list[ReportItem]
     for item in items:
         if item.kind == "exposure" and item.name in failed and item.role == "science":
             item.notes.append("its science group was not calibrated")
+    made = {e.task.product: r.product for e, r in zip(todo, results, strict=True)}
     tasks = []
     for g in plan.groups:
         item, task = _group_step(plan, g, pipeline, failed)
         if item is not None:
             items.append(item)
         if task is not None:
-            tasks.append(task)
+            loaded = tuple(made.get(prod) for _, prod in task.inputs)
+            tasks.append(dataclasses.replace(task, loaded=loaded) if any(
+                p is not None for p in loaded) else task)
     for task, r in zip(tasks, engine.run(tasks, progress), strict=True):
         items.append(ReportItem.from_result(
             r, calibrators=[Path(raw).name for raw, _ in task.inputs[1:]]))

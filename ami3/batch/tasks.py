@@ -1,12 +1,16 @@
 """Batch tasks and the function every engine runs: one exposure, or one science group.
 
-Tasks are small picklable dataclasses holding paths (never data), so they travel to
-local worker processes and Dask workers alike. Each worker builds the pipeline once per
-thread from the same configuration. Every product a task writes is stamped with the
-task's :class:`~ami3.batch.provenance.Provenance` (and a reproducible DATE) just before
-the framework saves it. Group tasks always read the exposure products back from disk, so
-their results do not depend on which engine or worker made those products (a worker
-parses each product file once and hands every task a copy, see :func:`load_product`).
+Tasks are small picklable dataclasses holding paths, so they travel to local worker
+processes and Dask workers alike. Each worker builds the pipeline once per thread from the
+same configuration. Every product a task writes is stamped with the task's
+:class:`~ami3.batch.provenance.Provenance` (and a reproducible DATE) just before the
+framework saves it. Group tasks always work on the exposure products as read back from
+disk, so their results do not depend on which engine or worker made those products: the
+exposure task that wrote a calibrator's product reads it back once and returns it with
+its result (``TaskResult.product``, some tens of kB), and the runner hands it to the
+group tasks that need it, so no worker parses the same calibrator again; a science
+product (read by one group) and a product made by an earlier run are read by the group
+task itself (once per worker, see :func:`load_product`).
 """
 
 from __future__ import annotations
@@ -74,6 +78,9 @@ class GroupTask:
     product: str
     provenance: Provenance
     dropped: tuple[str, ...] = ()
+    #: the exposure products of ``inputs`` as read back from disk, where this run made
+    #: them (None where not: the task reads that one itself); see TaskResult.product
+    loaded: tuple[Any, ...] = field(default=(), compare=False, repr=False)
 
     kind = "group"
 
@@ -93,6 +100,8 @@ class TaskResult:
     seconds: float = 0.0
     summary: Any = None
     notes: list[str] = field(default_factory=list)
+    #: a calibrator exposure's key product as read back from disk (else None)
+    product: Any = field(default=None, repr=False)
 
 
 _local = threading.local()
@@ -217,12 +226,17 @@ def _run_exposure(task: ExposureTask, ctx: WorkerContext, adapter) -> TaskResult
     if missing:
         result.error = (f"{task.path}: the pipeline did not write the expected product(s) "
                         f"{', '.join(missing)} (wrote {', '.join(written) or 'nothing'})")
+    elif task.role == "calibrator":  # read by every group of its filter: ship it
+        result.product = load_product(adapter, Path(task.product))
     return result
 
 
 def _run_group(task: GroupTask, ctx: WorkerContext, adapter) -> TaskResult:
     pipe = _pipeline(ctx)
-    loaded = [(Path(raw), load_product(adapter, Path(prod))) for raw, prod in task.inputs]
+    shipped = task.loaded or (None,) * len(task.inputs)
+    loaded = [(Path(raw), load_product(adapter, Path(prod)) if product is None
+               else copy.deepcopy(product))  # an in-process engine shares the object
+              for (raw, prod), product in zip(task.inputs, shipped, strict=True)]
     with stamping(pipe, task.provenance) as written:
         summary = adapter.calibrate(pipe, loaded[0], loaded[1:])
     result = TaskResult(task.kind, task.name, products=list(written), summary=summary,

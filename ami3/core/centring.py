@@ -36,11 +36,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
 
-from ami3.core.cubes import bands, chunks, columns, nanmedian_frame, nonfinite_count
+from ami3.core.cubes import add_frames, chunks, is_array, nanmedian_frame, scan
 from ami3.errors import ProcessingError
 from ami3.instrument import PIXEL_SCALE_MAS, get_filter
 
@@ -104,24 +105,40 @@ class FillPlan:
     value : (ny * nx,) float64, the median frame where defined, else 0 (median fill); None
         when only pixels bad in every integration exist (they become 0)
     scale : (nints,) float64, each integration's flux over the median frame's
+    total : (ny, nx) float64, ``add_frames`` of the filled cube as float32 when ``value`` is
+        None (the filled values are then known without the median), else None
     """
 
     dtype: np.dtype
     count: np.ndarray | None
     value: np.ndarray | None = None
     scale: np.ndarray | None = None
+    total: np.ndarray | None = None
 
-    def apply(self, block: np.ndarray, rows: slice, pixels: slice = slice(None)
-              ) -> np.ndarray:
+    @cached_property
+    def dead(self) -> np.ndarray:
+        """Flattened-frame indices of the pixels bad in some integration (when ``value`` is
+        None, in every one)."""
+        return np.flatnonzero(self.count) if self.count is not None else np.zeros(0, int)
+
+    def apply(self, block: np.ndarray, rows: slice, pixels: slice = slice(None), *,
+              inplace: bool = False) -> np.ndarray:
         """Filled copy (``dtype``) of ``block``, the integrations ``rows`` of the cube:
-        whole frames (m, ny, nx), or pixels ``pixels`` of the flattened frames (m, w)."""
-        bad = ~np.isfinite(block)
-        data = np.array(block, dtype=self.dtype)
-        if self.value is None:
-            data[bad] = 0.0
+        whole frames (m, ny, nx), or pixels ``pixels`` of the flattened frames (m, w).
+        ``inplace``: ``block`` may be overwritten (filled in place when it is a writable
+        C-contiguous array of ``dtype``)."""
+        reuse = (inplace and isinstance(block, np.ndarray) and block.dtype == self.dtype
+                 and block.flags.writeable and block.flags.c_contiguous)
+        data = block if reuse else np.array(block, dtype=self.dtype)
+        if self.count is None:
             return data
         flat = data.reshape(len(data), -1)
-        ii, jj = np.nonzero(bad.reshape(len(data), -1))
+        if self.value is None:  # the bad pixels are the same in every integration
+            p0, p1, _ = pixels.indices(self.count.size)
+            dead = self.dead[(self.dead >= p0) & (self.dead < p1)] - p0
+            flat[:, dead] = 0.0
+            return data
+        ii, jj = np.nonzero(~np.isfinite(flat))
         flat[ii, jj] = self.value[pixels][jj] * self.scale[rows][ii]
         return data
 
@@ -133,10 +150,10 @@ def plan_fill(images, chunk: int = 256) -> FillPlan:
     to that integration's flux; a pixel bad in every integration becomes 0.
     """
     dtype = np.dtype(np.float32 if np.dtype(images.dtype) == np.float32 else np.float64)
-    count = nonfinite_count(images, chunk)
-    n = images.shape[0]
+    found = scan(images)
+    count, n = found.count, images.shape[0]
     if count is None or not ((count > 0) & (count < n)).any():
-        return FillPlan(dtype, count)
+        return FillPlan(dtype, count, total=found.total)
 
     def nan_bad(b: np.ndarray) -> np.ndarray:
         out = np.array(b, dtype=dtype)
@@ -209,13 +226,14 @@ def mirror_fill(images: np.ndarray, filled: np.ndarray, x: np.ndarray, y: np.nda
 class FilledCube:
     """The float32 images centring measures: a cube filled by a :class:`FillPlan`, and
     optionally mirror-filled (``mirror`` = (x, y, radius), (nints,) centres), read by
-    blocks of integrations or by bands of pixels. Mirror-filled frames are kept (up to
-    ``keep`` of them) or recomputed when needed."""
+    blocks of ``chunk`` integrations. Mirror-filled frames are kept (up to ``keep`` of
+    them) or recomputed when needed."""
 
     def __init__(self, images, fill: FillPlan, chunk: int,
                  mirror: tuple[np.ndarray, np.ndarray, float] | None = None,
                  keep: int = 256) -> None:
         self.images, self.fill, self.shape = images, fill, tuple(images.shape)
+        self.chunk = chunk
         self.mirror, self.frames, self.affected = mirror, {}, np.zeros(0, int)
         if mirror is not None and fill.count is not None:
             found = []
@@ -244,35 +262,24 @@ class FilledCube:
     def block(self, sl: slice) -> np.ndarray:
         """Integrations ``sl``, (m, ny, nx) float32."""
         raw = np.asarray(self.images[sl])
-        data = raw if self.fill.count is None else self.fill.apply(raw, sl)
+        if self.fill.count is None:
+            data = raw
+        else:  # a file-backed cube's reads are new arrays: fill them in place
+            data = self.fill.apply(raw, sl, inplace=not is_array(self.images))
         data = np.ascontiguousarray(data, dtype=np.float32)
         for i in self.affected[(self.affected >= sl.start) & (self.affected < sl.stop)]:
             data[i - sl.start] = self._frame(int(i))
         return data
 
-    def band(self, p0: int, p1: int, source=None) -> np.ndarray:
-        """Pixels p0:p1 of every flattened frame, (nints, p1 - p0) float32 (read from
-        ``source``, a band-major copy of the images, when given)."""
-        raw = columns(self.images if source is None else source, p0, p1)
-        data = raw if self.fill.count is None else self.fill.apply(raw, slice(None),
-                                                                   slice(p0, p1))
-        data = np.ascontiguousarray(data, dtype=np.float32)
-        for i in self.affected:
-            data[i] = self._frame(int(i)).reshape(-1)[p0:p1]
-        return data
-
     def mean(self) -> torch.Tensor:
-        """Mean frame (1, ny, nx) float32, band by band (bit-identical to the whole)."""
-        todo = list(bands(self.shape, 12))
-        many = len(todo) > 1 and hasattr(self.images, "band_major")
-        source = self.images.band_major(todo) if many else None
-        try:
-            parts = [torch.from_numpy(self.band(p0, p1, source)).mean(dim=0)
-                     for p0, p1 in todo]
-        finally:
-            if source is not None:
-                source.close()
-        return torch.cat(parts).reshape((1,) + self.shape[1:])
+        """Mean frame (1, ny, nx) float32: ``add_frames`` of the blocks over NINTS (the
+        fill plan's total when no frame is mirror-filled, else one pass over the blocks)."""
+        total = self.fill.total if not len(self.affected) else None
+        if total is None:
+            total = np.zeros(self.shape[1:])
+            for sl in chunks(self.shape[0], self.chunk):
+                add_frames(total, self.block(sl))
+        return torch.from_numpy((total / self.shape[0]).astype(np.float32)[None])
 
 
 def coarse_centre(images: np.ndarray, smooth_px: float = 3.0) -> tuple[float, float]:
@@ -354,15 +361,15 @@ def _raw_estimate(img: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor, freqs: 
 
 
 def _response(img: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor, freqs: torch.Tensor,
-              sigma: float, method: str, h: float = 0.05) -> torch.Tensor:
+              sigma: float, method: str, h: float = 0.05) -> tuple[torch.Tensor, torch.Tensor]:
     """Jacobian (2, 2) of the raw offset with respect to the true offset, by moving the
-    window by +-h pixels on a single image ``img`` (1, ny, nx)."""
-    cols = []
-    for ddx, ddy in ((h, 0.0), (0.0, h)):
-        plus = _raw_estimate(img, cx + ddx, cy + ddy, freqs, sigma, method)
-        minus = _raw_estimate(img, cx - ddx, cy - ddy, freqs, sigma, method)
-        cols.append(-(plus - minus)[0] / (2 * h))
-    return torch.stack(cols, dim=1)
+    window by +-h pixels on a single image ``img`` (1, ny, nx), and the raw offset (2,) at
+    (cx, cy): the five windows in one batched product."""
+    ddx = torch.tensor([0.0, h, -h, 0.0, 0.0], dtype=torch.float64)
+    ddy = torch.tensor([0.0, 0.0, 0.0, h, -h], dtype=torch.float64)
+    raw = _raw_estimate(img.expand(5, -1, -1), cx + ddx, cy + ddy, freqs, sigma, method)
+    resp = torch.stack([-(raw[1] - raw[2]) / (2 * h), -(raw[3] - raw[4]) / (2 * h)], dim=1)
+    return resp, raw[0]
 
 
 def _newton(img: torch.Tensor, start: tuple[float, float], freqs: torch.Tensor, sigma: float,
@@ -372,8 +379,8 @@ def _newton(img: torch.Tensor, start: tuple[float, float], freqs: torch.Tensor, 
     cy = torch.tensor([start[1]], dtype=torch.float64)
     step = np.inf
     for _ in range(n_iter):
-        resp = _response(img, cx, cy, freqs, sigma, method)
-        d = torch.linalg.solve(resp, _raw_estimate(img, cx, cy, freqs, sigma, method)[0])
+        resp, raw = _response(img, cx, cy, freqs, sigma, method)
+        d = torch.linalg.solve(resp, raw)
         cx, cy, step = cx + d[0], cy + d[1], float(torch.hypot(d[0], d[1]))
     return cx, cy, resp, step
 
@@ -407,7 +414,9 @@ def find_centres(images, *, filter_name: str,
     with their own windows (up to ``n_iter`` passes). Filled pixels near the star are
     re-filled by point reflection through the first centres (``mirror_fill``) and
     everything measured again. Memory is flat in NINTS for a file-backed cube: the
-    whole-exposure frames (median, mean) are computed band by band, exactly.
+    median frame (for partly bad pixels only) is computed band by band, the mean frame
+    by blocks of integrations, and a file-backed cube gives the same numbers as the
+    array.
 
     Parameters
     ----------

@@ -4,17 +4,19 @@ pixels), exact: the same numbers as the in-memory computation.
 A cube is an ``(nints, ny, nx)`` numpy array or any object with ``shape`` and slicing by
 integrations (``cube[i0:i1]`` -> array), such as the file-backed cubes of
 ``ami3.datamodels.streaming``; an optional ``columns(p0, p1)`` method returns pixels
-``p0:p1`` of the flattened frames of every integration, ``(nints, p1 - p0)``.
+``p0:p1`` of the flattened frames of every integration, ``(nints, p1 - p0)``. A read of a
+file-backed cube is a new array, which the caller may overwrite.
 
-Per-pixel statistics over integrations are computed by bands of pixels whose edges fall
-on multiples of :data:`BAND_ALIGN` in the flattened frame: torch's vectorised reduction
-over the first axis then adds each pixel's values in the same order as over the whole
-frame, so a band-wise mean is bit-identical to ``images.mean(dim=0)``.
+Per-pixel order statistics over integrations (medians) are computed by bands of pixels
+whose edges fall on multiples of :data:`BAND_ALIGN` in the flattened frame; sums over
+integrations (the mean frame) by blocks of integrations in a fixed order
+(:func:`add_frames`), in one pass, so an array and a file-backed cube give the same bits.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -24,6 +26,8 @@ from ami3.core.robust import nanmedian0
 BAND_ALIGN = 64
 #: Working memory aimed at per band, bytes (a band holds a few arrays of nints x width).
 BAND_BYTES = 8 << 20
+#: Frames summed in float32 before the float64 running total (:func:`add_frames`).
+SUM_BLOCK = 16
 
 
 def is_array(cube) -> bool:
@@ -83,12 +87,48 @@ def nanmedian_frame(cube, transform: Callable[[np.ndarray], np.ndarray] | None =
                                                        transform(b)))
 
 
-def nonfinite_count(cube, chunk: int) -> np.ndarray | None:
-    """Per pixel, the number of integrations where it is not finite (ny, nx) int64; None
-    when every value of the cube is finite."""
-    count = None
-    for sl in chunks(cube.shape[0], chunk):
-        bad = ~np.isfinite(np.asarray(cube[sl]))
+def add_frames(total: np.ndarray, block: np.ndarray) -> np.ndarray:
+    """Add the frames of ``block`` (m, ny, nx) float32 to ``total`` (ny, nx) float64, in
+    place, and return it.
+
+    Frames are summed in float32 ``SUM_BLOCK`` at a time (numpy's sequential reduction
+    over the first axis of a C-contiguous array) and those sums added in float64: a few
+    float32 roundings per value, and the same bits for the same blocks whatever the
+    array's memory layout or alignment.
+    """
+    block = np.ascontiguousarray(block)
+    for k in range(0, len(block), SUM_BLOCK):
+        total += np.add.reduce(block[k:k + SUM_BLOCK], axis=0)
+    return total
+
+
+@dataclass
+class CubeScan:
+    """What one pass over a cube learns.
+
+    count : (ny, nx) int64, integrations in which each pixel is not finite; None when
+        every value is finite
+    total : (ny, nx) float64, :func:`add_frames` of the cube as float32 (blocks of
+        ``SUM_BLOCK`` integrations) at the pixels finite in every integration, 0 at the
+        others: the sum of the cube with non-finite values set to 0 when every bad pixel
+        is bad in every integration
+    """
+
+    count: np.ndarray | None
+    total: np.ndarray
+
+
+def scan(cube) -> CubeScan:
+    """The :class:`CubeScan` of a cube (array or file-backed), read ``SUM_BLOCK``
+    integrations at a time (small blocks stay in cache)."""
+    count, total = None, np.zeros(cube.shape[1:])
+    for sl in chunks(cube.shape[0], SUM_BLOCK):
+        block = np.asarray(cube[sl])
+        bad = ~np.isfinite(block)
         if bad.any():
-            count = bad.sum(axis=0) if count is None else count + bad.sum(axis=0)
-    return count
+            found = np.add.reduce(bad.view(np.uint8), axis=0, dtype=np.int64)
+            count = found if count is None else count + found
+        add_frames(total, block.astype(np.float32, copy=False))
+    if count is not None:
+        total[count > 0] = 0.0  # the sums there hold NaN/inf
+    return CubeScan(count, total)

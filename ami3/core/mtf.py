@@ -45,29 +45,46 @@ def hexagon_transform(ux: np.ndarray, uy: np.ndarray, flat_to_flat: float,
     (cycles/m, broadcast together); real because the hexagon is centrally symmetric. By
     the divergence theorem, with opposite edges paired: (4 / q^2) sum_j (q x e_j)
     sinc(q . e_j) sin(q . m_j) over three edges (half-edge vectors e_j, mid-points m_j),
-    q = 2 pi u; the q -> 0 limit uses the second moment of the hexagon.
+    q = 2 pi u; the q -> 0 limit uses the second moment of the hexagon. On a grid given
+    as a row ``ux`` (1, nx) and a column ``uy`` (ny, 1) that are both symmetric about 0
+    (as pixel grids centred on the star are), only half of it is evaluated: the
+    transform is even, H(-u) = H(u).
     """
-    r = flat_to_flat / np.sqrt(3.0)
     v = hexagon_vertices((0.0, 0.0), flat_to_flat)
     if rotation_deg:
         c, s = np.cos(np.deg2rad(rotation_deg)), np.sin(np.deg2rad(rotation_deg))
         v = v @ np.array([[c, s], [-s, c]])
     qx = 2.0 * np.pi * np.asarray(ux, dtype=float)
     qy = 2.0 * np.pi * np.asarray(uy, dtype=float)
+    if (qx.ndim == 2 and qy.ndim == 2 and qx.shape[0] == 1 and qy.shape[1] == 1
+            and qy.shape[0] > 1 and np.array_equal(qy[::-1], -qy)
+            and np.array_equal(qx[:, ::-1], -qx)):
+        n, half = qy.shape[0], (qy.shape[0] + 1) // 2
+        top = _hexagon_sum(qx, qy[:half], v, flat_to_flat)
+        return np.concatenate([top, top[: n - half][::-1, ::-1]])
+    return _hexagon_sum(qx, qy, v, flat_to_flat)
+
+
+def _hexagon_sum(qx: np.ndarray, qy: np.ndarray, v: np.ndarray, flat_to_flat: float
+                 ) -> np.ndarray:
+    """The edge sum of :func:`hexagon_transform` at angular frequencies ``qx``, ``qy``."""
+    r = flat_to_flat / np.sqrt(3.0)
     q2 = qx * qx + qy * qy
-    total = 0.0
-    for j in range(3):  # sines by angle addition: 1-D trig only when ux, uy span a grid
+    total = np.zeros(np.broadcast_shapes(qx.shape, qy.shape))
+    for j in range(3):  # sines by angle addition: 1-D trig only when qx, qy span a grid
         e, m = 0.5 * (v[j + 1] - v[j]), 0.5 * (v[j + 1] + v[j])
         qe = qx * e[0] + qy * e[1]
         sin_qe = np.sin(qx * e[0]) * np.cos(qy * e[1]) + np.cos(qx * e[0]) * np.sin(qy * e[1])
         sin_qm = np.sin(qx * m[0]) * np.cos(qy * m[1]) + np.cos(qx * m[0]) * np.sin(qy * m[1])
-        tiny = np.abs(qe) < 1e-8
-        sinc = np.where(tiny, 1.0 - qe * qe / 6.0, sin_qe / np.where(tiny, 1.0, qe))
-        total = total + (qx * e[1] - qy * e[0]) * sinc * sin_qm
+        term = np.divide(sin_qe, qe, out=np.asarray(1.0 - qe * qe / 6.0),
+                         where=np.abs(qe) >= 1e-8)
+        term *= sin_qm
+        term *= qx * e[1] - qy * e[0]
+        total += term
+    total *= 4.0
     area = np.sqrt(3.0) / 2.0 * flat_to_flat**2
-    small = q2 * r * r < 1e-6
-    return np.where(small, area * (1.0 - q2 * 5.0 * r * r / 48.0),
-                    4.0 * total / np.where(small, 1.0, q2))
+    return np.divide(total, q2, out=np.asarray(area * (1.0 - q2 * 5.0 * r * r / 48.0)),
+                     where=q2 * r * r >= 1e-6)
 
 
 def hexagon_autocorrelation(lx: np.ndarray, ly: np.ndarray, flat_to_flat: float,

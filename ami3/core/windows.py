@@ -10,6 +10,20 @@ Pixel coordinates are relative to the cut's centre ((nx - 1) / 2, (ny - 1) / 2),
 columns and y along rows; a window centred at (cx, cy) in those coordinates follows the
 PSF to sub-pixel precision, so a centrosymmetric PSF stays centrosymmetric after
 windowing (no centring floor in the closure phases).
+
+The default (``supergauss``, R = 24 px, order 4, F480M 69 x 69 cuts) was checked against
+other windows (R 12-34, orders 1.5-8, ``hanning`` 24-40, noise-weighted profiles) on the
+simulator (benchmarks/vs_amical.py conditions: read noise 19 / 12.5 e-, sub-pixel
+offsets, 1e6 and 1e8 photons per integration, 100 integrations), judging the calibrated
+closure-phase noise *divided by the companion response* (noiseless binaries against the
+analytic truth; default 0.99). Narrower or more peaked windows lower a point source's
+closure-phase rms at 1e6 photons (read noise enters through fewer pixels) but shrink a
+companion's signal about as much, and leave an offset-dependent floor (aliasing of the
+windowed PSF: 0.05 deg at R = 12, 0.0004 deg at R = 24); windows with fine structure
+(weights that follow the PSF's dark rings) leave 0.03-0.1 deg. No smooth window gained
+more than ~2 % (noise over response) at one photon level without a similar loss at the
+other (the best compromise found: < 1 % at both), and target and calibrator must share
+one window (a 2-4 px difference in R alone leaves 0.003-0.008 deg after calibration).
 """
 
 from __future__ import annotations

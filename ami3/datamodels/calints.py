@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -79,7 +80,8 @@ class Exposure:
     (each may instead be a file-backed cube read a block of integrations at a time,
     ``ami3.datamodels.streaming``: see :func:`open_calints`)
     origin : (x0, y0) position of pixel [0, 0] in the original SUB80 frame
-    tables : extra binary tables (e.g. per-integration centres) by EXTNAME
+    tables : extra binary tables (e.g. per-integration centres) by EXTNAME (a dict, or a
+        :class:`FileTables` read on first use; add tables with ``tables | {name: table}``)
     """
 
     sci: np.ndarray
@@ -87,7 +89,7 @@ class Exposure:
     dq: np.ndarray
     meta: ExposureMeta
     origin: tuple[int, int] = (0, 0)
-    tables: dict[str, Table] = field(default_factory=dict)
+    tables: Mapping[str, Table] = field(default_factory=dict)
 
     @property
     def nints(self) -> int:
@@ -242,10 +244,32 @@ def _orientation(sci_h: fits.Header, primary: fits.Header, path: Path) -> tuple[
             int(NIRISS_VPARITY if vparity is None else vparity))
 
 
+class _Merged:
+    """Keyword look-ups in the SCI header, else the primary: the value ``primary``
+    extended by ``sci`` (``unique=True, update=True``) holds for a keyword, without
+    building that header."""
+
+    def __init__(self, primary: fits.Header, sci: fits.Header) -> None:
+        self.headers = (sci,) if sci is primary else (sci, primary)
+
+    def __contains__(self, key: str) -> bool:
+        return any(key in h for h in self.headers)
+
+    def __getitem__(self, key: str):
+        for h in self.headers:
+            if key in h:
+                return h[key]
+        raise KeyError(key)
+
+    def get(self, key: str, default=None):
+        return self[key] if key in self else default
+
+
 def _meta(path: Path, layout: str, primary: fits.Header, sci_h: fits.Header,
           nints: int) -> ExposureMeta:
-    merged = primary.copy()
-    merged.extend(sci_h, unique=True, update=True)
+    """The ExposureMeta of headers read from a file (kept, not copied: the caller's HDU
+    list is closed and dropped; the single-HDU layout's one header is copied for SCI)."""
+    merged = _Merged(primary, sci_h)
     get = merged.get
     problem = mode_problem(path, merged)
     if problem:
@@ -274,7 +298,7 @@ def _meta(path: Path, layout: str, primary: fits.Header, sci_h: fits.Header,
         pixel_scale=scale, pixel_scale_source=source, cd=cd,
         ra=float(get("TARG_RA", np.nan)), dec=float(get("TARG_DEC", np.nan)),
         program=str(get("PROGRAM", "")).strip(), observation=str(get("OBSERVTN", "")).strip(),
-        header=primary.copy(), sci_header=sci_h.copy(),
+        header=primary, sci_header=sci_h.copy() if sci_h is primary else sci_h,
     )
 
 
@@ -295,10 +319,47 @@ def _native(data: np.ndarray, dtype: type) -> np.ndarray:
     return np.array(arr, dtype=target)
 
 
-def _tables_and_origin(hdul: fits.HDUList, sci_h: fits.Header
-                       ) -> tuple[dict[str, Table], tuple[int, int]]:
-    """The extra binary tables by EXTNAME, and the cube's origin in the SUB80 frame."""
-    tables = {h.name: Table.read(h) for h in hdul[1:] if isinstance(h, fits.BinTableHDU)}
+class FileTables(Mapping):
+    """The binary tables of a FITS file by EXTNAME, each read (``Table.read``) on first
+    use, as :func:`read_calints` reads them: a chain that never looks at a table (the
+    simulator's TRUTH) does not pay for it. ``tables | {name: table}`` adds or replaces
+    tables and leaves the unread ones unread."""
+
+    def __init__(self, path: Path, items: Mapping[str, Table | int]) -> None:
+        self.path = Path(path)
+        self._items = dict(items)  # EXTNAME -> Table, or the HDU index still to read
+
+    def __getitem__(self, name: str) -> Table:
+        item = self._items[name]
+        if isinstance(item, int):
+            with fits.open(self.path, memmap=False) as hdul:
+                with warnings.catch_warnings():  # as open_calints opened the file
+                    warnings.simplefilter("ignore")
+                    hdu = hdul[item]
+                    hdu.verify("silentfix")
+                item = self._items[name] = Table.read(hdu)
+        return item
+
+    def __iter__(self):
+        return iter(self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __or__(self, other: Mapping[str, Table]) -> "FileTables":
+        return FileTables(self.path, {**self._items, **other})
+
+    def __repr__(self) -> str:
+        return f"FileTables({self.path.name}: {', '.join(self._items)})"
+
+
+def _tables_and_origin(hdul: fits.HDUList, sci_h: fits.Header, lazy: Path | None = None
+                       ) -> tuple[Mapping[str, Table], tuple[int, int]]:
+    """The extra binary tables by EXTNAME (read now, or on first use from the file
+    ``lazy``: :class:`FileTables`), and the cube's origin in the SUB80 frame."""
+    found = {h.name: k for k, h in enumerate(hdul) if k and isinstance(h, fits.BinTableHDU)}
+    tables = (FileTables(lazy, found) if lazy is not None
+              else {name: Table.read(hdul[k]) for name, k in found.items()})
     return tables, (int(sci_h.get("ORIGINX", 0)), int(sci_h.get("ORIGINY", 0)))
 
 
@@ -359,6 +420,16 @@ class NonFiniteDQ(IntegrationCube):
     def block(self, first, sci: np.ndarray) -> np.ndarray:
         """DQ of integrations ``first`` given their SCI ``sci`` (already read)."""
         dq = self.dq[first] if self.dq is not None else np.zeros(sci.shape, np.uint32)
+        return self._flag(dq, sci)
+
+    def section(self, i0: int, i1: int, rows: slice, cols: slice) -> np.ndarray:
+        sci = self.sci.section(i0, i1, rows, cols)
+        dq = (self.dq.section(i0, i1, rows, cols) if self.dq is not None
+              else np.zeros(sci.shape, np.uint32))
+        return self._flag(dq, sci)
+
+    @staticmethod
+    def _flag(dq: np.ndarray, sci: np.ndarray) -> np.ndarray:
         dq[~np.isfinite(sci)] |= np.uint32(DQ.DO_NOT_USE)
         return dq
 
@@ -385,7 +456,8 @@ def open_calints(path: str | os.PathLike, *, chunk: int = 16) -> Exposure:
     """:func:`read_calints` with SCI, ERR and DQ left in the file, read a block at a time.
 
     Same checks, metadata, tables and values as :func:`read_calints` (whose result
-    ``open_calints(path).load()`` equals), but memory does not grow with NINTS. Files whose
+    ``open_calints(path).load()`` equals; the tables are read on first use,
+    :class:`FileTables`), but memory does not grow with NINTS. Files whose
     images are stored otherwise than float32 SCI/ERR and uint32 DQ of SCI's shape are read
     whole (``read_calints``). ``chunk``: integrations per block of the all-NaN check.
     """
@@ -420,7 +492,7 @@ def open_calints(path: str | os.PathLike, *, chunk: int = 16) -> Exposure:
             raise InputDataError(f"{path}: SCI is entirely NaN/inf")
         primary, sci_h = hdul[0].header, sci_hdu.header
         meta = _meta(path, layout, primary, sci_h, sci.nints)
-        tables, origin = _tables_and_origin(hdul, sci_h)
+        tables, origin = _tables_and_origin(hdul, sci_h, lazy=path)
     _log_read(path, layout, meta, err is not None, " (read block by block)")
     return Exposure(sci=sci, err=err, dq=NonFiniteDQ(sci, dq), meta=meta, origin=origin,
                     tables=tables)

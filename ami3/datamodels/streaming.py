@@ -1,13 +1,15 @@
 """File-backed image cubes read a block of integrations at a time (memory flat in NINTS).
 
 A *cube* here is any object with ``shape`` (nints, ny, nx), ``dtype``, ``ndim`` and
-``cube[i0:i1]`` giving a native-byte-order numpy array of those integrations; ami3's
+``cube[i0:i1]`` giving a native-byte-order numpy array of those integrations (and
+``section(i0, i1, rows, cols)``, a window of them); ami3's
 science functions accept such a cube wherever they take an ``(nints, ny, nx)`` array
 (``ami3.core.cubes``). Two kinds live here:
 
 - :class:`RawCube`: the data unit of a FITS image HDU (a calints SCI/ERR/DQ, or a product
-  being written), read with ``pread`` (no memory map: mapped file pages would count in the
-  resident size);
+  being written), read with ``pread`` a few frames at a time into a small buffer and
+  converted from there (no memory map: mapped file pages would count in the resident
+  size);
 - :class:`SpillCube`: a temporary file a step appends its output chunks to (FITS-encoded,
   so saving it is a byte copy, and with the running FITS DATASUM).
 
@@ -25,6 +27,8 @@ import numpy as np
 
 #: Bytes read per ``columns`` call and integration block (the block is re-read per band).
 _BLOCK_BYTES = 1 << 20
+#: Bytes of frames read at a time by :meth:`RawCube.section` (a buffer that stays in cache).
+_READ_BYTES = 1 << 18
 
 
 class FitsCodec:
@@ -99,6 +103,11 @@ class IntegrationCube:
                             "(cube[i0:i1])")
         return out[rest] if rest else out
 
+    def section(self, i0: int, i1: int, rows: slice, cols: slice) -> np.ndarray:
+        """``cube[i0:i1, rows, cols]`` as a new C-contiguous native array (subclasses read
+        only what it needs)."""
+        return np.ascontiguousarray(self._read(i0, max(i0, i1))[:, rows, cols])
+
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         """The whole cube in memory (what the streaming path avoids; for small cubes)."""
         out = self[:]
@@ -124,14 +133,39 @@ class RawCube(IntegrationCube):
         return self.shape[1] * self.shape[2] * self.codec.raw.itemsize
 
     def _read(self, i0: int, i1: int) -> np.ndarray:
-        raw = np.empty((i1 - i0,) + self.shape[1:], dtype=self.codec.raw)
-        if i1 > i0:
-            with open(self.path, "rb") as fh:
-                fh.seek(self.offset + i0 * self.frame_bytes)
-                n = fh.readinto(memoryview(raw).cast("B"))
-            if n != raw.nbytes:
-                raise OSError(f"{self.path}: truncated FITS file (the data end early)")
-        return self.codec.decode(raw)
+        return self.section(i0, i1, slice(None), slice(None))
+
+    def section(self, i0: int, i1: int, rows: slice, cols: slice) -> np.ndarray:
+        """``cube[i0:i1, rows, cols]`` as a new C-contiguous native array.
+
+        Whole frames are read ``_READ_BYTES`` at a time into one small buffer and only
+        the window is byte-swapped from there into the result (then BZERO applied): one
+        pass over the data, in cache, however many integrations are asked for.
+        """
+        n = max(i1 - i0, 0)
+        ys, xs = range(*rows.indices(self.shape[1])), range(*cols.indices(self.shape[2]))
+        out = np.empty((n, len(ys), len(xs)), dtype=self.dtype)
+        if n == 0:
+            return out
+        # the raw integer/float type in native order: a byte-swapping copy is exact
+        dest = out.view(self.codec.raw.newbyteorder("="))
+        step = max(1, min(n, _READ_BYTES // max(self.frame_bytes, 1)))
+        buf = np.empty((step,) + self.shape[1:], dtype=self.codec.raw)
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            for k0 in range(0, n, step):
+                k1 = min(n, k0 + step)
+                raw = buf[:k1 - k0]
+                got = os.preadv(fd, [memoryview(raw).cast("B")],
+                                self.offset + (i0 + k0) * self.frame_bytes)
+                if got != raw.nbytes:
+                    raise OSError(f"{self.path}: truncated FITS file (the data end early)")
+                np.copyto(dest[k0:k1], raw[:, rows, cols])
+        finally:
+            os.close(fd)
+        if self.codec.offset is not None:
+            out ^= self.dtype.type(self.codec.offset)
+        return out
 
     def columns(self, p0: int, p1: int) -> np.ndarray:
         """Pixels ``p0:p1`` of the flattened frames, (nints, p1 - p0) native array."""
@@ -217,11 +251,11 @@ class SpillCube(RawCube):
         self._fh.write(memoryview(raw).cast("B"))
         self.written += len(chunk)
 
-    def _read(self, i0: int, i1: int) -> np.ndarray:
+    def section(self, i0: int, i1: int, rows: slice, cols: slice) -> np.ndarray:
         if i1 > self.written:
             raise IndexError(f"integrations {i0}:{i1} not written yet ({self.written})")
         self._fh.flush()
-        return super()._read(i0, i1)
+        return super().section(i0, i1, rows, cols)
 
     def columns(self, p0: int, p1: int) -> np.ndarray:
         self._fh.flush()

@@ -49,7 +49,12 @@ class CutCube(IntegrationCube):
         if i1 <= i0:
             return np.empty((0, self.plan.size, self.plan.size), self.dtype)
         p, sl = self.plan, slice(i0, i1)
-        sub = CutPlan(x0=p.x0[sl], y0=p.y0[sl], dx=p.dx[sl], dy=p.dy[sl], size=p.size)
+        x0, y0, s = p.x0[sl], p.y0[sl], p.size
+        if (hasattr(self.cube, "section") and np.all(x0 == x0[0])
+                and np.all(y0 == y0[0])):  # one window for the block: convert only the cut
+            ys, xs = int(y0[0]), int(x0[0])
+            return self.cube.section(i0, i1, slice(ys, ys + s), slice(xs, xs + s))
+        sub = CutPlan(x0=x0, y0=y0, dx=p.dx[sl], dy=p.dy[sl], size=s)
         return cut(np.asarray(self.cube[sl]), sub)
 
     def columns(self, p0: int, p1: int) -> np.ndarray:
@@ -69,7 +74,7 @@ def cropped_exposure(exposure: Exposure, plan: CutPlan, table: Table) -> Exposur
         if key in sci_header and np.all(plan.x0 == plan.x0[0]) and np.all(plan.y0 == plan.y0[0]):
             sci_header[key] = float(sci_header[key]) - shift
     meta = replace(exposure.meta, header=exposure.meta.header.copy(), sci_header=sci_header)
-    tables = {**exposure.tables, "CENTRES": table}
+    tables = exposure.tables | {"CENTRES": table}  # a file's unread tables stay unread
     return exposure.replace(
         sci=_cut(exposure.sci, plan), dq=_cut(exposure.dq, plan), meta=meta, tables=tables,
         err=None if exposure.err is None else _cut(exposure.err, plan),
