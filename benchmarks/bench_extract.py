@@ -18,21 +18,13 @@ import time
 
 import numpy as np
 import torch
+from _util import rss_mb  # noqa: E402 (benchmarks/ is on sys.path)
 
 from ami3.core.centring import cut, find_centres, plan_cuts
 from ami3.core.observables import ExtractOptions, extract_raw
 from ami3.simulate import SimParams, simulate_exposure
 
 PS = (65.3249, 65.7226)
-
-
-def rss_mb() -> float:
-    """Current resident set size, MB (Linux /proc)."""
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return float(line.split()[1]) / 1024.0
-    return float("nan")
 
 
 def best_time(fn, repeat: int) -> float:

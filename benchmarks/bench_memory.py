@@ -46,15 +46,9 @@ def worker(path: str, files: int, save: bool) -> None:
     import logging
     import resource
 
-    def rss() -> float:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return float(line.split()[1]) / 1024.0
-        return float("nan")
-
-    import scipy.stats  # noqa: F401 (imported by clip's first call; batch workers preload it)
+    import scipy.special  # noqa: F401 (imported by clip's first call; batch workers preload it)
     import torch
+    from _util import rss_mb as rss
 
     from ami3.pipeline import EXPOSURE_STEPS, build_pipeline
 

@@ -34,6 +34,7 @@ from pathlib import Path
 T_START, C_START = time.perf_counter(), time.process_time()
 
 import numpy as np  # noqa: E402
+from _util import rss_mb  # noqa: E402 (benchmarks/ is on sys.path)
 
 from ami3.pipeline import EXPOSURE_STEPS, build_pipeline  # noqa: E402
 
@@ -41,14 +42,6 @@ T_IMPORT, C_IMPORT = time.perf_counter() - T_START, time.process_time() - C_STAR
 
 HERE = Path(__file__).resolve().parent
 WORK = HERE / "_work"
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return float(line.split()[1]) / 1024.0
-    return float("nan")
 
 
 def peak_rss_mb() -> float:

@@ -64,6 +64,21 @@ def _torch_threads() -> int | None:
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
+def _set_thread_env(threads: int) -> dict[str, str | None]:
+    """Set THREAD_VARS to ``threads``; returns what they were (for :func:`_restore_env`)."""
+    saved = {v: os.environ.get(v) for v in THREAD_VARS}
+    os.environ.update({v: str(threads) for v in THREAD_VARS})
+    return saved
+
+
+def _restore_env(saved: dict[str, str | None]) -> None:
+    for var, value in saved.items():
+        if value is None:
+            os.environ.pop(var, None)
+        else:
+            os.environ[var] = value
+
+
 def _init_worker(threads: int) -> None:
     for var in THREAD_VARS:
         os.environ[var] = str(threads)
@@ -91,17 +106,12 @@ def worker_context(adapter: str, threads: int):
     context = multiprocessing.get_context("forkserver")
     from multiprocessing import forkserver
 
-    saved = {v: os.environ.get(v) for v in THREAD_VARS}
-    os.environ.update({v: str(threads) for v in THREAD_VARS})
+    saved = _set_thread_env(threads)
     try:
         context.set_forkserver_preload(_preload(adapter))
         forkserver.ensure_running()  # a no-op when it runs already
     finally:
-        for var, value in saved.items():
-            if value is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = value
+        _restore_env(saved)
     return context
 
 
@@ -167,7 +177,7 @@ class ProcessEngine(Engine):
     def __init__(self, spec: EngineSpec, ctx: WorkerContext) -> None:
         super().__init__(spec, ctx)
         self.pool: ProcessPoolExecutor | None = None
-        self._warmups: list = []
+        self._saved_env: dict[str, str | None] = {}
         self._starter: threading.Thread | None = None
         self._ready: threading.Event | None = None
 
@@ -180,13 +190,11 @@ class ProcessEngine(Engine):
         if self.pool is None:
             # BLAS/OpenMP read these when loaded: spawned workers (no fork server) load
             # them with the workers' thread count
-            self._saved_env = {v: os.environ.get(v) for v in THREAD_VARS}
-            os.environ.update({v: str(self.ctx.threads) for v in THREAD_VARS})
+            self._saved_env = _set_thread_env(self.ctx.threads)
             self.pool = ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=worker_context(self.ctx.adapter,
                                                                     self.ctx.threads),
                 initializer=_init_worker, initargs=(self.ctx.threads,))
-            self._warmups, self._starter = [], None
         return self.pool
 
     def start(self) -> None:
@@ -202,7 +210,8 @@ class ProcessEngine(Engine):
 
         def submit_warm_ups() -> None:
             try:
-                self._warmups = [pool.submit(warm_up, self.ctx) for _ in range(self.workers)]
+                for _ in range(self.workers):
+                    pool.submit(warm_up, self.ctx)
             except Exception as exc:  # noqa: BLE001 - tasks submitted later report it
                 log.debug("starting the workers failed: %s", exc)
             finally:
@@ -218,13 +227,9 @@ class ProcessEngine(Engine):
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.pool = None
-        self._warmups, self._starter = [], None
+        self._starter = None
         clear_product_cache()
-        for var, value in getattr(self, "_saved_env", {}).items():
-            if value is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = value
+        _restore_env(self._saved_env)
         self._saved_env = {}
 
     def run(self, tasks: Sequence, progress: Progress | None = None) -> list[TaskResult]:

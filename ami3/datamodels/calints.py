@@ -163,7 +163,9 @@ class Exposure:
                 arr.close()
 
 
-def _open(path: Path) -> fits.HDUList:
+def _open(path: Path, *, read_data: bool = True) -> fits.HDUList:
+    """The HDU list of ``path``, every header read (and every HDU's data with
+    ``read_data``); InputDataError for a missing, unreadable or truncated file."""
     if not path.is_file():
         raise InputDataError(f"{path}: no such file")
     hdul = None
@@ -172,8 +174,11 @@ def _open(path: Path) -> fits.HDUList:
             warnings.simplefilter("always")
             hdul = fits.open(path, memmap=False)
             hdul.verify("silentfix")
-            for hdu in hdul:
-                _ = hdu.data  # force reading now so truncation shows here
+            if read_data:
+                for hdu in hdul:
+                    _ = hdu.data  # force reading now so truncation shows here
+            else:
+                len(hdul)  # read every header (not the data)
         truncated = [w for w in caught if "truncated" in str(w.message)]
         if truncated:
             raise OSError(str(truncated[0].message))
@@ -462,19 +467,7 @@ def open_calints(path: str | os.PathLike, *, chunk: int = 16) -> Exposure:
     whole (``read_calints``). ``chunk``: integrations per block of the all-NaN check.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputDataError(f"{path}: no such file")
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            hdul = fits.open(path, memmap=False)
-            hdul.verify("silentfix")
-            len(hdul)  # read every header (not the data)
-    except (OSError, ValueError, TypeError, IndexError):
-        return read_calints(path)  # the whole reader says what is wrong
-    with hdul:
-        if any("truncated" in str(w.message) for w in caught):
-            raise InputDataError(f"{path}: truncated FITS file (the data end early)")
+    with _open(path, read_data=False) as hdul:
         size = os.path.getsize(path)
         sci_hdu = hdul["SCI"] if "SCI" in hdul and hdul.index_of("SCI") > 0 else hdul[0]
         sci = _lazy_image(sci_hdu, path, size, np.float32)

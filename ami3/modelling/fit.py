@@ -206,7 +206,8 @@ def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> F
 def _second_companion(terms: list[Term], with_comp: list[Term], grid, res: SearchResult,
                       npar: int) -> Companion | None:
     """Grid search with the best companion in the scene, then a joint refinement of both."""
-    r2 = search(with_comp, grid, nrefine=3, fit_diameter=False)
+    # the pair's significance comes from the joint refinement below, not the grid's trials
+    r2 = search(with_comp, grid, nrefine=3, fit_diameter=False, trials=False)
     if not r2.minima:
         return None
     first, second = refine_multi(terms, [res.minima[0], r2.minima[0]])

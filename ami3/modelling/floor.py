@@ -38,8 +38,10 @@ from ami3.instrument.mask import (
     closure_phase_operator,
     independent_triangles,
 )
+from ami3.modelling.response import MAS
 
-MAS = np.pi / 180.0 / 3.6e6  # radians per mas
+#: Two-sided 3-sigma tail probability (the false-alarm level of the 3-sigma limits).
+P_3SIGMA = 2.0 * norm.sf(3.0)
 
 
 def sigma_cp_photon(photons: float, *, n_holes: int = 7, visibility: float = 1.0) -> float:
@@ -115,7 +117,7 @@ def photon_noise_limit(sep_mas: float, *, photons: float, wave: float, rel_band:
         if v2_scale:
             dv2 = dv2 - dv2.mean(axis=-1, keepdims=True)
         chi2 += np.sum(dv2**2, axis=-1) / (4.0 * var_phi)
-    thr = float(chi2_dist.isf(2.0 * norm.sf(3.0), 1))  # 9: the Absil threshold
+    thr = float(chi2_dist.isf(P_3SIGMA, 1))  # 9: the Absil threshold
     flux = np.sqrt(thr / chi2)
     return PhotonLimit(float(sep_mas), float(np.sqrt(var_cp)), pa, -2.5 * np.log10(flux),
                        tuple(sorted(observables)))

@@ -21,13 +21,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
-from scipy.stats import norm
 
+from ami3.modelling.floor import P_3SIGMA
 from ami3.modelling.search import FLUX_MAX, FLUX_MIN, Grid, Profile, Term, fit_flux
 
 log = logging.getLogger(__name__)
 
-P_3SIGMA = 2.0 * norm.sf(3.0)  # two-sided 3-sigma tail probability
 
 
 @dataclass

@@ -23,13 +23,12 @@ from scipy.special import j1
 
 from ami3.modelling.data import FitData, FovWindow
 from ami3.modelling.response import (
+    MAS,
     WindowResponse,
     window_centre,
     window_profile,
     window_response,
 )
-
-MAS = np.pi / 180.0 / 3.6e6  # radians per mas
 
 
 def companion_phasor(u: np.ndarray, v: np.ndarray, wave: np.ndarray, band: np.ndarray,
@@ -234,14 +233,6 @@ class SceneModel:
         dla = np.real(dvis / vis)
         i = self.ica
         return dla[..., i[0]] + dla[..., i[1]] - dla[..., i[2]] - dla[..., i[3]]
-
-    def observables(self, prim: np.ndarray, comps: np.ndarray,
-                    flux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(V2, CP rad) for primary ``prim`` (..., npoints) or (npoints,), companion
-        phasors ``comps`` (..., ncomp, npoints) and flux ratios ``flux`` (..., ncomp)."""
-        flux = np.asarray(flux, float)
-        num = prim + np.einsum("...k,...kn->...n", flux, comps)
-        return self.split(num / (1.0 + flux.sum(axis=-1))[..., None])
 
     def binary(self, dra: np.ndarray, ddec: np.ndarray, flux: np.ndarray,
                diameter_mas: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

@@ -358,11 +358,13 @@ class SearchResult:
     n_eff: float = 1.0  # effective number of independent trials of the grid
 
 
-def search(terms: list[Term], grid: Grid, *, nrefine: int = 10, fit_diameter: bool = False
-           ) -> SearchResult:
+def search(terms: list[Term], grid: Grid, *, nrefine: int = 10, fit_diameter: bool = False,
+           trials: bool = True) -> SearchResult:
     """Grid search, then refinement of the ``nrefine`` best local minima (merged).
 
-    ``fit_diameter`` frees the UD diameter in the refinement (only where V2 are used).
+    ``fit_diameter`` frees the UD diameter in the refinement (only where V2 are used);
+    ``trials=False`` skips the look-elsewhere calibration (``n_eff`` NaN, no
+    ``nsigma_global``), for searches whose significance is judged otherwise.
     """
     fit_diameter = fit_diameter and any(t.whitener.use_v2 for t in terms)
     xx, yy = np.meshgrid(grid.dra, grid.ddec)
@@ -385,11 +387,12 @@ def search(terms: list[Term], grid: Grid, *, nrefine: int = 10, fit_diameter: bo
                  len(minima) - len(kept))
     minima = merge_minima(kept, 0.5 * resolution_mas(terms))
     npar = 2 + len(terms) + int(fit_diameter)
-    n_eff = trials_factor(terms, xx.ravel()[sel], yy.ravel()[sel])
+    n_eff = trials_factor(terms, xx.ravel()[sel], yy.ravel()[sel]) if trials else np.nan
     for m in minima:
         red = m.chi2 / max(ndof - npar, 1)
         m.nsigma = nsigma(chi2_single, m.chi2, 2 + len(terms), red)
-        m.nsigma_global = nsigma_global(chi2_single, m.chi2, 2 + len(terms), n_eff, red)
+        if trials:
+            m.nsigma_global = nsigma_global(chi2_single, m.chi2, 2 + len(terms), n_eff, red)
     return SearchResult(grid, chi2_map, flux_map, chi2_single, ndof, minima, n_eff)
 
 

@@ -110,14 +110,9 @@ class BadPixCounts:
         return np.concatenate(parts) if parts else np.zeros(0, bool if name == "usable" else int)
 
 
-def badpix_table(counts: BadPixCounts | BadPixResult, win: tuple[slice, slice],
-                 origin: tuple[int, int], options: BadPixOptions, noise_scale: float,
-                 n_iter: int) -> Table:
+def badpix_table(counts: BadPixCounts, win: tuple[slice, slice], origin: tuple[int, int],
+                 options: BadPixOptions, noise_scale: float, n_iter: int) -> Table:
     """The BADPIX table: per-integration counts and usability."""
-    if isinstance(counts, BadPixResult):
-        whole = counts
-        counts = BadPixCounts()
-        counts.add(whole)
     usable = counts.array("usable")
     table = Table()
     table["INT"] = np.arange(len(usable), dtype=np.int32)
@@ -263,7 +258,7 @@ class BadPixStep(Step):
             sink.write(sl, arrays)
         meta = replace(exposure.meta, header=exposure.meta.header.copy(),
                        sci_header=exposure.meta.sci_header.copy())
-        tables = {**exposure.tables, "BADPIX": badpix_table(
+        tables = exposure.tables | {"BADPIX": badpix_table(  # leaves unread tables unread
             counts, win, exposure.origin, options, corrector.noise_scale, corrector.n_iter)}
         product = exposure.replace(meta=meta, tables=tables, **sink.out)
         usable = counts.array("usable")
