@@ -4,6 +4,7 @@ Usage: ``PYTHONPATH=. python benchmarks/vs_amical.py [--nints 1000] [--files 4]
 [--skip-speed] [--skip-amical] [--realisations 10] [--photons 1e6 1e8] [--noiseless]
 [--tgt-offset DX DY] [--cal-offset DX DY] [--jitter PX] [--read-noise TGT CAL]
 [--piston-nm NM] [--drift-nm NM] [--flat-error F] [--response] [--no-cache]
+[--method dft fringe]
 [--json PATH]``, or
 ``... --measure-real [DIR]`` to re-measure the realistic defaults below from the real
 program-1093 calints (``../shared/data/jwst-1093``).
@@ -11,9 +12,10 @@ program-1093 calints (``../shared/data/jwst-1093``).
 AMICAL runs in its own virtual environment ``benchmarks/.venv-amical`` (created here with
 ``pip install amical`` when missing; never a dependency of ami3), in a separate process, with
 ``select_clean_data(clip=False, isz=69)`` + ``extract_bs(peakmethod='fft')``. ami3 runs
-crop + extract (default ``dft`` method). (AMICAL's ``fft`` peak method is its best here: on
-noiseless pairs at the default offsets ``square`` and ``gauss`` leave 2x and 30x larger
-calibrated CP residuals.) Printed, side by side:
+crop + extract (default ``dft`` method; ``--method dft fringe`` gives a row per method).
+(AMICAL's ``fft`` peak method is its best here: on noiseless pairs at the default offsets
+``square`` and ``gauss`` leave 2x and 30x larger calibrated CP residuals.) Printed, side
+by side:
 
 - per-integration time of cleaning + extraction and the memory above the post-import
   footprint, for ``--files`` cubes of ``--nints`` integrations (in one process);
@@ -124,7 +126,7 @@ print("AMICAL_JSON " + json.dumps(out))
 '''
 
 AMI3_WORKER = r'''
-import json, logging, sys, time
+import json, logging, os, sys, time
 t_start = time.perf_counter()
 import numpy as np
 from ami3.datamodels.calints import open_calints
@@ -143,7 +145,7 @@ for path in sys.argv[1:]:
     exp = open_calints(path)  # streamed: the cube is read block by block by crop
     crop = CropStep.call(exp)
     t1 = time.perf_counter()
-    step = ExtractStep()
+    step = ExtractStep(method=os.environ.get("AMI3_METHOD", "dft"))
     step.run(crop)
     t2 = time.perf_counter()
     m = step.mean
@@ -423,6 +425,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--files", type=int, default=4, help="speed cubes")
     ap.add_argument("--skip-speed", action="store_true", help="precision rows only")
     ap.add_argument("--skip-amical", action="store_true")
+    ap.add_argument("--method", nargs="+", default=["dft"],
+                    help="ami3 extraction methods, one row each (dft, fringe, fft, ...)")
     ap.add_argument("--realisations", type=int, default=10,
                     help="independent target/calibrator pairs per photon level")
     ap.add_argument("--photons", type=float, nargs="*", default=[1e6, 1e8],
@@ -457,15 +461,13 @@ def print_precision(cond: Conditions, results: dict[str, dict[str, list[float]]]
     print(f"calibrated CP rms (deg), {PREC_NINTS} integrations, point-source target and "
           f"calibrator, mean +- scatter over {n} pairs; conditions: {asdict(cond)}")
     tools = list(next(iter(results.values())))
-    both = len(tools) == 2
+    ours = [t for t in tools if t != "AMICAL"] if "AMICAL" in tools else []
     print(f"{'photons/int':<12}" + "".join(f"{t:>22}" for t in tools)
-          + (f"  AMICAL/ami3 {'ami3/AMICAL (pairs)':>20}" if both else "")
+          + "".join(f"  {t + '/AMICAL (pairs)':>26}" for t in ours)
           + f"  {'photon floor':>12}")
     for level, res in results.items():
         line = f"{level:<12}" + "".join(f"{mean_scatter(res[t]):>22}" for t in tools)
-        if both:
-            line += (f"  {np.mean(res['AMICAL']) / np.mean(res['ami3']):11.2f} "
-                     f"{pair_ratio(res['ami3'], res['AMICAL']):>20}")
+        line += "".join(f"  {pair_ratio(res[t], res['AMICAL']):>26}" for t in ours)
         floor = "" if level == "noiseless" else f"{photon_floor_deg(float(level)):.5f}"
         print(line + f"  {floor:>12}")
 
@@ -480,7 +482,9 @@ def main() -> None:
     cond = Conditions(tuple(args.tgt_offset), tuple(args.cal_offset), args.jitter,
                       args.piston_nm, args.drift_nm, args.flat_error, tuple(args.read_noise))
     env = {**os.environ, "PYTHONPATH": str(HERE.parent)}
-    rows = {"ami3": (sys.executable, AMI3_WORKER, "AMI3", env)}
+    rows = {("ami3" if m == "dft" else f"ami3 {m}"):
+            (sys.executable, AMI3_WORKER, "AMI3", {**env, "AMI3_METHOD": m})
+            for m in args.method}
     if not args.skip_amical:
         rows["AMICAL"] = (str(ensure_amical()), AMICAL_WORKER, "AMICAL", None)
 
@@ -511,7 +515,7 @@ def main() -> None:
     if args.response:
         files = response_files(cond)
         res = {name: precision_run(name, files) for name in rows}
-        f0 = res["ami3"]["files"][1]
+        f0 = res[next(iter(rows))]["files"][1]
         truth = truth_cp(np.asarray(f0["u"]), np.asarray(f0["v"]), f0["wave"], f0["band"])
         out["response"] = {name: companion_response(r, truth) for name, r in res.items()}
         print(f"companion response (noiseless dmag {RESPONSE_DMAG:g} binaries, "

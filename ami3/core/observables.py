@@ -29,6 +29,7 @@ import torch
 
 from ami3.core.averaging import closure_amplitudes
 from ami3.core.cubes import chunks
+from ami3.core.fringes import COS, NOISE_SAMPLE, SIN, TILT, fringe_operator
 from ami3.core.splodges import (
     GRID_METHODS,
     METHODS,
@@ -44,6 +45,9 @@ from ami3.instrument.mask import triangle_baselines
 log = logging.getLogger(__name__)
 
 
+FRINGE_WEIGHTS = ("noise", "uniform")
+
+
 @dataclass(frozen=True)
 class ExtractOptions:
     """How to extract; every field hashable (plans are cached on it).
@@ -52,7 +56,9 @@ class ExtractOptions:
     window_order : super-Gaussian exponent; rotation_deg, scale : mask rotation and
     magnification; flat_to_flat : hole size, m; n_noise : noise-bias frequencies;
     pixel_mtf : include the pixel-box transfer in the point-source model;
-    n_iter : centring iterations (None: 2 with given centres, 4 without).
+    n_iter : centring iterations (None: 2 with given centres, 4 without);
+    fringe_weights : ``fringe`` method only: "noise" (photon + read noise fitted to the
+    data) or "uniform" pixel weights.
     """
 
     method: str = "dft"
@@ -65,8 +71,12 @@ class ExtractOptions:
     n_noise: int = 16
     pixel_mtf: bool = True
     n_iter: int | None = None
+    fringe_weights: str = "noise"
 
     def __post_init__(self) -> None:
+        if self.fringe_weights not in FRINGE_WEIGHTS:
+            raise ValueError(f"unknown fringe_weights {self.fringe_weights!r}; use one of "
+                             f"{', '.join(FRINGE_WEIGHTS)}")
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; use one of {', '.join(METHODS)}")
         if self.window not in WINDOW_KINDS:
@@ -167,6 +177,8 @@ def make_plan(shape: tuple[int, int], pixel_scale: tuple[float, float], filter_n
         bias = np.sum(weight**2, axis=1)
     plan = ExtractionPlan(geom, options, _build_freq(geom, options), index, weight,
                           np.ones(21), bias)
+    if options.method == "fringe":  # the fit's basis is the point source: V = 1 exactly
+        return plan
     psf = torch.as_tensor(model_point_source(geom, pixel_mtf=options.pixel_mtf)[None])
     zero = torch.zeros((1, 2), dtype=torch.float64)
     raw = measure_chunk(psf, zero, plan, n_iter=0)
@@ -315,11 +327,33 @@ def observables_from_chunk(raw: ChunkResult, plan: ExtractionPlan):
     dc = raw.dc[:, None]
     vis = raw.splodges / (dc * t)
     bias = raw.noise_power[:, None] * bf / (dc * t) ** 2
-    v2 = vis.abs() ** 2 - bias
-    index, sign = triangle_baselines(7)
+    return vis, vis.abs() ** 2 - bias, bias.mean(dim=1), _bispectra(vis)
+
+
+def _bispectra(vis: torch.Tensor) -> torch.Tensor:
+    """Bispectra (B, 35) V_ij V_jk conj(V_ik) of visibilities (B, 21)."""
+    index, _ = triangle_baselines(7)
     i = torch.as_tensor(index, device=vis.device)
-    bis = vis[:, i[:, 0]] * vis[:, i[:, 1]] * vis[:, i[:, 2]].conj()
-    return vis, v2, bias.mean(dim=1), bis
+    return vis[:, i[:, 0]] * vis[:, i[:, 1]] * vis[:, i[:, 2]].conj()
+
+
+def fringe_observables(theta: torch.Tensor, centre: tuple[float, float], cov: np.ndarray,
+                       plan: ExtractionPlan):
+    """(vis, v2, v2_bias, bispectrum, dc, centres) of fringe-fit coefficients (B, 45).
+
+    V = (theta_C + i theta_S) / theta_E, its phase moved from the basis ``centre`` to each
+    integration's centre (the tilt coefficients); the V2 bias is the coefficients' noise
+    variance ``cov`` (45, 45) over theta_E^2.
+    """
+    dc = theta[:, 0]
+    shift = theta[:, TILT] / dc[:, None]
+    vis = _reference(torch.complex(theta[:, COS], theta[:, SIN]) / dc[:, None],
+                     plan.geom.freq, shift)
+    d = np.diag(cov)
+    var = torch.as_tensor(d[COS] + d[SIN], dtype=theta.dtype, device=theta.device)
+    bias = var[None, :] / dc[:, None] ** 2
+    c = shift + torch.as_tensor(centre, dtype=theta.dtype, device=theta.device)[None]
+    return vis, vis.abs() ** 2 - bias, bias.mean(dim=1), _bispectra(vis), dc, c
 
 
 def _as_tensor(x, device, dtype) -> torch.Tensor:
@@ -358,6 +392,28 @@ def _window_centre(images, centres, plan, device) -> tuple[float, float]:
 def _spread(c: np.ndarray) -> float:
     lo, hi = np.percentile(c, [2, 98], axis=0)
     return float(np.max(hi - lo))
+
+
+def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
+    """As :func:`_run_chunks` for the ``fringe`` method: one fit operator for the exposure,
+    noise-weighted from its first chunk (``ami3.core.fringes``)."""
+    out = {k: [] for k in ("vis", "v2", "bias", "bis", "dc", "c", "bad")}
+    op = None
+    for sl in chunks(np.shape(images)[0], chunk):
+        img, bad = _clean(images[sl], device, torch.float64)
+        if op is None:  # noise weights from (up to) the first NOISE_SAMPLE integrations
+            op = fringe_operator(plan.geom, window_centre, img[:NOISE_SAMPLE].cpu().numpy(),
+                                 weighted=weighted)
+            if op.noise is not None:
+                log.debug("fringe fit noise: var = %.4g model + %.4g", op.noise.a, op.noise.b)
+            proj = torch.as_tensor(op.operator.T, dtype=dtype, device=device)
+        theta = img.to(dtype).reshape(img.shape[0], -1) @ proj
+        vis, v2, bias, bis, dc, c = fringe_observables(theta, op.centre, op.cov, plan)
+        out["bad"].append(bad)
+        for key, val in (("vis", vis), ("v2", v2), ("bias", bias), ("bis", bis),
+                         ("dc", dc), ("c", c)):
+            out[key].append(val.detach().cpu().numpy())
+    return {k: np.concatenate(v, axis=0) for k, v in out.items()}
 
 
 def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n_iter):
@@ -427,7 +483,15 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
     spread = None if centres is None else _spread(np.asarray(centres, dtype=float))
     use_fixed = fixed_window if fixed_window is not None else (
         spread is None or spread <= FIXED_WINDOW_MAX_SPREAD)
-    if use_fixed:
+    if options.method == "fringe":
+        wc = _window_centre(images, centres, plan, device)
+        cat = _run_fringe(images, plan, window_centre=wc,
+                          weighted=options.fringe_weights == "noise", **kw)
+        if _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:  # jitter, or noisy centres
+            log.info("centres spread by %.3f pixels: the fringe fit follows them to first "
+                     "order only", _spread(cat["c"]))
+        use_fixed = True
+    elif use_fixed:
         wc = _window_centre(images, centres, plan, device)
         cat = _run_chunks(images, plan, centres=None, window_centre=wc, n_iter=0, **kw)
         if fixed_window is None and _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:

@@ -17,7 +17,9 @@ Methods (all normalised by the same filter applied to a model point source):
 - ``fft``: AMICAL-like matched filter over the splodge's Fourier pixels weighted by the
   band-averaged splodge MTF (``ami3.core.mtf.splodge_mtf``);
 - ``gauss``: Gaussian weights around the splodge centre;
-- ``square``: uniform weights in a square around the splodge centre.
+- ``square``: uniform weights in a square around the splodge centre;
+- ``fringe``: not a Fourier method: a noise-weighted fit of the exact fringe basis in the
+  image plane (``ami3.core.fringes``), normalised by construction.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from ami3.instrument.orientation import cd_matrix
 
 log = logging.getLogger(__name__)
 
-METHODS = ("dft", "fft", "gauss", "square")
+METHODS = ("dft", "fft", "gauss", "square", "fringe")
 GRID_METHODS = ("fft", "gauss", "square")
 
 

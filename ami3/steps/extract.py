@@ -10,6 +10,7 @@ from astropy.table import Table
 
 from ami3.core.averaging import mean_observables
 from ami3.core.observables import (
+    FRINGE_WEIGHTS,
     ExtractOptions,
     RawMeasurement,
     extract_raw,
@@ -66,12 +67,16 @@ def product_header(exposure: Exposure, opts: ExtractOptions) -> fits.Header:
         if not _STRUCTURAL.match(card.keyword):
             h.append(card)
     scale = float(np.mean(exposure.meta.pixel_scale))
-    h["AMI3WTYP"] = (opts.window, "image-plane window kind")
+    fringe = opts.method == "fringe"
+    h["AMI3WTYP"] = ("none" if fringe else opts.window, "image-plane window kind")
     h["AMI3WSIZ"] = (opts.window_radius, "[pix] window radius (1/e for supergauss)")
     h["AMI3WRAD"] = (opts.window_radius * scale, "[mas] window radius")
     h["AMI3WORD"] = (opts.window_order, "super-Gaussian exponent")
-    h["AMI3EXTR"] = ("SPLODGE", "extractor: Fourier splodge sampling")
-    h["AMI3MTHD"] = (opts.method, "splodge method (dft = exact frequencies)")
+    h["AMI3EXTR"] = (("FRINGEFIT", "extractor: image-plane fringe fit") if fringe else
+                     ("SPLODGE", "extractor: Fourier splodge sampling"))
+    h["AMI3MTHD"] = (opts.method, "extraction method (dft = exact frequencies)")
+    if fringe:
+        h["AMI3FWGT"] = (opts.fringe_weights, "fringe-fit pixel weights")
     h["AMI3SMR"] = (opts.method != "dft", "data band-smeared (F: exact frequencies)")
     h["AMI3HOLE"] = (opts.flat_to_flat, "[m] hole flat-to-flat")
     h["AMI3MROT"] = (opts.rotation_deg, "[deg] mask rotation used")
@@ -92,8 +97,11 @@ class ExtractStep(Step):
     default_suffix = "rawoi"
     input_loader = staticmethod(read_calints)
     spec = (
-        Param("method", str, "dft", "splodge sampling: exact-frequency matrix DFT or "
-              "matched filters on the FFT grid", choices=METHODS),
+        Param("method", str, "dft", "splodge sampling: exact-frequency matrix DFT, matched "
+              "filters on the FFT grid, or an image-plane fit of the fringes (fringe: "
+              "lowest noise, companions attenuated by the hole envelope)", choices=METHODS),
+        Param("fringe_weights", str, "noise", "fringe method's pixel weights: photon + read "
+              "noise fitted to the data, or uniform", choices=FRINGE_WEIGHTS),
         Param("window", str, "supergauss", "image-plane window", choices=WINDOW_KINDS),
         Param("window_radius", float, 24.0, "window radius, pixels (1/e radius of the "
               "super-Gaussian, half width of the Hanning)", bounds=(2.0, 500.0)),
@@ -119,7 +127,8 @@ class ExtractStep(Step):
         opts = ExtractOptions(method=self.method, window=self.window,
                               window_radius=self.window_radius, window_order=self.window_order,
                               rotation_deg=self.rotation, scale=self.scale,
-                              flat_to_flat=self.flat_to_flat)
+                              flat_to_flat=self.flat_to_flat,
+                              fringe_weights=self.fringe_weights)
         if not self.mask_search:
             return opts
         fit = search_mask(exposure.sci, exposure.meta.pixel_scale, exposure.meta.filter,

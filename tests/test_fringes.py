@@ -1,0 +1,212 @@
+"""The image-plane fringe fit (``method = "fringe"``) against analytic models and the
+simulator's truth; the Fourier methods' versions of these checks are in test_extract.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_extract import PS, _noisy, _sim
+
+from ami3.core import fringes
+from ami3.core.averaging import mean_observables
+from ami3.core.mtf import MAS, hexagon_transform
+from ami3.core.observables import ExtractOptions, extract_raw
+from ami3.core.splodges import model_point_source, splodge_geometry
+from ami3.instrument import baseline_pairs, get_filter
+from ami3.modelling.floor import sigma_cp_photon
+
+FRINGE = ExtractOptions(method="fringe")
+
+
+def _direct_basis(geom, centre, n_wavelengths: int) -> np.ndarray:
+    """Fringe basis (43, ny, nx) at ``centre`` by brute force: every baseline's H^2 cos and
+    H^2 sin on 6 x 6 Gauss-Legendre points per pixel, no symmetry, no Fourier shift."""
+    ny, nx = geom.shape
+    t, wq = np.polynomial.legendre.leggauss(6)
+    t, wq = t / 2, wq / 2
+    x = ((np.arange(nx) - (nx - 1) / 2.0 - centre[0])[:, None] + t).ravel()
+    y = ((np.arange(ny) - (ny - 1) / 2.0 - centre[1])[:, None] + t).ravel()
+    sx, sy = (p * MAS for p in geom.pixel_scale)
+    pairs = np.array(baseline_pairs(7))
+    d = geom.holes[pairs[:, 1]] - geom.holes[pairs[:, 0]]
+    out = np.zeros((43, ny * 6, nx * 6))
+    for lk, wk in zip(*get_filter(geom.filter_name).transmission(n_wavelengths), strict=True):
+        ux, uy = x * sx / lk, y * sy / lk
+        h2 = hexagon_transform(ux[None, :], uy[:, None], geom.flat_to_flat) ** 2 * wk / lk**2
+        arg = 2 * np.pi * (d[:, 0, None, None] * ux[None, None, :]
+                           + d[:, 1, None, None] * uy[None, :, None])
+        out[0] += 7 * h2
+        out[1:22] += 2 * h2 * np.cos(arg)
+        out[22:] -= 2 * h2 * np.sin(arg)
+    out = np.einsum("kiajb,a,b->kij", out.reshape(43, ny, 6, nx, 6), wq, wq)
+    return out * sx * sy / (7 * np.sqrt(3.0) / 2.0 * geom.flat_to_flat**2)
+
+
+def test_basis_is_the_model_psf_and_shifts_exactly():
+    geom = splodge_geometry((69, 69), PS, "F480M")
+    # envelope + cosines at unit visibility = the extraction's point-source model
+    big = fringes.centred_basis(geom)
+    p = fringes.PAD
+    psf = big[0, p:-p, p:-p] + big[fringes.COS, p:-p, p:-p].sum(axis=0)
+    assert np.abs(psf - model_point_source(geom)).max() < 1e-7 * psf.max()
+    # the Fourier-shifted basis against brute force at a sub-pixel centre (5 band samples
+    # for speed; measured 2e-5 of each image's peak with 41, from the light beyond PAD)
+    c = (0.3, -0.2)
+    moved = fringes.shifted_basis(geom, c, n_wavelengths=5)[:43]
+    direct = _direct_basis(geom, c, 5)
+    err = np.abs(moved - direct).max(axis=(1, 2)) / np.abs(direct).max(axis=(1, 2))
+    assert err.max() < 1e-4, err.max()
+    # and a wrong shift (sign flipped) is far off
+    wrong = fringes.shifted_basis(geom, (-0.3, 0.2), n_wavelengths=5)[:43]
+    assert (np.abs(wrong - direct).max(axis=(1, 2)) / np.abs(direct).max(axis=(1, 2))).min() > 1e-2
+
+
+def test_point_source_noiseless_offset(tmp_path):
+    """Check 1 for the fringe fit: a point source off the pixel centre gives CP ~ 0 and
+    closure amplitudes ~ 1 (measured 0.0044 deg and 4e-4: the simulator's 11 band samples
+    against the basis's 41), its centre to 1e-5 pixel and |V| ~ 1 by construction."""
+    _, _, clean = _sim(tmp_path, "pt", nints=2, noiseless=True, offset_px=(0.3, -0.2),
+                       photons=1e7)
+    m = extract_raw(clean, PS, "F480M", options=FRINGE)
+    assert np.abs(m.cp).max() <= 0.01
+    assert np.abs(m.ca - 1).max() <= 1e-3
+    assert np.allclose(m.centres, [0.3, -0.2], atol=1e-4)
+    assert np.allclose(np.abs(m.vis), 1.0, atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def point(tmp_path_factory):
+    _, _, clean = _sim(tmp_path_factory.mktemp("pt"), "pt", nints=1, noiseless=True,
+                       photons=1e7, offset_px=(0.2, 0.1))
+    return clean
+
+
+def test_cp_noise_beats_dft_under_read_noise(point):
+    """The point of the method: with the real target's read noise (19 e-) at 1e6 photons
+    the fringe fit's per-integration CP scatter is well below the windowed DFT's
+    (measured 0.84; calibrated pairs in benchmarks/vs_amical.py: 0.89 of AMICAL's against
+    the DFT's 1.03), and the noise weights matter (against uniform weights: 0.87)."""
+    imgs = _noisy(point, 1e6, 200, seed=21, read_e=19.0)
+
+    def scatter(opts):
+        m = extract_raw(imgs, PS, "F480M", options=opts)
+        return np.sqrt(np.mean(np.var(m.cp, axis=0, ddof=1)))
+
+    dft = scatter(ExtractOptions())
+    fit = scatter(FRINGE)
+    uniform = scatter(ExtractOptions(method="fringe", fringe_weights="uniform"))
+    assert fit < 0.92 * dft, fit / dft
+    assert fit < 0.95 * uniform, fit / uniform
+
+
+def test_cp_noise_reaches_photon_floor(point):
+    """At 1e8 photons and no read noise the fit goes below the Ireland (2013) floor of
+    the photons in the cut, the limit of the Fourier estimators (the DFT: measured 1.05),
+    to near the Cramer-Rao bound of the pixel-level likelihood, 0.906 of that floor
+    (computed for this PSF while sizing the method): measured 0.91."""
+    m = extract_raw(_noisy(point, 1e8, 60, seed=11), PS, "F480M", options=FRINGE)
+    rms = np.sqrt(np.mean(np.var(m.cp, axis=0, ddof=1)))
+    ratio = rms / np.rad2deg(sigma_cp_photon(1e8))
+    assert 0.85 <= ratio <= 0.97, ratio
+
+
+def test_cp_noise_scales_without_floor(point):
+    """Check 4: per-integration CP scatter falls as 1/sqrt(photons) from 1e6 to 1e9."""
+    photons = np.array([1e6, 1e7, 1e8, 1e9])
+    rms = []
+    for k, n in enumerate(photons):
+        m = extract_raw(_noisy(point, n, 40, seed=100 + k), PS, "F480M", options=FRINGE)
+        rms.append(np.median(np.std(m.cp, axis=0, ddof=1)))
+    scaled = np.array(rms) * np.sqrt(photons)
+    assert np.all(np.abs(scaled / scaled[0] - 1) < 0.2), scaled / scaled[0]
+
+
+def test_errors_are_honest(point):
+    """Check 3: the scatter of the mean CP over 20 realisations matches its errors."""
+    means, errs = [], []
+    for k in range(20):
+        m = extract_raw(_noisy(point, 1e6, 25, seed=k, read_e=18.3), PS, "F480M",
+                        options=FRINGE)
+        avg = mean_observables(m.vis, m.v2, m.bispectrum)
+        means.append(avg.cp)
+        errs.append(avg.cp_err)
+    ratio = np.median(np.std(np.array(means), axis=0, ddof=1)) / np.median(np.array(errs))
+    assert 0.8 <= ratio <= 1.25, ratio
+
+
+def test_v2_bias_is_removed(point):
+    """The V2 bias from the fit's own noise model (the coefficients' variance): at 1e4
+    photons under 18 e- of read noise a point source's mean V2 over 400 integrations stays
+    at its noiseless value (mean pull over the 21 baselines, ~N(0, 0.22): measured 0.32),
+    where |V|^2 is biased high by many errors (measured 5.3)."""
+    v2_true = np.abs(extract_raw(point, PS, "F480M", options=FRINGE).vis[0]) ** 2
+    m = extract_raw(_noisy(point, 1e4, 400, seed=3, read_e=18.3), PS, "F480M",
+                    options=FRINGE)
+    err = np.std(m.v2, axis=0, ddof=1) / np.sqrt(len(m.v2))
+    assert abs(np.mean((m.v2.mean(axis=0) - v2_true) / err)) < 0.66
+    assert np.mean((np.mean(np.abs(m.vis) ** 2, axis=0) - v2_true) / err) > 3.0
+
+
+def test_header_says_fringe_fit(tmp_path):
+    """Products of the fringe fit say so, so that modelling applies the envelope
+    attenuation and no window (``ami3.modelling.data.window_from_header``)."""
+    from ami3.modelling.data import window_from_header
+    from ami3.steps.extract import ExtractStep
+
+    res = _sim(tmp_path, "hd", nints=3, noiseless=False, photons=1e6)[1]
+    step = ExtractStep(method="fringe", save_oi=False, save_results=False)
+    raw = step.run(res)
+    h = raw.header
+    assert h["AMI3EXTR"] == "FRINGEFIT" and h["AMI3WTYP"] == "none" and h["AMI3SMR"]
+    win = window_from_header(h)
+    assert win.envelope and win.kind == "none"
+
+
+def test_real_data_agrees_with_the_dft(shared_data):
+    """Check 6 with the fringe fit, on program 1093 (F480M): HD 37093's closure phases are
+    small, AB Dor minus HD 37093 shows AB Dor C, and that signal is the DFT's: the two
+    methods' calibrated closure phases correlate, with a slope of about the hole-envelope
+    attenuation of a 325 mas companion (0.90 in F480M; measured 0.92, correlation 0.995)."""
+    from test_extract_real import CAL, SCI, _mean
+
+    fit = [_mean(shared_data / p, method="fringe") for p in (CAL, SCI)]
+    dft = [_mean(shared_data / p) for p in (CAL, SCI)]
+    assert np.sqrt(np.mean(fit[0].cp ** 2)) < 1.0
+    diff, ref = fit[1].cp - fit[0].cp, dft[1].cp - dft[0].cp
+    err = np.hypot(fit[1].cp_err, fit[0].cp_err)
+    assert np.sum((diff / err) ** 2) / len(diff) > 10.0
+    assert np.corrcoef(diff, ref)[0, 1] > 0.9
+    slope = np.dot(diff, ref) / np.dot(ref, ref)
+    assert 0.85 < slope < 1.02, slope
+
+
+def test_fit_recovers_a_faint_companion_from_fringe_products(tmp_path):
+    """Through the pipeline with ``method = "fringe"`` and ``ami3 fit``'s scalar envelope
+    attenuation (``modelling.models.fov_attenuation``, FRINGEFIT): a dmag-5 companion at
+    250 mas comes back within 0.06 mag and 3 mas (measured 0.039 mag and 1.8 mas; the DFT:
+    0.002 mag and 0.6 mas). The residual bias is the per-baseline response that the
+    scalar model leaves out; brighter companions are better characterised with ``dft``."""
+    from ami3.instrument.orientation import sep_pa_to_radec
+    from ami3.modelling import FitOptions, fit_companion, load_fitdata
+    from ami3.pipeline import build_pipeline
+    from ami3.simulate import SimParams, simulate_exposure
+
+    common = dict(filter="F480M", nints=100, photons=1e7, visit_seed=5, piston_rms_nm=10.0,
+                  roll_deg=11.0, offset_px=(0.2, -0.1))
+    cal, sci = tmp_path / "cal_calints.fits", tmp_path / "sci_calints.fits"
+    simulate_exposure(SimParams(scene="point", seed=6, is_psf=True, target_name="C",
+                                **common)).write(cal)
+    simulate_exposure(SimParams(seed=7, target_name="S", scene="binary", sep_mas=250.0,
+                                pa_deg=250.0, dmag=5.0, **common)).write(sci)
+    steps = {a: {"save_results": False} for a in ("badpix", "crop")}
+    steps["extract"] = {"save_results": False, "method": "fringe"}
+    res = build_pipeline({"output_dir": str(tmp_path / "prod"), "steps": steps}).run_inputs(
+        [sci], [cal], progress=False)
+    assert not res.failed, res.failed
+    fit = fit_companion([load_fitdata(tmp_path / "prod" / "sci_caloi.fits")],
+                        FitOptions(observables=frozenset({"cp"}), sep_range=(50, 500),
+                                   residual_search=False))
+    b = fit.best
+    dra, ddec = sep_pa_to_radec(250.0, 250.0)
+    assert np.hypot(b.dra_mas - dra, b.ddec_mas - ddec) < 3.0
+    assert abs(float(np.ravel(b.dmag)[0]) - 5.0) < 0.06
