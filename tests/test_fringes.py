@@ -134,14 +134,17 @@ def test_errors_are_honest(point):
     assert 0.8 <= ratio <= 1.25, ratio
 
 
-def test_v2_bias_is_removed(point):
+@pytest.mark.parametrize("weights", ["noise", "uniform"])
+def test_v2_bias_is_removed(point, weights):
     """The V2 bias from the fit's own noise model (the coefficients' variance): at 1e4
     photons under 18 e- of read noise a point source's mean V2 over 400 integrations stays
     at its noiseless value (mean pull over the 21 baselines, ~N(0, 0.22): measured 0.32),
-    where |V|^2 is biased high by many errors (measured 5.3)."""
-    v2_true = np.abs(extract_raw(point, PS, "F480M", options=FRINGE).vis[0]) ** 2
+    where |V|^2 is biased high by many errors (measured 5.3); with uniform weights too,
+    whose bias comes from the same noise model."""
+    opts = ExtractOptions(method="fringe", fringe_weights=weights)
+    v2_true = np.abs(extract_raw(point, PS, "F480M", options=opts).vis[0]) ** 2
     m = extract_raw(_noisy(point, 1e4, 400, seed=3, read_e=18.3), PS, "F480M",
-                    options=FRINGE)
+                    options=opts)
     err = np.std(m.v2, axis=0, ddof=1) / np.sqrt(len(m.v2))
     assert abs(np.mean((m.v2.mean(axis=0) - v2_true) / err)) < 0.66
     assert np.mean((np.mean(np.abs(m.vis) ** 2, axis=0) - v2_true) / err) > 3.0
@@ -157,7 +160,8 @@ def test_header_says_fringe_fit(tmp_path):
     step = ExtractStep(method="fringe", save_oi=False, save_results=False)
     raw = step.run(res)
     h = raw.header
-    assert h["AMI3EXTR"] == "FRINGEFIT" and h["AMI3WTYP"] == "none" and h["AMI3SMR"]
+    assert h["AMI3EXTR"] == "FRINGEFIT" and h["AMI3SMR"] and h["AMI3FWGT"] == "noise"
+    assert h["AMI3FRDR"] > 0
     win = window_from_header(h)
     assert win.envelope and win.kind == "none"
 

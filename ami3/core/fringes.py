@@ -218,26 +218,33 @@ class FringeOperator:
 
     centre : (cx, cy) pixels from the cut's centre where the basis sits; operator :
     (45, npix); cov : (45, 45) covariance of theta for one integration under the noise
-    model (image units^2; zeros when unweighted); noise : the NoiseModel or None.
+    model (image units^2; zeros for noiseless images); noise : the NoiseModel (None for
+    noiseless images); read_ratio : the weights' b / (a F) (F the source's flux), i.e.
+    pixel variance proportional to (PSF fraction in the pixel + read_ratio); None when
+    the weights are uniform.
     """
 
     centre: tuple[float, float]
     operator: np.ndarray
     cov: np.ndarray
     noise: NoiseModel | None
+    read_ratio: float | None
 
 
 def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
                     sample: np.ndarray, *, weighted: bool = True) -> FringeOperator:
     """The exposure's fit operator, noise-weighted from a ``sample`` (n, ny, nx) of its
-    (NaN-free) integrations, or unweighted."""
+    (NaN-free) integrations, or unweighted (its noise model still gives ``cov``)."""
     basis = shifted_basis(geom, centre)
     noise, model = fit_noise(sample, basis)
     peak = float(np.max(model))
-    quiet = noise.variance(np.full(1, peak))[0] < (NOISELESS * peak) ** 2
-    if not weighted or quiet or peak <= 0:
+    if peak <= 0 or noise.variance(np.full(1, peak))[0] < (NOISELESS * peak) ** 2:
         p = projection(basis)
-        return FringeOperator(tuple(centre), p, np.zeros((len(p), len(p))), None)
+        return FringeOperator(tuple(centre), p, np.zeros((len(p), len(p))), None, None)
     var = noise.variance(model)
-    p = projection(basis, var)
-    return FringeOperator(tuple(centre), p, (p * var.ravel()) @ p.T, noise)
+    p = projection(basis, var if weighted else None)
+    ratio = None
+    if weighted:
+        flux = model.sum() / (basis[0] + basis[COS].sum(axis=0)).sum()
+        ratio = noise.b / (noise.a * flux) if noise.a > 0 else float("inf")
+    return FringeOperator(tuple(centre), p, (p * var.ravel()) @ p.T, noise, ratio)

@@ -305,6 +305,8 @@ class RawMeasurement:
     centres : (nints, 2) PSF centre (cx, cy), pixels from the cut centre
     badfrac : (nints,) fraction of non-finite pixels (set to 0 before the transform)
     usable : (nints,) bool; plan : the ExtractionPlan used
+    read_ratio : ``fringe`` method with noise weights: the weights' read-noise term
+        (``ami3.core.fringes.FringeOperator``), else None
     """
 
     vis: np.ndarray
@@ -318,6 +320,7 @@ class RawMeasurement:
     badfrac: np.ndarray
     usable: np.ndarray
     plan: ExtractionPlan
+    read_ratio: float | None = None
 
 
 def observables_from_chunk(raw: ChunkResult, plan: ExtractionPlan):
@@ -413,7 +416,9 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
         for key, val in (("vis", vis), ("v2", v2), ("bias", bias), ("bis", bis),
                          ("dc", dc), ("c", c)):
             out[key].append(val.detach().cpu().numpy())
-    return {k: np.concatenate(v, axis=0) for k, v in out.items()}
+    cat = {k: np.concatenate(v, axis=0) for k, v in out.items()}
+    cat["read_ratio"] = op.read_ratio
+    return cat
 
 
 def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n_iter):
@@ -510,7 +515,8 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
     return RawMeasurement(vis=vis, v2=cat["v2"].astype(float), v2_bias=cat["bias"].astype(float),
                           bispectrum=bis, cp=np.rad2deg(np.angle(bis)), ca=ca,
                           flux=cat["dc"].astype(float), centres=cat["c"].astype(float),
-                          badfrac=cat["bad"].astype(float), usable=usable, plan=plan)
+                          badfrac=cat["bad"].astype(float), usable=usable, plan=plan,
+                          read_ratio=cat.get("read_ratio"))
 
 
 @dataclass(frozen=True)

@@ -60,8 +60,10 @@ def frames_table(m: RawMeasurement, mjd: np.ndarray) -> Table:
     return t
 
 
-def product_header(exposure: Exposure, opts: ExtractOptions) -> fits.Header:
-    """Input's primary cards plus the AMI3* cards describing the extraction."""
+def product_header(exposure: Exposure, opts: ExtractOptions,
+                   read_ratio: float | None = None) -> fits.Header:
+    """Input's primary cards plus the AMI3* cards describing the extraction (for the
+    fringe fit also its weights' ``read_ratio``, ``ami3.core.fringes.FringeOperator``)."""
     h = fits.Header()
     for card in exposure.meta.header.cards:
         if not _STRUCTURAL.match(card.keyword):
@@ -76,7 +78,11 @@ def product_header(exposure: Exposure, opts: ExtractOptions) -> fits.Header:
                      ("SPLODGE", "extractor: Fourier splodge sampling"))
     h["AMI3MTHD"] = (opts.method, "extraction method (dft = exact frequencies)")
     if fringe:
-        h["AMI3FWGT"] = (opts.fringe_weights, "fringe-fit pixel weights")
+        h["AMI3FWGT"] = (opts.fringe_weights if read_ratio is not None else "uniform",
+                         "fringe-fit pixel weights")
+        if read_ratio is not None:
+            h["AMI3FRDR"] = (min(float(read_ratio), 1e30),
+                             "fringe weights: var ~ PSF fraction + this")
     h["AMI3SMR"] = (opts.method != "dft", "data band-smeared (F: exact frequencies)")
     h["AMI3HOLE"] = (opts.flat_to_flat, "[m] hole flat-to-flat")
     h["AMI3MROT"] = (opts.rotation_deg, "[deg] mask rotation used")
@@ -169,7 +175,7 @@ class ExtractStep(Step):
             vis=m.vis, v2=m.v2, v2_bias=m.v2_bias, bispectrum=m.bispectrum, cp=m.cp, ca=m.ca,
             frames=frames_table(m, _mjd(exposure, info.int_time)), u=uv[:, 0], v=uv[:, 1],
             wavelength=m.plan.geom.wavelength, bandwidth=filt.bandwidth, info=info,
-            header=product_header(exposure, opts), filename=name)
+            header=product_header(exposure, opts, m.read_ratio), filename=name)
         n_ok = int(m.usable.sum())
         if n_ok == 0:
             raise InputDataError(f"{name}: no usable integration (all frames bad)")
