@@ -1,7 +1,7 @@
 """Memory and time of the per-exposure chain against NINTS (is memory flat in NINTS?).
 
 Usage: ``PYTHONPATH=. python benchmarks/bench_memory.py [--nints 250 1000 4000]
-[--files 4] [--no-save]``.
+[--files 4] [--no-save] [--method dft]``.
 
 For each NINTS a fresh subprocess imports ``ami3.pipeline``, notes its resident size
 (VmRSS; scipy.stats included, which the clip step imports and batch workers preload),
@@ -41,7 +41,7 @@ def cube(nints: int) -> Path:
     return path
 
 
-def worker(path: str, files: int, save: bool) -> None:
+def worker(path: str, files: int, save: bool, method: str) -> None:
     """Run in the subprocess: imports, then the chain ``files`` times; print JSON."""
     import logging
     import resource
@@ -59,6 +59,7 @@ def worker(path: str, files: int, save: bool) -> None:
         pipe = build_pipeline({"output_dir": out})
         for alias in EXPOSURE_STEPS:
             pipe.steps[alias].params["save_results"] = save
+        pipe.steps["extract"].params["method"] = method
         t, c = time.perf_counter(), time.process_time()
         after = []
         for _ in range(files):
@@ -80,20 +81,23 @@ def main() -> None:
     ap.add_argument("--nints", type=int, nargs="+", default=[250, 1000, 4000])
     ap.add_argument("--files", type=int, default=4, help="exposures per process")
     ap.add_argument("--no-save", action="store_true", help="write no products")
+    ap.add_argument("--method", default="dft", help="extraction method (dft, fringe, ...)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        worker(args.worker, args.files, not args.no_save)
+        worker(args.worker, args.files, not args.no_save, args.method)
         return
     env = {**os.environ, "OMP_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join([str(HERE.parent), os.environ.get("PYTHONPATH", "")])}
-    print(f"ami3 per-exposure chain (badpix -> crop -> extract -> clip, shipped defaults, "
+    print(f"ami3 per-exposure chain (badpix -> crop -> extract ({args.method}) -> clip, "
+          f"otherwise shipped defaults, "
           f"products {'not written' if args.no_save else 'written'}), {args.files} exposures "
           "per fresh process, F480M 80x80")
     print(f"{'NINTS':>6} {'RSS above imports MB':>21} {'peak above imports MB':>22} "
           f"{'CPU ms/int':>11} {'wall ms/int':>12}")
     for n in args.nints:
-        cmd = [sys.executable, __file__, "--worker", str(cube(n)), "--files", str(args.files)]
+        cmd = [sys.executable, __file__, "--worker", str(cube(n)), "--files", str(args.files),
+               "--method", args.method]
         if args.no_save:
             cmd.append("--no-save")
         run = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_extract import PS, _noisy, _sim
+from test_extract import BINARIES, PS, _noisy, _sim
 
 from ami3.core import fringes
 from ami3.core.averaging import mean_observables
@@ -85,7 +85,7 @@ def test_cp_noise_beats_dft_under_read_noise(point):
     """The point of the method: with the real target's read noise (19 e-) at 1e6 photons
     the fringe fit's per-integration CP scatter is well below the windowed DFT's
     (measured 0.84; calibrated pairs in benchmarks/vs_amical.py: 0.89 of AMICAL's against
-    the DFT's 1.03), and the noise weights matter (against uniform weights: 0.87)."""
+    the DFT's 1.03), and the noise weights matter (against uniform weights: 0.86)."""
     imgs = _noisy(point, 1e6, 200, seed=21, read_e=19.0)
 
     def scatter(opts):
@@ -103,7 +103,7 @@ def test_cp_noise_reaches_photon_floor(point):
     """At 1e8 photons and no read noise the fit goes below the Ireland (2013) floor of
     the photons in the cut, the limit of the Fourier estimators (the DFT: measured 1.05),
     to near the Cramer-Rao bound of the pixel-level likelihood, 0.906 of that floor
-    (computed for this PSF while sizing the method): measured 0.91."""
+    (computed for this PSF while sizing the method): measured 0.90."""
     m = extract_raw(_noisy(point, 1e8, 60, seed=11), PS, "F480M", options=FRINGE)
     rms = np.sqrt(np.mean(np.var(m.cp, axis=0, ddof=1)))
     ratio = rms / np.rad2deg(sigma_cp_photon(1e8))
@@ -134,13 +134,34 @@ def test_errors_are_honest(point):
     assert 0.8 <= ratio <= 1.25, ratio
 
 
+def test_noise_model_recovers_photon_and_read_noise(point):
+    """The noise model fitted to the residuals is the truth (a = 1 e- per e-, b = 19^2):
+    measured a = 0.98, b = 362 (without the residuals' leverage correction a was 0.77)."""
+    geom = splodge_geometry(point.shape[1:], PS, "F480M")
+    basis = fringes.shifted_basis(geom, (0.2, 0.1))
+    noise, _ = fringes.fit_noise(_noisy(point, 1e6, 64, seed=4, read_e=19.0), basis)
+    assert abs(noise.a - 1.0) < 0.07, noise
+    assert abs(noise.b / 19.0**2 - 1.0) < 0.05, noise
+
+
+def test_result_does_not_depend_on_chunk(point):
+    """The noise weights come from the first NOISE_SAMPLE integrations whatever ``chunk``
+    (they came from the first chunk: 0.04 deg of CP apart at chunk = 16)."""
+    imgs = _noisy(point, 1e6, 100, seed=8, read_e=19.0)
+    ref = extract_raw(imgs, PS, "F480M", options=FRINGE)
+    small = extract_raw(imgs, PS, "F480M", options=FRINGE, chunk=16)
+    assert small.read_ratio == ref.read_ratio
+    assert np.abs(small.cp - ref.cp).max() < 1e-3
+
+
 @pytest.mark.parametrize("weights", ["noise", "uniform"])
 def test_v2_bias_is_removed(point, weights):
-    """The V2 bias from the fit's own noise model (the coefficients' variance): at 1e4
-    photons under 18 e- of read noise a point source's mean V2 over 400 integrations stays
-    at its noiseless value (mean pull over the 21 baselines, ~N(0, 0.22): measured 0.32),
-    where |V|^2 is biased high by many errors (measured 5.3); with uniform weights too,
-    whose bias comes from the same noise model."""
+    """The V2 bias from the fit's own noise model (the coefficients' covariance, to second
+    order in the noise of theta_E): at 1e4 photons under 18 e- of read noise a point
+    source's mean V2 over 400 integrations stays at its noiseless value (mean pull over
+    the 21 correlated baselines, measured -0.25 at seed 3, 0.02 and -0.05 at seeds 4 and
+    5), where |V|^2 is biased high by many errors (measured 5.3-5.6); with uniform
+    weights too, whose bias comes from the same noise model."""
     opts = ExtractOptions(method="fringe", fringe_weights=weights)
     v2_true = np.abs(extract_raw(point, PS, "F480M", options=opts).vis[0]) ** 2
     m = extract_raw(_noisy(point, 1e4, 400, seed=3, read_e=18.3), PS, "F480M",
@@ -170,7 +191,7 @@ def test_real_data_agrees_with_the_dft(shared_data):
     """Check 6 with the fringe fit, on program 1093 (F480M): HD 37093's closure phases are
     small, AB Dor minus HD 37093 shows AB Dor C, and that signal is the DFT's: the two
     methods' calibrated closure phases correlate, with a slope of about the hole-envelope
-    attenuation of a 325 mas companion (0.90 in F480M; measured 0.92, correlation 0.995)."""
+    attenuation of a 325 mas companion (0.90 in F480M; measured 0.95, correlation 0.994)."""
     from test_extract_real import CAL, SCI, _mean
 
     fit = [_mean(shared_data / p, method="fringe") for p in (CAL, SCI)]
@@ -185,11 +206,11 @@ def test_real_data_agrees_with_the_dft(shared_data):
 
 
 def test_fit_recovers_a_faint_companion_from_fringe_products(tmp_path):
-    """Through the pipeline with ``method = "fringe"`` and ``ami3 fit``'s scalar envelope
-    attenuation (``modelling.models.fov_attenuation``, FRINGEFIT): a dmag-5 companion at
-    250 mas comes back within 0.06 mag and 3 mas (measured 0.039 mag and 1.8 mas; the DFT:
-    0.002 mag and 0.6 mas). The residual bias is the per-baseline response that the
-    scalar model leaves out; brighter companions are better characterised with ``dft``."""
+    """Through the pipeline with ``method = "fringe"`` and ``ami3 fit``: a dmag-5
+    companion at 250 mas comes back within 0.03 mag and 1.5 mas (measured 0.013 mag and
+    1.0 mas; the DFT: 0.002 mag and 0.6 mas), because the products carry the fit's own
+    response (AMI3_RESPONSE) and the model uses it. With the scalar envelope attenuation
+    instead it was 0.050 mag too bright and 1.8 mas off."""
     from ami3.instrument.orientation import sep_pa_to_radec
     from ami3.modelling import FitOptions, fit_companion, load_fitdata
     from ami3.pipeline import build_pipeline
@@ -207,10 +228,93 @@ def test_fit_recovers_a_faint_companion_from_fringe_products(tmp_path):
     res = build_pipeline({"output_dir": str(tmp_path / "prod"), "steps": steps}).run_inputs(
         [sci], [cal], progress=False)
     assert not res.failed, res.failed
-    fit = fit_companion([load_fitdata(tmp_path / "prod" / "sci_caloi.fits")],
+    data = load_fitdata(tmp_path / "prod" / "sci_caloi.fits")
+    assert data.response is not None  # carried from extract through clip and calibrate
+    fit = fit_companion([data],
                         FitOptions(observables=frozenset({"cp"}), sep_range=(50, 500),
                                    residual_search=False))
     b = fit.best
     dra, ddec = sep_pa_to_radec(250.0, 250.0)
-    assert np.hypot(b.dra_mas - dra, b.ddec_mas - ddec) < 3.0
-    assert abs(float(np.ravel(b.dmag)[0]) - 5.0) < 0.06
+    assert np.hypot(b.dra_mas - dra, b.ddec_mas - ddec) < 1.5
+    assert abs(float(np.ravel(b.dmag)[0]) - 5.0) < 0.03
+
+
+def test_jitter_is_followed():
+    """Frames of the exact point-source image moved by up to 0.08 pixel: each frame's
+    centre comes back to 1e-3 pixel and its phases stay near zero (measured: centres to
+    1e-4 pixel, |phase| <= 0.075 deg, |CP| <= 0.052 deg). The envelope-gradient tilt terms
+    see only ~2/3 of a move; without ``FringeOperator.tilt_gain`` the centres were a third
+    short and the phases up to 3.5 deg off."""
+    geom = splodge_geometry((69, 69), PS, "F480M")
+    offsets = np.array([(0.0, 0.0), (0.05, -0.04), (-0.05, 0.04), (0.08, 0.06)])
+    frames = []
+    for c in offsets:
+        b = fringes.shifted_basis(geom, tuple(c))
+        frames.append(1e6 * (b[0] + b[fringes.COS].sum(axis=0)))
+    m = extract_raw(np.array(frames), PS, "F480M", options=FRINGE)
+    assert np.allclose(m.centres, offsets, atol=1e-3), m.centres
+    assert np.abs(np.angle(m.vis, deg=True)).max() < 0.1
+    assert np.abs(m.cp).max() < 0.1
+
+
+def test_response_maps_are_exact():
+    """The maps the products carry are the fit's exact response: at integer offsets they
+    equal the operator applied to the moved point-source image (to 1e-12), and on axis
+    rho = gain = 1."""
+    import torch
+
+    from ami3.core.windows import centred_windows
+
+    geom = splodge_geometry((69, 69), PS, "F480M")
+    c = (0.23, -0.31)
+    b = fringes.shifted_basis(geom, c)
+    on_axis = b[0] + b[fringes.COS].sum(axis=0)
+    op = fringes.fringe_operator(geom, c, on_axis[None] * 1e6, weighted=False)
+    window = centred_windows((69, 69), torch.tensor([c], dtype=torch.float64), "supergauss",
+                             24.0)[0].numpy()
+    maps = fringes.response_maps(geom, op, window)
+    o = fringes.RESPONSE_REACH
+    assert np.allclose(maps.rho[:, o, o], 1.0) and maps.gain[o, o] == pytest.approx(1.0)
+    th0 = op.operator @ on_axis.ravel()
+    z0 = th0[fringes.COS] + 1j * th0[fringes.SIN]
+    for d in ((3, -2), (-5, 4), (16, 16)):
+        moved = fringes.shifted_basis(geom, (c[0] + d[0], c[1] + d[1]))
+        th = op.operator @ (moved[0] + moved[fringes.COS].sum(axis=0)).ravel()
+        ramp = np.exp(2j * np.pi * (geom.freq[:, 0] * d[0] + geom.freq[:, 1] * d[1]))
+        rho = (th[fringes.COS] + 1j * th[fringes.SIN]) / z0 * ramp
+        assert np.abs(rho - maps.rho[:, o + d[1], o + d[0]]).max() < 1e-12
+        assert th[0] / th0[0] == pytest.approx(maps.gain[o + d[1], o + d[0]], abs=1e-12)
+
+
+@pytest.mark.parametrize("sep,dmag,pa,roll", BINARIES + [(350.0, 5.0, 60.0, 40.0)])
+def test_binary_cp_matches_the_products_response(tmp_path, sep, dmag, pa, roll):
+    """Check 2 for the fringe fit, against the analytic binary seen through the product's
+    own response (``ami3.modelling``'s SceneModel with the AMI3_RESPONSE maps): target CP
+    minus the point source's within max(0.02 deg, 3 % of |CP|) (measured <= 0.6 of the
+    tolerance, 0.07-0.33 % of the largest |CP|). Against the bare analytic model the fit
+    misses by 1.4-10 % of the largest |CP|: its companions are attenuated by the hole
+    envelope and leak into neighbouring baselines, which the maps record."""
+    from dataclasses import replace
+
+    from ami3.instrument.orientation import sep_pa_to_radec
+    from ami3.modelling.data import fitdata_from_oifits
+    from ami3.modelling.models import SceneModel
+    from ami3.steps.extract import ExtractStep
+
+    common = dict(nints=2, noiseless=True, photons=1e7, roll_deg=roll, offset_px=(0.2, 0.1))
+    point = extract_raw(_sim(tmp_path, "p", **common)[2], PS, "F480M", options=FRINGE)
+    _, exp, _ = _sim(tmp_path, "b", scene="binary", sep_mas=sep, pa_deg=pa, dmag=dmag,
+                     **common)
+    step = ExtractStep(method="fringe", save_results=False, save_oi=False)
+    step.run(exp)
+    cp = step.mean.cp - np.rad2deg(np.angle(point.bispectrum.mean(axis=0)))
+    ones = {k: np.ones_like(getattr(step.mean, k)) for k in
+            ("vis_amp_err", "vis_phi_err", "v2_err", "t3amp_err", "cp_err", "ca_err")}
+    noiseless = replace(step.mean, cp_cov=np.eye(35), **ones)  # errors of 0 are unusable
+    model = SceneModel(fitdata_from_oifits(noiseless.to_oifits()))
+    assert model.response is not None and not model.smear
+    dra, ddec = sep_pa_to_radec(sep, pa)
+    expected = np.rad2deg(model.binary(dra, ddec, 10 ** (-0.4 * dmag))[1])
+    tol = np.maximum(0.02, 0.03 * np.abs(expected))
+    assert np.abs(expected).max() > 0.5
+    assert np.all(np.abs(cp - expected) <= tol), (np.abs(cp - expected) / tol).max()

@@ -28,7 +28,7 @@ of the pixels their window keeps and the photons of those it rejects).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -124,18 +124,27 @@ def shifted_basis(geom: SplodgeGeometry, centre: tuple[float, float], *,
     """Fit basis (45, ny, nx) for a PSF centred at ``centre`` (cx, cy), pixels from the
     cut's centre: the 43 images of :func:`centred_basis` moved there by a Fourier shift
     and cut to the image, then the two envelope gradients dE(x - c)/dcx, dE(x - c)/dcy
-    (per pixel of shift): a source at c + delta has tilt coefficients delta theta_E."""
+    (per pixel of shift), which take up each integration's jitter."""
     return _shifted_basis(_key(geom), int(n_wavelengths),
-                          round(float(centre[0]), 6), round(float(centre[1]), 6))
+                          round(float(centre[0]), 6), round(float(centre[1]), 6))[:N_PARAMS]
 
 
-def _shift_matrices(n_big: int, n_out: int, shift: float) -> tuple[np.ndarray, np.ndarray]:
+def psf_gradient(geom: SplodgeGeometry, centre: tuple[float, float], *,
+                 n_wavelengths: int = MODEL_WAVELENGTHS) -> np.ndarray:
+    """Gradients (2, ny, nx) dI(x - c)/dcx, dI(x - c)/dcy of the point-source image
+    I = E + sum C_b at ``centre``: the image change of a point source moved by a pixel."""
+    return _shifted_basis(_key(geom), int(n_wavelengths),
+                          round(float(centre[0]), 6), round(float(centre[1]), 6))[N_PARAMS:]
+
+
+def _shift_matrices(n_big: int, n_out: int, shift: float, start: int = PAD
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Band-limited (periodic, odd ``n_big``) sub-pixel shift of a 1-D signal by ``shift``
-    samples, kept on the ``n_out`` samples from index PAD: (n_out, n_big) matrices for the
-    shifted signal and for its derivative with respect to the shift."""
+    samples, kept on the ``n_out`` samples from index ``start``: (n_out, n_big) matrices
+    for the shifted signal and for its derivative with respect to the shift."""
     k = np.fft.fftfreq(n_big)
     f = np.exp(-2j * np.pi * np.outer(k, np.arange(n_big)))  # forward DFT
-    inv = np.exp(2j * np.pi * np.outer(np.arange(PAD, PAD + n_out), k)) / n_big
+    inv = np.exp(2j * np.pi * np.outer(np.arange(start, start + n_out), k)) / n_big
     ramp = np.exp(-2j * np.pi * k * shift)
     return ((inv * ramp) @ f).real, ((inv * (-2j * np.pi * k * ramp)) @ f).real
 
@@ -148,8 +157,10 @@ def _shifted_basis(key, n_wavelengths, cx, cy) -> np.ndarray:
     ay, dy = _shift_matrices(nby, ny, cy - (nby - ny - 2 * PAD) / 2)
     ax, dx = _shift_matrices(nbx, nx, cx - (nbx - nx - 2 * PAD) / 2)
     moved = ay @ big @ ax.T
-    grad = np.stack([ay @ big[0] @ dx.T, dy @ big[0] @ ax.T])  # d/dc of E(x - c)
-    out = np.concatenate([moved, grad])
+    psf = big[0] + big[COS].sum(axis=0)
+    grad = [ay @ m @ dx.T for m in (big[0], psf)] + [dy @ m @ ax.T for m in (big[0], psf)]
+    # the basis (envelope gradients: d/dc of E(x - c)), then the point source's gradients
+    out = np.concatenate([moved, np.stack([grad[0], grad[2], grad[1], grad[3]])])
     out.setflags(write=False)
     return out
 
@@ -183,23 +194,31 @@ def fit_noise(images: np.ndarray, basis: np.ndarray) -> tuple[NoiseModel, np.nda
     """Noise model from the residuals of an unweighted fit of ``images`` (n, ny, nx).
 
     Returns the NoiseModel and the mean fitted image (ny, nx). The residual variance of
-    each pixel over the images (scaled for the fitted parameters) is regressed on the
-    mean fitted image: var = a model + b, a, b >= 0.
+    each pixel over the images (about its mean residual for n >= 2, so that a fixed model
+    mismatch is not taken for noise) is regressed on its exact expectation under
+    var = a model + b, a, b >= 0: with H = J^T P the fit's hat matrix, a residual's
+    variance is sum_j (I - H)_ij^2 var_j = var_i (1 - 2 H_ii) + j_i^T (P diag(var) P^T) j_i
+    (the bright pixels' high leverage would otherwise bias ``a`` low by 10-25 %).
     """
     n = images.shape[0]
     j = basis.reshape(len(basis), -1)
     x = images.reshape(n, -1)
-    theta = x @ projection(basis).T
-    fit = theta @ j
+    p = projection(basis)
+    fit = (x @ p.T) @ j
     resid = x - fit
-    dof = max(1.0 - len(basis) / j.shape[1], 0.5)
-    var = (resid**2).mean(axis=0) / dof
+    var = resid.var(axis=0, ddof=1) if n >= 2 else resid[0] ** 2
     model = fit.mean(axis=0)
-    design = np.stack([np.clip(model, 0.0, None), np.ones_like(model)], axis=1)
+    lev = np.einsum("ki,ki->i", j, p)
+
+    def expected(v: np.ndarray) -> np.ndarray:  # E[resid^2] (npix,) for pixel variance v
+        return v * (1.0 - 2.0 * lev) + np.sum(((p * v) @ p.T @ j) * j, axis=0)
+
+    design = np.stack([expected(np.clip(model, 0.0, None)), expected(np.ones_like(model))],
+                      axis=1)
     coef, *_ = np.linalg.lstsq(design, var, rcond=None)
     a, b = float(coef[0]), float(coef[1])
     if a < 0:
-        a, b = 0.0, float(var.mean())
+        a, b = 0.0, float(np.dot(design[:, 1], var) / np.dot(design[:, 1], design[:, 1]))
     if b < 0:
         a, b = float(np.dot(design[:, 0], var) / np.dot(design[:, 0], design[:, 0])), 0.0
     return NoiseModel(a, b), model.reshape(images.shape[1:])
@@ -229,22 +248,90 @@ class FringeOperator:
     cov: np.ndarray
     noise: NoiseModel | None
     read_ratio: float | None
+    #: (2, 2): a point source moved by delta (pixels) gets tilt coefficients
+    #: theta_E (tilt_gain @ delta); the envelope gradients see only part of the move
+    tilt_gain: np.ndarray = field(default_factory=lambda: np.eye(2))
 
 
 def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
                     sample: np.ndarray, *, weighted: bool = True) -> FringeOperator:
     """The exposure's fit operator, noise-weighted from a ``sample`` (n, ny, nx) of its
-    (NaN-free) integrations, or unweighted (its noise model still gives ``cov``)."""
+    (NaN-free) integrations, or unweighted (its noise model still gives ``cov``): always
+    for a single image, whose residuals cannot tell noise from a scene's departure from a
+    point source."""
     basis = shifted_basis(geom, centre)
+    move = psf_gradient(geom, centre).reshape(2, -1).T  # (npix, 2)
     noise, model = fit_noise(sample, basis)
     peak = float(np.max(model))
     if peak <= 0 or noise.variance(np.full(1, peak))[0] < (NOISELESS * peak) ** 2:
         p = projection(basis)
-        return FringeOperator(tuple(centre), p, np.zeros((len(p), len(p))), None, None)
+        return FringeOperator(tuple(centre), p, np.zeros((len(p), len(p))), None, None,
+                              p[TILT] @ move)
     var = noise.variance(model)
+    weighted = weighted and sample.shape[0] >= 2  # one image: noise and model mismatch mix
     p = projection(basis, var if weighted else None)
     ratio = None
     if weighted:
         flux = model.sum() / (basis[0] + basis[COS].sum(axis=0)).sum()
         ratio = noise.b / (noise.a * flux) if noise.a > 0 else float("inf")
-    return FringeOperator(tuple(centre), p, (p * var.ravel()) @ p.T, noise, ratio)
+    return FringeOperator(tuple(centre), p, (p * var.ravel()) @ p.T, noise, ratio,
+                          p[TILT] @ move)
+
+
+#: Largest offset (pixels, each axis) of a source from the basis centre in the maps of
+#: :func:`response_maps`: about 1 arcsec, where the hole envelope has fallen to ~0.4.
+RESPONSE_REACH = 16
+
+
+@dataclass(frozen=True)
+class ResponseMaps:
+    """The fit's response to a unit point source at detector offsets d from the basis
+    centre, on the grid ``offsets`` (n,) pixels of both axes (rows: dy, columns: dx).
+
+    rho : (21, n, n) complex, fringe coefficient over its value at d = 0 with the phase
+    of the source's position, exp(-2 pi i k_b . d), taken out (what is left is the fit's
+    envelope weighting, band smearing and cross-talk: smooth in d); gain : (n, n),
+    envelope coefficient over its value at 0; centring_gain (n, n) and moment (2, n, n)
+    pixels: the centring window's flux and first moment about the basis centre of the
+    same source, over the on-axis windowed flux (what places the basis centre on a
+    scene: its windowed photocentre).
+    """
+
+    offsets: np.ndarray
+    rho: np.ndarray
+    gain: np.ndarray
+    centring_gain: np.ndarray
+    moment: np.ndarray
+
+
+def response_maps(geom: SplodgeGeometry, op: FringeOperator, window: np.ndarray, *,
+                  reach: int = RESPONSE_REACH,
+                  n_wavelengths: int = MODEL_WAVELENGTHS) -> ResponseMaps:
+    """Response of the fit ``op`` to a unit point source at integer-pixel offsets
+    |d| <= ``reach`` from its basis centre (exact: the fit is linear, theta = P PSF(. - d)),
+    and of the centring ``window`` (ny, nx), centred there, to the same source. Costs
+    ~50 FFTs of the padded grid."""
+    big = _centred_basis(*_key(geom), int(n_wavelengths))
+    (ny, nx), (nby, nbx) = geom.shape, big.shape[1:]
+    cx, cy = op.centre
+    ay, _ = _shift_matrices(nby, nby, cy - (nby - ny - 2 * PAD) / 2, start=0)
+    ax, _ = _shift_matrices(nbx, nbx, cx - (nbx - nx - 2 * PAD) / 2, start=0)
+    psf_ft = np.fft.rfft2(ay @ (big[0] + big[COS].sum(axis=0)) @ ax.T)
+    x = np.arange(nx) - (nx - 1) / 2.0 - cx
+    y = np.arange(ny) - (ny - 1) / 2.0 - cy
+    kernels = np.concatenate([op.operator[:1 + 2 * N_BASELINES].reshape(-1, ny, nx),
+                              np.stack([window, window * x[None, :], window * y[:, None]])])
+    # sum_x k(x) PSF(x - d) over the cut, which sits at [PAD, PAD + n) of the padded grid
+    # holding the PSF at the basis centre: a cross-correlation, by FFT (no wrap: reach < PAD)
+    pad = np.zeros((len(kernels), nby, nbx))
+    pad[:, PAD:PAD + ny, PAD:PAD + nx] = kernels
+    corr = np.fft.irfft2(np.conj(np.fft.rfft2(pad)) * psf_ft, s=(nby, nbx))
+    d = np.arange(-reach, reach + 1)
+    r = corr[:, (-d) % nby][:, :, (-d) % nbx]  # r[k, i, j]: source at (dx, dy) = (d[j], d[i])
+    z = r[1:1 + N_BASELINES] + 1j * r[1 + N_BASELINES:1 + 2 * N_BASELINES]
+    ramp = np.exp(2j * np.pi * (geom.freq[:, 0, None, None] * d[None, None, :]
+                                + geom.freq[:, 1, None, None] * d[None, :, None]))
+    o = reach
+    w = r[1 + 2 * N_BASELINES:]
+    return ResponseMaps(d.astype(float), z / z[:, o, o][:, None, None] * ramp,
+                        r[0] / r[0, o, o], w[0] / w[0, o, o], w[1:] / w[0, o, o])

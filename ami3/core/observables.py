@@ -22,14 +22,22 @@ import logging
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import numpy as np
 import torch
 
 from ami3.core.averaging import closure_amplitudes
 from ami3.core.cubes import chunks
-from ami3.core.fringes import COS, NOISE_SAMPLE, SIN, TILT, fringe_operator
+from ami3.core.fringes import (
+    COS,
+    NOISE_SAMPLE,
+    SIN,
+    TILT,
+    ResponseMaps,
+    fringe_operator,
+    response_maps,
+)
 from ami3.core.splodges import (
     GRID_METHODS,
     METHODS,
@@ -307,6 +315,8 @@ class RawMeasurement:
     usable : (nints,) bool; plan : the ExtractionPlan used
     read_ratio : ``fringe`` method with noise weights: the weights' read-noise term
         (``ami3.core.fringes.FringeOperator``), else None
+    response : ``fringe`` method: the fit's response to off-centre sources
+        (``ami3.core.fringes.ResponseMaps``), else None
     """
 
     vis: np.ndarray
@@ -321,6 +331,7 @@ class RawMeasurement:
     usable: np.ndarray
     plan: ExtractionPlan
     read_ratio: float | None = None
+    response: ResponseMaps | None = None
 
 
 def observables_from_chunk(raw: ChunkResult, plan: ExtractionPlan):
@@ -341,20 +352,28 @@ def _bispectra(vis: torch.Tensor) -> torch.Tensor:
 
 
 def fringe_observables(theta: torch.Tensor, centre: tuple[float, float], cov: np.ndarray,
-                       plan: ExtractionPlan):
+                       plan: ExtractionPlan, tilt_gain: np.ndarray | None = None):
     """(vis, v2, v2_bias, bispectrum, dc, centres) of fringe-fit coefficients (B, 45).
 
     V = (theta_C + i theta_S) / theta_E, its phase moved from the basis ``centre`` to each
-    integration's centre (the tilt coefficients); the V2 bias is the coefficients' noise
-    variance ``cov`` (45, 45) over theta_E^2.
+    integration's centre, delta = tilt_gain^-1 theta_tilt / theta_E (``ami3.core.fringes.
+    FringeOperator.tilt_gain``; a phase factor, so |V| gains no noise); the V2 bias follows from the
+    coefficients' noise covariance ``cov`` (45, 45) to second order in the noise of
+    Z = theta_C + i theta_S and E = theta_E: (var Z + 3 |V|^2 var E - 4 Re(V* cov(Z, E)))
+    / E^2.
     """
     dc = theta[:, 0]
-    shift = theta[:, TILT] / dc[:, None]
+    gain = np.eye(2) if tilt_gain is None else tilt_gain
+    unmix = torch.as_tensor(np.linalg.inv(gain).T, dtype=theta.dtype, device=theta.device)
+    shift = (theta[:, TILT] / dc[:, None]) @ unmix
     vis = _reference(torch.complex(theta[:, COS], theta[:, SIN]) / dc[:, None],
                      plan.geom.freq, shift)
     d = np.diag(cov)
-    var = torch.as_tensor(d[COS] + d[SIN], dtype=theta.dtype, device=theta.device)
-    bias = var[None, :] / dc[:, None] ** 2
+    as_t = partial(torch.as_tensor, device=theta.device)
+    var_z = as_t(d[COS] + d[SIN], dtype=theta.dtype)
+    cov_ze = as_t(cov[COS, 0] + 1j * cov[SIN, 0], dtype=vis.dtype)
+    bias = (var_z[None, :] + 3.0 * vis.abs() ** 2 * float(cov[0, 0])
+            - 4.0 * (vis.conj() * cov_ze[None, :]).real) / dc[:, None] ** 2
     c = shift + torch.as_tensor(centre, dtype=theta.dtype, device=theta.device)[None]
     return vis, vis.abs() ** 2 - bias, bias.mean(dim=1), _bispectra(vis), dc, c
 
@@ -399,25 +418,32 @@ def _spread(c: np.ndarray) -> float:
 
 def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
     """As :func:`_run_chunks` for the ``fringe`` method: one fit operator for the exposure,
-    noise-weighted from its first chunk (``ami3.core.fringes``)."""
+    noise-weighted from its first NOISE_SAMPLE integrations, those without missing pixels
+    where any are complete (whatever ``chunk``; ``ami3.core.fringes``)."""
     out = {k: [] for k in ("vis", "v2", "bias", "bis", "dc", "c", "bad")}
-    op = None
+    sample, bad = _clean(images[:NOISE_SAMPLE], "cpu", torch.float64)
+    sample = sample.numpy()
+    op = fringe_operator(plan.geom, window_centre, sample[bad == 0] if np.any(bad == 0)
+                         else sample, weighted=weighted)
+    if op.noise is not None:
+        log.debug("fringe fit noise: var = %.4g model + %.4g", op.noise.a, op.noise.b)
+    proj = torch.as_tensor(op.operator.T, dtype=dtype, device=device)
     for sl in chunks(np.shape(images)[0], chunk):
         img, bad = _clean(images[sl], device, torch.float64)
-        if op is None:  # noise weights from (up to) the first NOISE_SAMPLE integrations
-            op = fringe_operator(plan.geom, window_centre, img[:NOISE_SAMPLE].cpu().numpy(),
-                                 weighted=weighted)
-            if op.noise is not None:
-                log.debug("fringe fit noise: var = %.4g model + %.4g", op.noise.a, op.noise.b)
-            proj = torch.as_tensor(op.operator.T, dtype=dtype, device=device)
         theta = img.to(dtype).reshape(img.shape[0], -1) @ proj
-        vis, v2, bias, bis, dc, c = fringe_observables(theta, op.centre, op.cov, plan)
+        vis, v2, bias, bis, dc, c = fringe_observables(theta, op.centre, op.cov, plan,
+                                                       op.tilt_gain)
         out["bad"].append(bad)
         for key, val in (("vis", vis), ("v2", v2), ("bias", bias), ("bis", bis),
                          ("dc", dc), ("c", c)):
             out[key].append(val.detach().cpu().numpy())
     cat = {k: np.concatenate(v, axis=0) for k, v in out.items()}
+    o = plan.options
+    centre = torch.as_tensor([op.centre], dtype=torch.float64)
+    window = centred_windows(plan.geom.shape, centre, o.window, o.window_radius,
+                             o.window_order)[0].numpy()
     cat["read_ratio"] = op.read_ratio
+    cat["response"] = response_maps(plan.geom, op, window)
     return cat
 
 
@@ -516,7 +542,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
                           bispectrum=bis, cp=np.rad2deg(np.angle(bis)), ca=ca,
                           flux=cat["dc"].astype(float), centres=cat["c"].astype(float),
                           badfrac=cat["bad"].astype(float), usable=usable, plan=plan,
-                          read_ratio=cat.get("read_ratio"))
+                          read_ratio=cat.get("read_ratio"), response=cat.get("response"))
 
 
 @dataclass(frozen=True)

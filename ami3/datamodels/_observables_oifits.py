@@ -123,7 +123,22 @@ def raw_to_oifits(raw) -> OIFits:
     oi.extra["AMI3_FRAMES"] = make_extra_table(
         "AMI3_FRAMES", cols, units={k: v for k, v in _FRAME_UNITS.items() if k in cols},
         comment="ami3 per-integration metrics of the extract step")
+    _put_response(oi, raw.response)
     return oi
+
+
+def _put_response(oi: OIFits, response) -> None:
+    if response is not None:
+        from ami3.datamodels.observables import RESPONSE_EXTNAME
+
+        oi.extra[RESPONSE_EXTNAME] = response
+
+
+def _get_response(oi: OIFits):
+    from ami3.datamodels.observables import RESPONSE_EXTNAME
+
+    tab = oi.extra.get(RESPONSE_EXTNAME)
+    return None if tab is None else Table(tab, copy=True)
 
 
 def _first(tables: list[Table], what: str, filename) -> Table:
@@ -179,7 +194,8 @@ def raw_from_oifits(cls, oi: OIFits):
                cp=_col(t3_t, "T3PHI", 35), ca=_col(q4_t, "Q4AMP", 35), frames=frames,
                u=np.asarray(vis_t["UCOORD"][:21], dtype=float),
                v=np.asarray(vis_t["VCOORD"][:21], dtype=float), wavelength=wl, bandwidth=bw,
-               info=_info_from(oi), header=oi.primary.copy(), filename=oi.filename or "")
+               info=_info_from(oi), header=oi.primary.copy(), filename=oi.filename or "",
+               response=_get_response(oi))
 
 
 def mean_to_oifits(mean) -> OIFits:
@@ -199,6 +215,7 @@ def mean_to_oifits(mean) -> OIFits:
     oi.q4.append(make_q4_table(mean.ca, mean.ca_err, uv_m=uv_q4, sta_index=s_q4, ctx=ctx))
     if has_corr:
         oi.corr.append(make_corr_table(CORRNAME, cov))
+    _put_response(oi, mean.response)
     return oi
 
 
@@ -228,4 +245,4 @@ def mean_from_oifits(cls, oi: OIFits):
                u=np.asarray(vis_t["UCOORD"], dtype=float),
                v=np.asarray(vis_t["VCOORD"], dtype=float),
                wavelength=wl, bandwidth=bw, info=_info_from(oi), header=oi.primary.copy(),
-               filename=oi.filename or "")
+               filename=oi.filename or "", response=_get_response(oi))

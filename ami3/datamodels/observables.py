@@ -38,6 +38,9 @@ from ami3.instrument.mask import baseline_pairs, closure_quads, closure_triangle
 FRAME_COLUMNS = ("INT", "MJD", "FLUX", "FRINGE_POWER", "DX", "DY", "BADFRAC", "USABLE")
 #: EXTNAME of the per-integration metrics table in a rawoi file.
 FRAMES_EXTNAME = "AMI3_FRAMES"
+#: EXTNAME of the extraction's response to off-centre sources (ami3's fringe fit), carried
+#: from rawoi to oi and caloi (``ami3.modelling.response.ProductResponse`` reads it).
+RESPONSE_EXTNAME = "AMI3_RESPONSE"
 
 
 @dataclass
@@ -93,6 +96,8 @@ class RawObservables:
     info : ObservationInfo
     header : fits.Header, the primary header (provenance, AMI3* window/method cards)
     filename : the original input file name (used for naming products)
+    response : astropy Table (EXTNAME ``RESPONSE_EXTNAME``) or None: how the extraction
+        sees a source away from the PSF centre, when it is not a windowed transform
     """
 
     vis: np.ndarray
@@ -109,6 +114,7 @@ class RawObservables:
     info: ObservationInfo = field(default_factory=ObservationInfo)
     header: fits.Header = field(default_factory=fits.Header)
     filename: str = ""
+    response: Table | None = None
 
     @property
     def nints(self) -> int:
@@ -165,7 +171,7 @@ class MeanObservables:
     ca, ca_err : (nquad,) closure amplitudes and errors
     n_frames : integrations used; keep : (nints,) bool mask of those used
     u, v : (nbl,) m on the sky; wavelength, bandwidth : m
-    info, header, filename : as in RawObservables
+    info, header, filename, response : as in RawObservables
     """
 
     vis_amp: np.ndarray
@@ -190,6 +196,7 @@ class MeanObservables:
     info: ObservationInfo = field(default_factory=ObservationInfo)
     header: fits.Header = field(default_factory=fits.Header)
     filename: str = ""
+    response: Table | None = None
 
     _MEAN_FIELDS = ("vis_amp", "vis_amp_err", "vis_phi", "vis_phi_err", "v2", "v2_err",
                     "t3amp", "t3amp_err", "cp", "cp_err", "cp_cov", "ca", "ca_err")
@@ -209,7 +216,8 @@ class MeanObservables:
         return cls(**values, n_frames=int(means.n_used), u=np.asarray(raw.u).copy(),
                    v=np.asarray(raw.v).copy(), wavelength=raw.wavelength,
                    bandwidth=raw.bandwidth, keep=np.asarray(means.keep).copy(),
-                   info=raw.info, header=header, filename=raw.filename)
+                   info=raw.info, header=header, filename=raw.filename,
+                   response=raw.response)
 
     @property
     def cp_corr(self) -> np.ndarray:
@@ -236,3 +244,36 @@ class MeanObservables:
 
         write_oifits(self.to_oifits(), path, overwrite=overwrite)
         return Path(path)
+
+
+def response_table(offsets: np.ndarray, rho: np.ndarray, gain: np.ndarray,
+                   centring_gain: np.ndarray, moment: np.ndarray, cd_mas: np.ndarray,
+                   u: np.ndarray, v: np.ndarray) -> Table:
+    """The ``RESPONSE_EXTNAME`` table of an extraction's response to a unit point source
+    at detector offsets (DX, DY) pixels from the PSF centre it fitted.
+
+    offsets : (n,) pixels of both axes; rho : (nbl, n, n) complex, per baseline (the
+    order of ``u``, ``v``: (nbl,) m on the sky) and over its value on axis, with the
+    source's own phase exp(-2 pi i (u dRA + v dDec) / lambda) taken out; gain (n, n):
+    flux over its value on axis; centring_gain (n, n), moment (2, n, n) pixels: the
+    centring window's flux and first moment of the source over the on-axis windowed flux;
+    cd_mas : (2, 2) mas/pixel, (dRA cos Dec, dDec) = cd_mas (dx, dy). Rows run over dy,
+    then dx; values are float32.
+    """
+    dy, dx = np.meshgrid(offsets, offsets, indexing="ij")
+    nbl = rho.shape[0]
+    flat = rho.reshape(nbl, -1).T
+    t = Table({"DX": dx.ravel().astype(np.float32), "DY": dy.ravel().astype(np.float32),
+               "RHO_RE": flat.real.astype(np.float32), "RHO_IM": flat.imag.astype(np.float32),
+               "GAIN": gain.ravel().astype(np.float32),
+               "CGAIN": centring_gain.ravel().astype(np.float32),
+               "MOMENT": moment.reshape(2, -1).T.astype(np.float32)})
+    t.meta["EXTNAME"] = RESPONSE_EXTNAME
+    for (i, j), value in np.ndenumerate(np.asarray(cd_mas, dtype=float)):
+        t.meta[f"CD{i + 1}_{j + 1}"] = float(value)
+    for b in range(nbl):
+        t.meta[f"RU{b + 1:02d}"] = float(u[b])
+        t.meta[f"RV{b + 1:02d}"] = float(v[b])
+    t.meta["COMMENT"] = ["ami3 extraction response to off-centre point sources "
+                         "(DX, DY pixels; CDi_j mas/pixel; RUnn, RVnn m)"]
+    return t

@@ -98,6 +98,8 @@ class FitData:
     lca_err: np.ndarray = field(default_factory=lambda: np.zeros(0))
     ca_sta: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), dtype=int))
     ca_group: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    #: the extraction's own response maps when its product has them (ami3's fringe fit)
+    response: Any = None
 
     @property
     def nv2(self) -> int:
@@ -148,7 +150,8 @@ class FitData:
         cp = np.arange(self.ncp) if cp is None else cp
         kw: dict[str, Any] = {"name": self.name, "corr": self.corr, "window": self.window,
                               "filter_name": self.filter_name,
-                              "band_smeared": self.band_smeared, "nframes": self.nframes}
+                              "band_smeared": self.band_smeared, "nframes": self.nframes,
+                              "response": self.response}
         for key in ("v2_u", "v2_v", "v2_wave", "v2_band", "v2", "v2_err"):
             kw[key] = getattr(self, key)[v2]
         for key in ("cp_u1", "cp_v1", "cp_u2", "cp_v2", "cp_wave", "cp_band", "cp",
@@ -351,6 +354,11 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
     filt = str(header.get("FILTER", "")).strip() if header is not None else ""
     smeared = bool(header.get(SMEAR_KEY, True)) if header is not None else True
     nframes = header.get(NFRAMES_KEY) if header is not None else None
+    from ami3.datamodels.observables import RESPONSE_EXTNAME
+    from ami3.modelling.response import ProductResponse  # imports this module
+
+    table = getattr(oif, "extra", {}).get(RESPONSE_EXTNAME) if fov is not False else None
+    response = ProductResponse.from_table(table) if table is not None else None
     return FitData(
         name=name, v2_u=v2["u"], v2_v=v2["v"], v2_wave=v2["wave"], v2_band=v2["band"],
         v2=v2["v2"], v2_err=v2["err"], cp_u1=t3["u1"], cp_v1=t3["v1"], cp_u2=t3["u2"],
@@ -359,7 +367,7 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
         v2_corrindx=v2["ci"].astype(int) if corr is not None else None,
         cp_corrindx=t3["ci"].astype(int) if corr is not None else None,
         corr=corr, window=window, filter_name=filt, band_smeared=smeared,
-        nframes=int(nframes) if nframes else None, **ca,
+        nframes=int(nframes) if nframes else None, response=response, **ca,
     )
 
 

@@ -9,7 +9,8 @@ where the band average is exact for a top-hat band in wavenumber of width
 EFF_BAND / EFF_WAVE^2: E = exp(-2 pi i sigma0 p) sinc(dsigma p) with p = u dRA + v dDec.
 An image-plane window of the extraction (``FovWindow``) multiplies each companion term
 by its response (``SceneModel.scene``: per baseline, window on the photocentre, for
-exact-frequency products; a scalar ``fov_attenuation`` otherwise).
+exact-frequency products; the product's own maps where it carries them, as ami3's fringe
+fit does (``response.ProductResponse``); a scalar ``fov_attenuation`` otherwise).
 Observables are formed from the band-averaged complex visibility: V2 = |V|^2 and
 CP = arg(V1 V2 V3) for the legs (u1, v1), (u2, v2), (-(u1 + u2), -(v1 + v2)).
 """
@@ -140,7 +141,12 @@ class SceneModel:
         self.wave0 = float(np.median(w)) if w.size else 1e-6
         #: exact per-baseline window response (exact-frequency extractions in one channel)
         self.response: WindowResponse | None = None
-        if not data.band_smeared and self.u.size and np.ptp(self.wave) == 0:
+        single = bool(self.u.size) and np.ptp(self.wave) == 0
+        if single and data.response is not None:
+            # the extraction's own maps (ami3's fringe fit): its band smearing is in them
+            self.response = data.response.for_points(self.u, self.v)
+            self.smear = self.smear and self.response is None
+        if self.response is None and not data.band_smeared and single:
             self.response = window_response(data.window, self.u, self.v, self.wave0,
                                             float(np.median(self.band)))
 

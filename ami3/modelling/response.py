@@ -1,4 +1,10 @@
-"""Per-baseline response of a windowed exact-frequency extraction to off-axis sources.
+"""Per-baseline response of an extraction to off-axis sources.
+
+Two kinds: the maps of a windowed exact-frequency extraction, derived here from first
+principles (below), and the maps a product carries of its own extraction
+(``ProductResponse``: ami3's fringe fit writes the exact response of its linear fit,
+in detector pixels, as the AMI3_RESPONSE table; read as data, like any other table).
+Both give the same ``WindowResponse`` interface to ``SceneModel``.
 
 An extraction that multiplies the image by a window w centred at c (the PSF centre it
 measured, i.e. the windowed photocentre of the scene) and takes the transform at the
@@ -28,7 +34,7 @@ geometry by FFT convolution on a sky grid and interpolated bilinearly.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -54,6 +60,9 @@ class WindowResponse:
     rho: np.ndarray
     gain: np.ndarray
     moment: np.ndarray
+    #: windowed flux (n, n) that weights the centring when it is not ``gain`` (a fringe
+    #: fit: its window places the fit, the fit gives the flux)
+    centring_gain: np.ndarray | None = None
 
     def _weights(self, dra: np.ndarray, ddec: np.ndarray):
         a, h = self.axis, self.axis[1] - self.axis[0]
@@ -83,6 +92,79 @@ class WindowResponse:
     def first_moment(self, dra: np.ndarray, ddec: np.ndarray) -> np.ndarray:
         """Windowed first moment (..., 2) mas of unit sources at offsets (...)."""
         return self._interp(self.moment, dra, ddec)
+
+    def centring_flux(self, dra: np.ndarray, ddec: np.ndarray) -> np.ndarray:
+        """Windowed flux (...) that weights the centring, at offsets (...) mas."""
+        maps = self.gain if self.centring_gain is None else self.centring_gain
+        return self._interp(maps[None], dra, ddec)[..., 0]
+
+
+@dataclass(frozen=True)
+class DetectorResponse(WindowResponse):
+    """A ``WindowResponse`` whose maps sit on a detector-pixel grid (``axis`` pixels, rows
+    dy, columns dx), evaluated at sky offsets through ``to_pixels`` (2, 2) pixels/mas;
+    ``moment`` is in sky mas."""
+
+    to_pixels: np.ndarray = field(default_factory=lambda: np.eye(2))
+
+    def _weights(self, dra: np.ndarray, ddec: np.ndarray):
+        m = self.to_pixels
+        dra, ddec = np.asarray(dra, float), np.asarray(ddec, float)
+        return super()._weights(m[0, 0] * dra + m[0, 1] * ddec, m[1, 0] * dra + m[1, 1] * ddec)
+
+
+@dataclass(frozen=True)
+class ProductResponse:
+    """An extraction's own response maps, read from its product (the ``AMI3_RESPONSE``
+    table ami3's fringe fit writes, ``ami3.datamodels.observables.response_table``).
+
+    offsets : (n,) pixels; rho : (nbl, n, n) complex; gain, centring_gain : (n, n);
+    moment : (2, n, n) pixels; cd : (2, 2) mas/pixel; u, v : (nbl,) m of the baselines.
+    """
+
+    offsets: np.ndarray
+    rho: np.ndarray
+    gain: np.ndarray
+    centring_gain: np.ndarray
+    moment: np.ndarray
+    cd: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+
+    @classmethod
+    def from_table(cls, t) -> ProductResponse:
+        """From the table (rows over dy, then dx, as written)."""
+        dx = np.asarray(t["DX"], float)
+        offsets = np.unique(dx)
+        n = offsets.size
+        nbl = np.asarray(t["RHO_RE"]).shape[1]
+        rho = (np.asarray(t["RHO_RE"], float) + 1j * np.asarray(t["RHO_IM"], float)).T
+        meta = t.meta
+        cd = np.array([[meta["CD1_1"], meta["CD1_2"]], [meta["CD2_1"], meta["CD2_2"]]], float)
+        u = np.array([meta[f"RU{b + 1:02d}"] for b in range(nbl)], float)
+        v = np.array([meta[f"RV{b + 1:02d}"] for b in range(nbl)], float)
+        return cls(offsets, rho.reshape(nbl, n, n), np.asarray(t["GAIN"], float).reshape(n, n),
+                   np.asarray(t["CGAIN"], float).reshape(n, n),
+                   np.asarray(t["MOMENT"], float).T.reshape(2, n, n), cd, u, v)
+
+    def for_points(self, u: np.ndarray, v: np.ndarray, *, tol_m: float = 1e-3
+                   ) -> DetectorResponse | None:
+        """Maps for model points (u, v) (npoints,) m: each point's baseline, conjugated
+        where the point is its mirror (V(-u) = conj V(u)); None when a point matches no
+        baseline."""
+        rho = []
+        for pu, pv in zip(u, v, strict=True):
+            same = np.hypot(self.u - pu, self.v - pv) < tol_m
+            mirror = np.hypot(self.u + pu, self.v + pv) < tol_m
+            if same.any():
+                rho.append(self.rho[np.argmax(same)])
+            elif mirror.any():
+                rho.append(np.conj(self.rho[np.argmax(mirror)]))
+            else:
+                return None
+        moment = np.einsum("ij,jab->iab", self.cd, self.moment)  # pixels -> sky mas
+        return DetectorResponse(self.offsets, np.array(rho), self.gain, moment,
+                                self.centring_gain, np.linalg.inv(self.cd))
 
 
 def window_profile(r: np.ndarray, window: FovWindow) -> np.ndarray:
@@ -182,9 +264,9 @@ def window_centre(resp: WindowResponse, dra: np.ndarray, ddec: np.ndarray,
     for _ in range(niter):
         t = pos - c[..., None, :]
         m = resp.first_moment(t[..., 0], t[..., 1])  # (..., k, 2)
-        g = resp.flux(t[..., 0], t[..., 1])
+        g = resp.centring_flux(t[..., 0], t[..., 1])
         m0 = resp.first_moment(-c[..., 0], -c[..., 1])
-        g0 = resp.flux(-c[..., 0], -c[..., 1])
+        g0 = resp.centring_flux(-c[..., 0], -c[..., 1])
         num = m0 + np.sum(flux[..., None] * m, axis=-2)
         den = g0 + np.sum(flux * g, axis=-1)
         c = c + num / den[..., None]

@@ -20,9 +20,15 @@ from ami3.core.observables import (
 from ami3.core.splodges import METHODS, sky_uv
 from ami3.core.windows import WINDOW_KINDS
 from ami3.datamodels.calints import Exposure, read_calints
-from ami3.datamodels.observables import MeanObservables, ObservationInfo, RawObservables
+from ami3.datamodels.observables import (
+    MeanObservables,
+    ObservationInfo,
+    RawObservables,
+    response_table,
+)
 from ami3.errors import ConfigError, InputDataError
 from ami3.instrument import get_filter
+from ami3.instrument.orientation import cd_matrix
 from ami3.stpipe import Param, Step
 
 _STRUCTURAL = re.compile(r"^(SIMPLE|BITPIX|NAXIS\d*|EXTEND|PCOUNT|GCOUNT|XTENSION|CHECKSUM"
@@ -171,11 +177,19 @@ class ExtractStep(Step):
         info = ObservationInfo.from_meta(exposure.meta)
         uv = sky_uv(m.plan.geom.freq, m.plan.geom.wavelength, exposure.meta.pixel_scale,
                     cd=exposure.meta.cd, pa_aper=exposure.meta.pa_aper)
+        response = None
+        if m.response is not None:
+            cd = exposure.meta.cd if exposure.meta.cd is not None else cd_matrix(
+                exposure.meta.pa_aper, exposure.meta.pixel_scale)
+            r = m.response
+            response = response_table(r.offsets, r.rho, r.gain, r.centring_gain, r.moment,
+                                      np.asarray(cd, dtype=float) * 3.6e6, uv[:, 0], uv[:, 1])
         raw = RawObservables(
             vis=m.vis, v2=m.v2, v2_bias=m.v2_bias, bispectrum=m.bispectrum, cp=m.cp, ca=m.ca,
             frames=frames_table(m, _mjd(exposure, info.int_time)), u=uv[:, 0], v=uv[:, 1],
             wavelength=m.plan.geom.wavelength, bandwidth=filt.bandwidth, info=info,
-            header=product_header(exposure, opts, m.read_ratio), filename=name)
+            header=product_header(exposure, opts, m.read_ratio), filename=name,
+            response=response)
         n_ok = int(m.usable.sum())
         if n_ok == 0:
             raise InputDataError(f"{name}: no usable integration (all frames bad)")
