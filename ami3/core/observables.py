@@ -429,8 +429,8 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
         log.debug("fringe fit noise: var = %.4g model + %.4g", op.noise.a, op.noise.b)
     proj = torch.as_tensor(op.operator.T, dtype=dtype, device=device)
     for sl in chunks(np.shape(images)[0], chunk):
-        img, bad = _clean(images[sl], device, torch.float64)
-        theta = img.to(dtype).reshape(img.shape[0], -1) @ proj
+        img, bad = _clean(images[sl], device, dtype)
+        theta = img.reshape(img.shape[0], -1) @ proj
         vis, v2, bias, bis, dc, c = fringe_observables(theta, op.centre, op.cov, plan,
                                                        op.tilt_gain)
         out["bad"].append(bad)
