@@ -145,6 +145,19 @@ def test_filter_mismatch_names_both_files():
         CalibrateStep().run_with(target, [synthetic(rng, "calclr", pupil="CLEARP")])
 
 
+def test_extraction_mismatch_names_both_files():
+    """A calibrator extracted by another method or window cannot calibrate the target."""
+    rng = np.random.default_rng(4)
+    target = synthetic(rng, "sci", is_psf=False)
+    target.header["AMI3MTHD"] = "fringe"
+    cal = synthetic(rng, "caldft")
+    cal.header["AMI3MTHD"] = "dft"
+    with pytest.raises(InputDataError, match=r"caldft_oi\.fits.*AMI3MTHD.*sci_oi\.fits"):
+        CalibrateStep().run_with(target, [cal])
+    cal.header["AMI3MTHD"] = "fringe"
+    CalibrateStep().run_with(target, [cal])  # the same extraction: fine
+
+
 def test_no_calibrator_writes_flagged_uncalibrated_product(tmp_path, caplog):
     rng = np.random.default_rng(4)
     target = synthetic(rng, "sci", is_psf=False)

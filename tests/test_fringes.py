@@ -277,7 +277,7 @@ def test_response_maps_are_exact():
     assert np.allclose(maps.rho[:, o, o], 1.0) and maps.gain[o, o] == pytest.approx(1.0)
     th0 = op.operator @ on_axis.ravel()
     z0 = th0[fringes.COS] + 1j * th0[fringes.SIN]
-    for d in ((3, -2), (-5, 4), (16, 16)):
+    for d in ((3, -2), (-5, 4), (16, 16), (o, -o)):
         moved = fringes.shifted_basis(geom, (c[0] + d[0], c[1] + d[1]))
         th = op.operator @ (moved[0] + moved[fringes.COS].sum(axis=0)).ravel()
         ramp = np.exp(2j * np.pi * (geom.freq[:, 0] * d[0] + geom.freq[:, 1] * d[1]))
@@ -290,7 +290,7 @@ def test_response_maps_are_exact():
 def test_binary_cp_matches_the_products_response(tmp_path, sep, dmag, pa, roll):
     """Check 2 for the fringe fit, against the analytic binary seen through the product's
     own response (``ami3.modelling``'s SceneModel with the AMI3_RESPONSE maps): target CP
-    minus the point source's within max(0.02 deg, 3 % of |CP|) (measured <= 0.6 of the
+    minus the point source's within max(0.02 deg, 3 % of |CP|) (measured <= 0.72 of the
     tolerance, 0.07-0.33 % of the largest |CP|). Against the bare analytic model the fit
     misses by 1.4-10 % of the largest |CP|: its companions are attenuated by the hole
     envelope and leak into neighbouring baselines, which the maps record."""

@@ -279,8 +279,10 @@ def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
 
 
 #: Largest offset (pixels, each axis) of a source from the basis centre in the maps of
-#: :func:`response_maps`: about 1 arcsec, where the hole envelope has fallen to ~0.4.
-RESPONSE_REACH = 16
+#: :func:`response_maps`: 1.5 arcsec, beyond ``ami3 fit``'s default search radius
+#: (1.2 lambda / hole: 1.45 arcsec in F480M); the model sees nothing outside the maps (at
+#: 16 pixels the noise-weighted fit still kept 0.67 of a source's flux). Below PAD.
+RESPONSE_REACH = PAD - 1
 
 
 @dataclass(frozen=True)

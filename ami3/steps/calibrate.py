@@ -92,13 +92,23 @@ def _mode(obs: MeanObservables) -> tuple[str, str]:
     return filt, pupil
 
 
+#: Extraction header cards (ami3 extract) a calibrator must share with its target.
+EXTRACTION_KEYS = ("AMI3MTHD", "AMI3WTYP", "AMI3WSIZ", "AMI3WORD")
+
+
 def check_compatible(target: MeanObservables, cal: MeanObservables) -> None:
-    """InputDataError naming both files when a calibrator's filter, pupil or size differ."""
+    """InputDataError naming both files when a calibrator's filter, pupil, extraction
+    (method and window, where both headers say) or size differ."""
     (tf, tp), (cf, cp) = _mode(target), _mode(cal)
     if tf != cf or (tp and cp and tp != cp):
         raise InputDataError(f"calibrator {_name(cal)} ({cf}/{cp or '?'}) does not match "
                              f"target {_name(target)} ({tf}/{tp or '?'}): filter and pupil "
                              "must be the same")
+    for key in EXTRACTION_KEYS:  # the same extraction, or the transfer does not cancel
+        tv, cv = target.header.get(key), cal.header.get(key)
+        if tv is not None and cv is not None and tv != cv:
+            raise InputDataError(f"calibrator {_name(cal)} was extracted with {key} = {cv!r}, "
+                                 f"target {_name(target)} with {tv!r}: they must match")
     if np.shape(cal.v2) != np.shape(target.v2) or np.shape(cal.cp) != np.shape(target.cp):
         raise InputDataError(f"calibrator {_name(cal)} has {np.size(cal.v2)} baselines and "
                              f"{np.size(cal.cp)} triangles, target {_name(target)} "
