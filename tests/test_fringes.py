@@ -318,3 +318,20 @@ def test_binary_cp_matches_the_products_response(tmp_path, sep, dmag, pa, roll):
     tol = np.maximum(0.02, 0.03 * np.abs(expected))
     assert np.abs(expected).max() > 0.5
     assert np.all(np.abs(cp - expected) <= tol), (np.abs(cp - expected) / tol).max()
+
+
+def test_foreign_response_table_is_ignored_with_a_warning(caplog):
+    """A table that is named AMI3_RESPONSE but lacks ami3's columns or cards (another
+    tool's) does not stop a fit: it is ignored, with a warning naming the file."""
+    from astropy.table import Table
+    from test_calibrate_step import synthetic
+
+    from ami3.datamodels.observables import RESPONSE_EXTNAME
+    from ami3.modelling.data import fitdata_from_oifits
+
+    oi = synthetic(np.random.default_rng(0), "sci", is_psf=False).to_oifits()
+    oi.extra[RESPONSE_EXTNAME] = Table({"X": np.arange(3.0)}, meta={"EXTNAME": RESPONSE_EXTNAME})
+    with caplog.at_level("WARNING"):
+        data = fitdata_from_oifits(oi, name="foreign_oi.fits")
+    assert data.response is None
+    assert "foreign_oi.fits: unreadable AMI3_RESPONSE" in caplog.text

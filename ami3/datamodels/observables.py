@@ -268,6 +268,8 @@ def response_table(offsets: np.ndarray, rho: np.ndarray, gain: np.ndarray,
                "GAIN": gain.ravel().astype(np.float32),
                "CGAIN": centring_gain.ravel().astype(np.float32),
                "MOMENT": moment.reshape(2, -1).T.astype(np.float32)})
+    for name in ("DX", "DY", "MOMENT"):
+        t[name].unit = "pix"
     t.meta["EXTNAME"] = RESPONSE_EXTNAME
     for (i, j), value in np.ndenumerate(np.asarray(cd_mas, dtype=float)):
         t.meta[f"CD{i + 1}_{j + 1}"] = float(value)

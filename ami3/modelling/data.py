@@ -358,7 +358,13 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
     from ami3.modelling.response import ProductResponse  # imports this module
 
     table = getattr(oif, "extra", {}).get(RESPONSE_EXTNAME) if fov is not False else None
-    response = ProductResponse.from_table(table) if table is not None else None
+    response = None
+    if table is not None:
+        try:
+            response = ProductResponse.from_table(table)
+        except (KeyError, ValueError, IndexError) as exc:
+            log.warning("%s: unreadable %s table (%s); using the scalar FoV attenuation",
+                        name, RESPONSE_EXTNAME, exc)
     return FitData(
         name=name, v2_u=v2["u"], v2_v=v2["v"], v2_wave=v2["wave"], v2_band=v2["band"],
         v2=v2["v2"], v2_err=v2["err"], cp_u1=t3["u1"], cp_v1=t3["v1"], cp_u2=t3["u2"],
