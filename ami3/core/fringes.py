@@ -28,19 +28,23 @@ of the pixels their window keeps and the photons of those it rejects).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from ami3.core.mtf import MAS, hexagon_transform
-from ami3.core.splodges import MODEL_WAVELENGTHS, SplodgeGeometry
+from ami3.core.splodges import (
+    MODEL_WAVELENGTHS,
+    SplodgeGeometry,
+    pixel_nodes,
+    pixel_sum,
+    psf_norm,
+)
 from ami3.instrument import baseline_pairs, get_filter
 
 #: Pixels of padding around the cut for the centred basis (its Fourier shift wraps there).
 PAD = 24
-#: Gauss-Legendre nodes per pixel axis for the pixel-box integral (as the model PSF).
-_NODES = 4
 #: Pixel rows of the basis evaluated at a time (memory: ~4 MB of node grids).
 _BLOCK = 16
 #: Parameter layout of the fit: envelope, 21 cosine, 21 sine, 2 envelope gradients.
@@ -73,21 +77,20 @@ def centred_basis(geom: SplodgeGeometry, *, n_wavelengths: int = MODEL_WAVELENGT
 def _centred_basis(shape, pixel_scale, filter_name, flat_to_flat, rotation_deg, holes,
                    n_wavelengths) -> np.ndarray:
     ny, nx = (n + 2 * PAD + 1 - n % 2 for n in shape)  # odd, so the shift stays real
-    t, wq = np.polynomial.legendre.leggauss(_NODES)
-    t, wq = t / 2.0, wq / 2.0
-    q = len(t)
     top = (ny + 1) // 2  # pixel rows down to the centre one; the rest follow by symmetry
-    x = ((np.arange(nx) - (nx - 1) / 2.0)[:, None] + t).ravel()
+    x, wq = pixel_nodes(nx)
+    y_all, _ = pixel_nodes(ny)
+    q = len(wq)
     sx, sy = (p * MAS for p in pixel_scale)
     h = np.asarray(holes)
     pairs = np.array(baseline_pairs(len(h)))
     d = h[pairs[:, 1]] - h[pairs[:, 0]]  # (21, 2) m, as splodges.detector_frequencies
     wl, wt = get_filter(filter_name).transmission(n_wavelengths)
-    scale = sx * sy / (len(h) * np.sqrt(3.0) / 2.0 * flat_to_flat**2)
+    scale = psf_norm(pixel_scale, len(h), flat_to_flat)
     upper = np.empty((1 + 2 * len(d), top, nx))
     for r0 in range(0, top, _BLOCK):  # blocks of pixel rows keep the node grids small
         rows = np.arange(r0, min(r0 + _BLOCK, top))
-        y = ((rows - (ny - 1) / 2.0)[:, None] + t).ravel()
+        y = y_all[rows[0] * q:(rows[-1] + 1) * q]
         env = np.zeros((len(y), len(x)))
         fringe = np.zeros((len(d), len(y), len(x)), dtype=np.complex64)
         tmp = np.empty(fringe.shape[1:], dtype=np.complex64)
@@ -103,14 +106,9 @@ def _centred_basis(shape, pixel_scale, filter_name, flat_to_flat, rotation_deg, 
                 np.multiply(h2, ey[b][:, None], out=tmp)
                 tmp *= ex[b][None, :]
                 fringe[b] += tmp
-
-        def pixels(a: np.ndarray, n: int = len(rows)) -> np.ndarray:
-            return np.einsum("...iajb,a,b->...ij", a.reshape(a.shape[:-2] + (n, q, nx, q)),
-                             wq, wq)
-
-        upper[0, rows] = len(h) * pixels(env) * scale
-        upper[1:1 + len(d), rows] = 2.0 * pixels(np.ascontiguousarray(fringe.real)) * scale
-        upper[1 + len(d):, rows] = -2.0 * pixels(np.ascontiguousarray(fringe.imag)) * scale
+        upper[0, rows] = len(h) * pixel_sum(env, wq) * scale
+        upper[1:1 + len(d), rows] = 2.0 * pixel_sum(np.ascontiguousarray(fringe.real), wq) * scale
+        upper[1 + len(d):, rows] = -2.0 * pixel_sum(np.ascontiguousarray(fringe.imag), wq) * scale
     # E and C are even, S is odd (H(-u) = H(u)): the lower rows are the upper ones reversed
     sign = np.r_[np.ones(1 + len(d)), -np.ones(len(d))][:, None, None]
     lower = sign * upper[:, : ny - top][:, ::-1, ::-1]
@@ -137,27 +135,36 @@ def psf_gradient(geom: SplodgeGeometry, centre: tuple[float, float], *,
                           round(float(centre[0]), 6), round(float(centre[1]), 6))[N_PARAMS:]
 
 
-def _shift_matrices(n_big: int, n_out: int, shift: float, start: int = PAD
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def _shift_matrices(n_big: int, n_out: int, shift: float) -> tuple[np.ndarray, np.ndarray]:
     """Band-limited (periodic, odd ``n_big``) sub-pixel shift of a 1-D signal by ``shift``
-    samples, kept on the ``n_out`` samples from index ``start``: (n_out, n_big) matrices
-    for the shifted signal and for its derivative with respect to the shift."""
+    samples, kept on the ``n_out`` samples from index PAD: (n_out, n_big) matrices for the
+    shifted signal and for its derivative with respect to the shift."""
     k = np.fft.fftfreq(n_big)
     f = np.exp(-2j * np.pi * np.outer(k, np.arange(n_big)))  # forward DFT
-    inv = np.exp(2j * np.pi * np.outer(np.arange(start, start + n_out), k)) / n_big
+    inv = np.exp(2j * np.pi * np.outer(np.arange(PAD, PAD + n_out), k)) / n_big
     ramp = np.exp(-2j * np.pi * k * shift)
     return ((inv * ramp) @ f).real, ((inv * (-2j * np.pi * k * ramp)) @ f).real
+
+
+def _point_source(basis: np.ndarray) -> np.ndarray:
+    """The unit point-source image (..., ny, nx) of a basis (43+, ...): E + sum C_b."""
+    return basis[0] + basis[COS].sum(axis=0)
+
+
+def _grid_shift(n_big: int, n: int, c: float) -> float:
+    """Shift (pixels) on the odd padded grid that puts its centred image at ``c`` pixels
+    from the centre of a cut of ``n`` (half a pixel off for even ``n``)."""
+    return c - (n_big - n - 2 * PAD) / 2
 
 
 @lru_cache(maxsize=8)
 def _shifted_basis(key, n_wavelengths, cx, cy) -> np.ndarray:
     big = _centred_basis(*key, n_wavelengths)
     (ny, nx), (nby, nbx) = key[0], big.shape[1:]
-    # the padded grid is odd: its centre sits half a pixel off an even cut's centre
-    ay, dy = _shift_matrices(nby, ny, cy - (nby - ny - 2 * PAD) / 2)
-    ax, dx = _shift_matrices(nbx, nx, cx - (nbx - nx - 2 * PAD) / 2)
+    ay, dy = _shift_matrices(nby, ny, _grid_shift(nby, ny, cy))
+    ax, dx = _shift_matrices(nbx, nx, _grid_shift(nbx, nx, cx))
     moved = ay @ big @ ax.T
-    psf = big[0] + big[COS].sum(axis=0)
+    psf = _point_source(big)
     grad = [ay @ m @ dx.T for m in (big[0], psf)] + [dy @ m @ ax.T for m in (big[0], psf)]
     # the basis (envelope gradients: d/dc of E(x - c)), then the point source's gradients
     out = np.concatenate([moved, np.stack([grad[0], grad[2], grad[1], grad[3]])])
@@ -250,7 +257,7 @@ class FringeOperator:
     read_ratio: float | None
     #: (2, 2): a point source moved by delta (pixels) gets tilt coefficients
     #: theta_E (tilt_gain @ delta); the envelope gradients see only part of the move
-    tilt_gain: np.ndarray = field(default_factory=lambda: np.eye(2))
+    tilt_gain: np.ndarray
 
 
 def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
@@ -264,18 +271,17 @@ def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
     noise, model = fit_noise(sample, basis)
     peak = float(np.max(model))
     if peak <= 0 or noise.variance(np.full(1, peak))[0] < (NOISELESS * peak) ** 2:
-        p = projection(basis)
-        return FringeOperator(tuple(centre), p, np.zeros((len(p), len(p))), None, None,
-                              p[TILT] @ move)
-    var = noise.variance(model)
-    weighted = weighted and sample.shape[0] >= 2  # one image: noise and model mismatch mix
+        noise = None  # noiseless: fitted unweighted, no V2 bias
+    var = None if noise is None else noise.variance(model)
+    # one image: noise and model mismatch mix in its residuals
+    weighted = weighted and var is not None and sample.shape[0] >= 2
     p = projection(basis, var if weighted else None)
+    cov = np.zeros((len(p), len(p))) if var is None else (p * var.ravel()) @ p.T
     ratio = None
     if weighted:
-        flux = model.sum() / (basis[0] + basis[COS].sum(axis=0)).sum()
+        flux = model.sum() / _point_source(basis).sum()
         ratio = noise.b / (noise.a * flux) if noise.a > 0 else float("inf")
-    return FringeOperator(tuple(centre), p, (p * var.ravel()) @ p.T, noise, ratio,
-                          p[TILT] @ move)
+    return FringeOperator(tuple(centre), p, cov, noise, ratio, p[TILT] @ move)
 
 
 #: Largest offset (pixels, each axis) of a source from the basis centre in the maps of
@@ -316,9 +322,11 @@ def response_maps(geom: SplodgeGeometry, op: FringeOperator, window: np.ndarray,
     big = _centred_basis(*_key(geom), int(n_wavelengths))
     (ny, nx), (nby, nbx) = geom.shape, big.shape[1:]
     cx, cy = op.centre
-    ay, _ = _shift_matrices(nby, nby, cy - (nby - ny - 2 * PAD) / 2, start=0)
-    ax, _ = _shift_matrices(nbx, nbx, cx - (nbx - nx - 2 * PAD) / 2, start=0)
-    psf_ft = np.fft.rfft2(ay @ (big[0] + big[COS].sum(axis=0)) @ ax.T)
+    # the point source at the basis centre on the padded grid, in Fourier space: the
+    # band-limited shift of the whole periodic grid is a phase ramp
+    ky, kx = np.fft.fftfreq(nby)[:, None], np.fft.rfftfreq(nbx)[None, :]
+    psf_ft = np.fft.rfft2(_point_source(big)) * np.exp(
+        -2j * np.pi * (ky * _grid_shift(nby, ny, cy) + kx * _grid_shift(nbx, nx, cx)))
     x = np.arange(nx) - (nx - 1) / 2.0 - cx
     y = np.arange(ny) - (ny - 1) / 2.0 - cy
     kernels = np.concatenate([op.operator[:1 + 2 * N_BASELINES].reshape(-1, ny, nx),

@@ -34,6 +34,7 @@ from ami3.core.fringes import (
     NOISE_SAMPLE,
     SIN,
     TILT,
+    FringeOperator,
     ResponseMaps,
     fringe_operator,
     response_maps,
@@ -351,20 +352,19 @@ def _bispectra(vis: torch.Tensor) -> torch.Tensor:
     return vis[:, i[:, 0]] * vis[:, i[:, 1]] * vis[:, i[:, 2]].conj()
 
 
-def fringe_observables(theta: torch.Tensor, centre: tuple[float, float], cov: np.ndarray,
-                       plan: ExtractionPlan, tilt_gain: np.ndarray | None = None):
+def fringe_observables(theta: torch.Tensor, op: FringeOperator, plan: ExtractionPlan):
     """(vis, v2, v2_bias, bispectrum, dc, centres) of fringe-fit coefficients (B, 45).
 
-    V = (theta_C + i theta_S) / theta_E, its phase moved from the basis ``centre`` to each
-    integration's centre, delta = tilt_gain^-1 theta_tilt / theta_E (``ami3.core.fringes.
-    FringeOperator.tilt_gain``; a phase factor, so |V| gains no noise); the V2 bias follows from the
-    coefficients' noise covariance ``cov`` (45, 45) to second order in the noise of
-    Z = theta_C + i theta_S and E = theta_E: (var Z + 3 |V|^2 var E - 4 Re(V* cov(Z, E)))
-    / E^2.
+    V = (theta_C + i theta_S) / theta_E, its phase moved from the basis centre ``op.centre``
+    to each integration's centre, delta = tilt_gain^-1 theta_tilt / theta_E
+    (``ami3.core.fringes.FringeOperator``; a phase factor, so |V| gains no noise). The V2
+    bias follows from the coefficients' noise covariance ``op.cov`` (45, 45) to second
+    order in the noise of Z = theta_C + i theta_S and E = theta_E:
+    (var Z + 3 |V|^2 var E - 4 Re(V* cov(Z, E))) / E^2.
     """
-    dc = theta[:, 0]
-    gain = np.eye(2) if tilt_gain is None else tilt_gain
-    unmix = torch.as_tensor(np.linalg.inv(gain).T, dtype=theta.dtype, device=theta.device)
+    dc, cov = theta[:, 0], op.cov
+    unmix = torch.as_tensor(np.linalg.inv(op.tilt_gain).T, dtype=theta.dtype,
+                            device=theta.device)
     shift = (theta[:, TILT] / dc[:, None]) @ unmix
     vis = _reference(torch.complex(theta[:, COS], theta[:, SIN]) / dc[:, None],
                      plan.geom.freq, shift)
@@ -374,7 +374,7 @@ def fringe_observables(theta: torch.Tensor, centre: tuple[float, float], cov: np
     cov_ze = as_t(cov[COS, 0] + 1j * cov[SIN, 0], dtype=vis.dtype)
     bias = (var_z[None, :] + 3.0 * vis.abs() ** 2 * float(cov[0, 0])
             - 4.0 * (vis.conj() * cov_ze[None, :]).real) / dc[:, None] ** 2
-    c = shift + torch.as_tensor(centre, dtype=theta.dtype, device=theta.device)[None]
+    c = shift + torch.as_tensor(op.centre, dtype=theta.dtype, device=theta.device)[None]
     return vis, vis.abs() ** 2 - bias, bias.mean(dim=1), _bispectra(vis), dc, c
 
 
@@ -416,11 +416,26 @@ def _spread(c: np.ndarray) -> float:
     return float(np.max(hi - lo))
 
 
+#: What each chunk contributes, in order: vis, v2, V2 bias, bispectra, zero-frequency flux,
+#: centres, fraction of missing pixels.
+_CHUNK_KEYS = ("vis", "v2", "bias", "bis", "dc", "c", "bad")
+
+
+def _collect(rows) -> dict[str, np.ndarray]:
+    """The per-chunk tuples (``_CHUNK_KEYS`` order; tensors or arrays) joined into arrays."""
+    out: dict[str, list] = {k: [] for k in _CHUNK_KEYS}
+    for row in rows:
+        for key, val in zip(_CHUNK_KEYS, row, strict=True):
+            out[key].append(val.detach().cpu().numpy() if isinstance(val, torch.Tensor)
+                            else val)
+    return {k: np.concatenate(v, axis=0) for k, v in out.items()}
+
+
 def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
     """As :func:`_run_chunks` for the ``fringe`` method: one fit operator for the exposure,
     noise-weighted from its first NOISE_SAMPLE integrations, those without missing pixels
-    where any are complete (whatever ``chunk``; ``ami3.core.fringes``)."""
-    out = {k: [] for k in ("vis", "v2", "bias", "bis", "dc", "c", "bad")}
+    where any are complete (whatever ``chunk``; ``ami3.core.fringes``); also the weights'
+    read-noise term and the fit's response maps."""
     sample, bad = _clean(images[:NOISE_SAMPLE], "cpu", torch.float64)
     sample = sample.numpy()
     op = fringe_operator(plan.geom, window_centre, sample[bad == 0] if np.any(bad == 0)
@@ -428,16 +443,15 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
     if op.noise is not None:
         log.debug("fringe fit noise: var = %.4g model + %.4g", op.noise.a, op.noise.b)
     proj = torch.as_tensor(op.operator.T, dtype=dtype, device=device)
-    for sl in chunks(np.shape(images)[0], chunk):
-        img, bad = _clean(images[sl], device, dtype)
-        theta = img.reshape(img.shape[0], -1) @ proj
-        vis, v2, bias, bis, dc, c = fringe_observables(theta, op.centre, op.cov, plan,
-                                                       op.tilt_gain)
-        out["bad"].append(bad)
-        for key, val in (("vis", vis), ("v2", v2), ("bias", bias), ("bis", bis),
-                         ("dc", dc), ("c", c)):
-            out[key].append(val.detach().cpu().numpy())
-    cat = {k: np.concatenate(v, axis=0) for k, v in out.items()}
+
+    def rows():
+        for sl in chunks(np.shape(images)[0], chunk):
+            img, bad = _clean(images[sl], device, dtype)
+            vis, v2, bias, bis, dc, c = fringe_observables(
+                img.reshape(img.shape[0], -1) @ proj, op, plan)
+            yield vis, v2, bias, bis, dc, c, bad
+
+    cat = _collect(rows())
     o = plan.options
     centre = torch.as_tensor([op.centre], dtype=torch.float64)
     window = centred_windows(plan.geom.shape, centre, o.window, o.window_radius,
@@ -448,19 +462,17 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
 
 
 def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n_iter):
-    out = {k: [] for k in ("vis", "v2", "bias", "bis", "dc", "c", "bad")}
-    for sl in chunks(np.shape(images)[0], chunk):
-        img, bad = _clean(images[sl], device, dtype)
-        if window_centre is not None:
-            raw = measure_chunk_fixed(img, window_centre, plan)
-        else:
-            raw = measure_chunk(img, _as_tensor(centres[sl], device, dtype), plan, n_iter=n_iter)
-        vis, v2, bias, bis = observables_from_chunk(raw, plan)
-        out["bad"].append(bad)
-        for key, val in (("vis", vis), ("v2", v2), ("bias", bias), ("bis", bis),
-                         ("dc", raw.dc), ("c", raw.centres)):
-            out[key].append(val.detach().cpu().numpy())
-    return {k: np.concatenate(v, axis=0) for k, v in out.items()}
+    def rows():
+        for sl in chunks(np.shape(images)[0], chunk):
+            img, bad = _clean(images[sl], device, dtype)
+            if window_centre is not None:
+                raw = measure_chunk_fixed(img, window_centre, plan)
+            else:
+                raw = measure_chunk(img, _as_tensor(centres[sl], device, dtype), plan,
+                                    n_iter=n_iter)
+            yield *observables_from_chunk(raw, plan), raw.dc, raw.centres, bad
+
+    return _collect(rows())
 
 
 @contextmanager

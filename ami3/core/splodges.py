@@ -38,7 +38,7 @@ from ami3.core.mtf import (
     splodge_mtf,
 )
 from ami3.instrument import Mask, baseline_pairs, detector_hole_centres, get_filter
-from ami3.instrument.orientation import cd_matrix
+from ami3.instrument.orientation import exposure_cd
 
 log = logging.getLogger(__name__)
 
@@ -106,8 +106,7 @@ def sky_matrix(pixel_scale: tuple[float, float], *, cd: np.ndarray | None = None
     (u, v) = CD^-T diag(s) b with CD in rad/pixel (from ``cd`` deg/pixel when given, else
     from ``pa_aper`` and ``pixel_scale`` by ``ami3.instrument.cd_matrix``).
     """
-    cd = cd_matrix(pa_aper, pixel_scale) if cd is None else np.asarray(cd, dtype=float)
-    cd_rad = np.deg2rad(cd)
+    cd_rad = np.deg2rad(exposure_cd(cd, pa_aper, pixel_scale))
     s = np.asarray(pixel_scale, dtype=float) * MAS
     return np.linalg.inv(cd_rad).T @ np.diag(s)
 
@@ -218,7 +217,32 @@ MODEL_WAVELENGTHS = 41
 #: Gauss-Legendre nodes per pixel axis for the pixel-box integral: 4 nodes give the
 #: point-source transfer within 1e-7 (F480M) and 8e-7 (F380M) of 6 nodes, at 0.4 s of
 #: CPU per plan instead of 0.95 s (3 nodes: 3e-5 and 1.2e-4).
-_PIXEL_NODES = 4
+PIXEL_NODES = 4
+
+
+def pixel_nodes(n: int, pixel_mtf: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Quadrature of the pixel box along one axis of ``n`` pixels centred on the grid:
+    node positions (n q,) pixels from the centre, pixel by pixel, and weights (q,) summing
+    to 1 (Gauss-Legendre, ``PIXEL_NODES``; one node at the pixel centre without
+    ``pixel_mtf``)."""
+    t, wq = (np.polynomial.legendre.leggauss(PIXEL_NODES) if pixel_mtf
+             else (np.zeros(1), np.full(1, 2.0)))
+    t, wq = t / 2.0, wq / 2.0
+    return ((np.arange(n) - (n - 1) / 2.0)[:, None] + t).ravel(), wq
+
+
+def pixel_sum(a: np.ndarray, wq: np.ndarray) -> np.ndarray:
+    """Pixel integrals (..., ny, nx) of node values (..., ny q, nx q), weights wq (q,)."""
+    q = len(wq)
+    shape = a.shape[:-2] + (a.shape[-2] // q, q, a.shape[-1] // q, q)
+    return np.einsum("...iajb,a,b->...ij", a.reshape(shape), wq, wq)
+
+
+def psf_norm(pixel_scale: tuple[float, float], n_holes: int, flat_to_flat: float) -> float:
+    """Factor turning lambda^-2-weighted |field|^2 sums into the fraction of a unit point
+    source's light per pixel: pixel solid angle / (N_holes A_hole)."""
+    sx, sy = (p * MAS for p in pixel_scale)
+    return sx * sy / (n_holes * np.sqrt(3.0) / 2.0 * flat_to_flat**2)
 
 
 def model_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = MODEL_WAVELENGTHS,
@@ -244,14 +268,10 @@ def model_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = MODEL_WAVE
 def _model_psf(shape, pixel_scale, filter_name, flat_to_flat, rotation_deg, holes,
                n_wavelengths, pixel_mtf) -> np.ndarray:
     ny, nx = shape
-    t, wq = (np.polynomial.legendre.leggauss(_PIXEL_NODES) if pixel_mtf
-             else (np.zeros(1), np.full(1, 2.0)))
-    t, wq = t / 2.0, wq / 2.0
-    x = ((np.arange(nx) - (nx - 1) / 2.0)[:, None] + t).ravel()
-    y = ((np.arange(ny) - (ny - 1) / 2.0)[:, None] + t).ravel()
+    x, wq = pixel_nodes(nx, pixel_mtf)
+    y, _ = pixel_nodes(ny, pixel_mtf)
     sx, sy = (p * MAS for p in pixel_scale)
     h = np.asarray(holes)
-    norm = len(h) * np.sqrt(3.0) / 2.0 * flat_to_flat**2
     wl, wt = get_filter(filter_name).transmission(n_wavelengths)
     img = np.zeros((ny, nx))
     for lk, wk in zip(wl, wt, strict=True):
@@ -260,9 +280,8 @@ def _model_psf(shape, pixel_scale, filter_name, flat_to_flat, rotation_deg, hole
             -2j * np.pi * np.outer(h[:, 0], ux))
         field2 = hexagon_transform(ux[None, :], uy[:, None], flat_to_flat, rotation_deg) ** 2
         inten = field2 * (phasors.real**2 + phasors.imag**2)
-        img += wk / (lk * lk) * np.einsum("iajb,a,b->ij", inten.reshape(ny, len(t), nx, len(t)),
-                                          wq, wq)
-    img *= sx * sy / norm
+        img += wk / (lk * lk) * pixel_sum(inten, wq)
+    img *= psf_norm(pixel_scale, len(h), flat_to_flat)
     img.setflags(write=False)
     return img
 

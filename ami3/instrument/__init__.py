@@ -32,6 +32,7 @@ from ami3.instrument.orientation import (
     aperture_pa,
     cd_matrix,
     detector_to_sky,
+    exposure_cd,
     pa_from_cd,
     sky_to_detector,
 )
@@ -42,5 +43,5 @@ __all__ = [
     "JWST_DIAMETER_M", "NRM_CIRCUMSCRIBED_DIAMETER_M", "Mask", "baseline_pairs",
     "closure_quads", "closure_triangles", "detector_hole_centres", "independent_quads",
     "independent_triangles", "NIRISS_V3I_YANG_DEG", "NIRISS_VPARITY", "aperture_pa",
-    "cd_matrix", "detector_to_sky", "pa_from_cd", "sky_to_detector",
+    "cd_matrix", "detector_to_sky", "exposure_cd", "pa_from_cd", "sky_to_detector",
 ]

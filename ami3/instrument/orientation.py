@@ -79,6 +79,13 @@ def cd_matrix(
     return np.array([[-xs * np.cos(p), ys * np.sin(p)], [xs * np.sin(p), ys * np.cos(p)]])
 
 
+def exposure_cd(cd: np.ndarray | None, pa_aper: float,
+                pixel_scale: tuple[float, float] = PIXEL_SCALE_MAS) -> np.ndarray:
+    """An exposure's CD matrix (2, 2) deg/pixel: the header's ``cd`` when it has one,
+    else :func:`cd_matrix` of PA_APER and the pixel scales."""
+    return cd_matrix(pa_aper, pixel_scale) if cd is None else np.asarray(cd, dtype=float)
+
+
 def pa_from_cd(cd: np.ndarray, dx: float = 0.0, dy: float = 1.0) -> float:
     """PA (deg, [0, 360)) of the detector direction (dx, dy) under a CD matrix."""
     dra, ddec = np.asarray(cd, dtype=float) @ np.array([dx, dy], dtype=float)

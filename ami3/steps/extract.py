@@ -28,7 +28,7 @@ from ami3.datamodels.observables import (
 )
 from ami3.errors import ConfigError, InputDataError
 from ami3.instrument import get_filter
-from ami3.instrument.orientation import cd_matrix
+from ami3.instrument.orientation import exposure_cd
 from ami3.stpipe import Param, Step
 
 _STRUCTURAL = re.compile(r"^(SIMPLE|BITPIX|NAXIS\d*|EXTEND|PCOUNT|GCOUNT|XTENSION|CHECKSUM"
@@ -179,11 +179,10 @@ class ExtractStep(Step):
                     cd=exposure.meta.cd, pa_aper=exposure.meta.pa_aper)
         response = None
         if m.response is not None:
-            cd = exposure.meta.cd if exposure.meta.cd is not None else cd_matrix(
-                exposure.meta.pa_aper, exposure.meta.pixel_scale)
+            cd = exposure_cd(exposure.meta.cd, exposure.meta.pa_aper, exposure.meta.pixel_scale)
             r = m.response
             response = response_table(r.offsets, r.rho, r.gain, r.centring_gain, r.moment,
-                                      np.asarray(cd, dtype=float) * 3.6e6, uv[:, 0], uv[:, 1])
+                                      cd * 3.6e6, uv[:, 0], uv[:, 1])
         raw = RawObservables(
             vis=m.vis, v2=m.v2, v2_bias=m.v2_bias, bispectrum=m.bispectrum, cp=m.cp, ca=m.ca,
             frames=frames_table(m, _mjd(exposure, info.int_time)), u=uv[:, 0], v=uv[:, 1],
