@@ -261,3 +261,49 @@ def test_exact_hexagon_transform_and_overlap():
         assert hexagon_transform(*u, f2f) == pytest.approx(brute, abs=2e-6)
     assert hexagon_autocorrelation(0.0, 0.0, f2f) == pytest.approx(1.0, abs=1e-15)
     assert hexagon_autocorrelation(0.0, 0.83, f2f) == 0.0  # beyond the flat-to-flat width
+
+
+def _direct_model_psf(geom, n_wavelengths: int, pixel_mtf: bool) -> np.ndarray:
+    """The model PSF (ny, nx) by brute force: every band sample's H^2 |sum of the holes'
+    phasors|^2 on the whole node grid of ``splodges.pixel_nodes``, no symmetry, no
+    interpolation in wavelength."""
+    from ami3.core.mtf import MAS, hexagon_transform
+    from ami3.core.splodges import pixel_nodes, pixel_sum
+    from ami3.instrument import get_filter
+
+    x, wq = pixel_nodes(geom.shape[1], pixel_mtf)
+    y, _ = pixel_nodes(geom.shape[0], pixel_mtf)
+    sx, sy = (p * MAS for p in geom.pixel_scale)
+    img = np.zeros(geom.shape)
+    for lk, wk in zip(*get_filter(geom.filter_name).transmission(n_wavelengths), strict=True):
+        ux, uy = x * sx / lk, y * sy / lk
+        field = np.exp(-2j * np.pi * np.outer(uy, geom.holes[:, 1])) @ np.exp(
+            -2j * np.pi * np.outer(geom.holes[:, 0], ux))
+        h2 = hexagon_transform(ux[None, :], uy[:, None], geom.flat_to_flat,
+                               geom.rotation_deg) ** 2
+        img += wk / lk**2 * pixel_sum(h2 * np.abs(field) ** 2, wq)
+    return img * sx * sy / (7 * np.sqrt(3.0) / 2.0 * geom.flat_to_flat**2)
+
+
+@pytest.mark.parametrize("shape, filt, rot, pixel_mtf", [
+    ((31, 31), "F277W", 1.5, True), ((30, 30), "F480M", 0.0, True),
+    ((31, 30), "F380M", -2.0, False)])
+def test_model_psf_matches_direct_band_sum(shape, filt, rot, pixel_mtf):
+    """The model PSF (half the grid by symmetry, the hole envelope interpolated in
+    wavelength from a few band nodes) equals the direct sum over all 41 band samples."""
+    from ami3.core.splodges import (
+        MODEL_WAVELENGTHS,
+        band_interpolation,
+        model_point_source,
+        splodge_geometry,
+    )
+    from ami3.instrument import get_filter
+
+    geom = splodge_geometry(shape, PS, filt, rotation_deg=rot)
+    wl, _ = get_filter(filt).transmission(MODEL_WAVELENGTHS)
+    assert len(band_interpolation(wl, 2e-5, geom.flat_to_flat)[0]) < MODEL_WAVELENGTHS
+    fast = model_point_source(geom, pixel_mtf=pixel_mtf)
+    direct = _direct_model_psf(geom, MODEL_WAVELENGTHS, pixel_mtf)
+    assert np.abs(fast - direct).max() < 1e-9 * direct.max()
+    # the comparison resolves the band sampling: 40 samples instead of 41 is far off
+    assert np.abs(_direct_model_psf(geom, 40, pixel_mtf) - direct).max() > 1e-7 * direct.max()

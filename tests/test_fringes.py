@@ -259,10 +259,11 @@ def test_jitter_is_followed():
 
 def test_response_maps_are_exact():
     """The maps the products carry are the fit's exact response: at integer offsets they
-    equal the operator applied to the moved point-source image (to 1e-12), and on axis
-    rho = gain = 1."""
+    equal the operator applied to the moved point-source image (to 1e-6, the float32 FFT
+    the maps are made with; they are stored as float32), and on axis rho = gain = 1."""
     import torch
 
+    from ami3.core.response import RESPONSE_REACH, response_maps
     from ami3.core.windows import centred_windows
 
     geom = splodge_geometry((69, 69), PS, "F480M")
@@ -272,18 +273,21 @@ def test_response_maps_are_exact():
     op = fringes.fringe_operator(geom, c, on_axis[None] * 1e6, weighted=False)
     window = centred_windows((69, 69), torch.tensor([c], dtype=torch.float64), "supergauss",
                              24.0)[0].numpy()
-    maps = fringes.response_maps(geom, op, window)
-    o = fringes.RESPONSE_REACH
+    kernels = op.operator[:1 + 2 * fringes.N_BASELINES].reshape(-1, 69, 69)
+    maps = response_maps(fringes.centred_point_source(geom), kernels, window, c, geom.freq)
+    o = RESPONSE_REACH
     assert np.allclose(maps.rho[:, o, o], 1.0) and maps.gain[o, o] == pytest.approx(1.0)
     th0 = op.operator @ on_axis.ravel()
     z0 = th0[fringes.COS] + 1j * th0[fringes.SIN]
+    worst = 0.0
     for d in ((3, -2), (-5, 4), (16, 16), (o, -o)):
         moved = fringes.shifted_basis(geom, (c[0] + d[0], c[1] + d[1]))
         th = op.operator @ (moved[0] + moved[fringes.COS].sum(axis=0)).ravel()
         ramp = np.exp(2j * np.pi * (geom.freq[:, 0] * d[0] + geom.freq[:, 1] * d[1]))
         rho = (th[fringes.COS] + 1j * th[fringes.SIN]) / z0 * ramp
-        assert np.abs(rho - maps.rho[:, o + d[1], o + d[0]]).max() < 1e-12
-        assert th[0] / th0[0] == pytest.approx(maps.gain[o + d[1], o + d[0]], abs=1e-12)
+        worst = max(worst, np.abs(rho - maps.rho[:, o + d[1], o + d[0]]).max())
+        assert th[0] / th0[0] == pytest.approx(maps.gain[o + d[1], o + d[0]], abs=1e-6)
+    assert worst < 1e-6, worst
 
 
 @pytest.mark.parametrize("sep,dmag,pa,roll", BINARIES + [(350.0, 5.0, 60.0, 40.0)])
@@ -335,3 +339,44 @@ def test_foreign_response_table_is_ignored_with_a_warning(caplog):
         data = fitdata_from_oifits(oi, name="foreign_oi.fits")
     assert data.response is None
     assert "foreign_oi.fits: unreadable AMI3_RESPONSE" in caplog.text
+
+
+def _direct_centred_basis(geom, n_wavelengths: int) -> np.ndarray:
+    """Centred basis (43, Ny, Nx) on the padded grid by brute force: every band sample's
+    7 H^2, 2 H^2 cos, -2 H^2 sin on the whole node grid of ``splodges.pixel_nodes``, no
+    symmetry, no interpolation in wavelength."""
+    from ami3.core.splodges import pixel_nodes, pixel_sum
+
+    ny, nx = (n + 2 * fringes.PAD + 1 - n % 2 for n in geom.shape)
+    x, wq = pixel_nodes(nx)
+    y, _ = pixel_nodes(ny)
+    sx, sy = (p * MAS for p in geom.pixel_scale)
+    pairs = np.array(baseline_pairs(7))
+    d = geom.holes[pairs[:, 1]] - geom.holes[pairs[:, 0]]
+    env = np.zeros((len(y), len(x)))
+    fringe = np.zeros((21, len(y), len(x)), dtype=complex)
+    for lk, wk in zip(*get_filter(geom.filter_name).transmission(n_wavelengths), strict=True):
+        ux, uy = x * sx / lk, y * sy / lk
+        h2 = hexagon_transform(ux[None, :], uy[:, None], geom.flat_to_flat,
+                               geom.rotation_deg) ** 2 * wk / lk**2
+        env += h2
+        fringe += h2 * (np.exp(2j * np.pi * np.outer(d[:, 1], uy))[:, :, None]
+                        * np.exp(2j * np.pi * np.outer(d[:, 0], ux))[:, None, :])
+    out = np.concatenate([7 * env[None], 2 * fringe.real, -2 * fringe.imag])
+    return pixel_sum(out, wq) * sx * sy / (7 * np.sqrt(3.0) / 2.0 * geom.flat_to_flat**2)
+
+
+@pytest.mark.parametrize("shape, filt, rot", [((11, 11), "F277W", 1.5), ((10, 10), "F480M", 0.0)])
+def test_centred_basis_matches_direct_band_sum(shape, filt, rot):
+    """The centred basis (half the grid by symmetry, the envelope and each baseline's
+    phasors interpolated in wavelength from a few band nodes) equals the direct float64 sum
+    over all 41 band samples, image by image."""
+    geom = splodge_geometry(shape, PS, filt, rotation_deg=rot)
+    fast = fringes.centred_basis(geom)
+    direct = _direct_centred_basis(geom, fringes.MODEL_WAVELENGTHS)
+    assert fast.shape == direct.shape
+    peak = np.abs(direct).max(axis=(1, 2))
+    assert (np.abs(fast - direct).max(axis=(1, 2)) / peak).max() < 1e-9
+    # the comparison resolves the band sampling: 40 samples instead of 41 is far off
+    coarse = _direct_centred_basis(geom, 40)
+    assert (np.abs(coarse - direct).max(axis=(1, 2)) / peak).max() > 1e-7

@@ -33,18 +33,23 @@ from functools import lru_cache
 
 import numpy as np
 
-from ami3.core.mtf import MAS, hexagon_transform
+from ami3.core.mtf import MAS
+from ami3.core.response import PAD, grid_shift
 from ami3.core.splodges import (
     MODEL_WAVELENGTHS,
     SplodgeGeometry,
+    band_envelope,
+    band_interpolation,
+    chebyshev_weights,
+    grid_reach,
+    node_phasors,
+    phase_nodes,
     pixel_nodes,
     pixel_sum,
     psf_norm,
 )
 from ami3.instrument import baseline_pairs, get_filter
 
-#: Pixels of padding around the cut for the centred basis (its Fourier shift wraps there).
-PAD = 24
 #: Pixel rows of the basis evaluated at a time (memory: ~4 MB of node grids).
 _BLOCK = 16
 #: Parameter layout of the fit: envelope, 21 cosine, 21 sine, 2 envelope gradients.
@@ -76,39 +81,46 @@ def centred_basis(geom: SplodgeGeometry, *, n_wavelengths: int = MODEL_WAVELENGT
 @lru_cache(maxsize=8)
 def _centred_basis(shape, pixel_scale, filter_name, flat_to_flat, rotation_deg, holes,
                    n_wavelengths) -> np.ndarray:
+    # Fringe b, sum_k wt_k / l_k^2 H_k^2 e^{2 pi i d_b . u_k} over the band samples k, is
+    # sum_j H_j^2 G_bj with the envelope at a few band nodes j (splodges.band_interpolation:
+    # H_k^2 = sum_j w_jk H_j^2) and G_bj(y, x) = sum_k c_jk ey_bk(y) ex_bk(x) a matrix
+    # product (c_jk = w_jk wt_k / l_k^2), ex_bk itself interpolated in 1/lambda from its
+    # value at r_b nodes (splodges.phase_nodes: within 1e-12)
     ny, nx = (n + 2 * PAD + 1 - n % 2 for n in shape)  # odd, so the shift stays real
     top = (ny + 1) // 2  # pixel rows down to the centre one; the rest follow by symmetry
     x, wq = pixel_nodes(nx)
     y_all, _ = pixel_nodes(ny)
     q = len(wq)
-    sx, sy = (p * MAS for p in pixel_scale)
     h = np.asarray(holes)
     pairs = np.array(baseline_pairs(len(h)))
     d = h[pairs[:, 1]] - h[pairs[:, 0]]  # (21, 2) m, as splodges.detector_frequencies
     wl, wt = get_filter(filter_name).transmission(n_wavelengths)
+    lam, weights = band_interpolation(wl, grid_reach(x, y_all[: top * q], pixel_scale),
+                                      flat_to_flat)
+    c = weights * (wt / wl**2)  # (K, n)
+    sx, sy = (p * MAS for p in pixel_scale)
+    ey = node_phasors(d[:, 1, None] * sy / wl, ny)  # (21, n, ny q)
+    factors = []  # per baseline: (n, K r) weights, (r, nx q) phasors in x at r nodes
+    for dx in d[:, 0]:
+        rho = np.pi * abs(dx) * sx * np.abs(x).max() * (1 / wl.min() - 1 / wl.max())
+        k_nodes, w_x = chebyshev_weights(1.0 / wl, phase_nodes(rho, 1e-12))
+        left = (c[:, :, None] * w_x.T[None]).transpose(1, 0, 2).reshape(len(wl), -1)
+        factors.append((left.astype(complex), node_phasors(dx * sx * k_nodes, nx)))
     scale = psf_norm(pixel_scale, len(h), flat_to_flat)
     upper = np.empty((1 + 2 * len(d), top, nx))
     for r0 in range(0, top, _BLOCK):  # blocks of pixel rows keep the node grids small
         rows = np.arange(r0, min(r0 + _BLOCK, top))
-        y = y_all[rows[0] * q:(rows[-1] + 1) * q]
-        env = np.zeros((len(y), len(x)))
-        fringe = np.zeros((len(d), len(y), len(x)), dtype=np.complex64)
-        tmp = np.empty(fringe.shape[1:], dtype=np.complex64)
-        for lk, wk in zip(wl, wt, strict=True):
-            ux, uy = x * sx / lk, y * sy / lk
-            h2 = hexagon_transform(ux[None, :], uy[:, None], flat_to_flat, rotation_deg) ** 2
-            h2 *= wk / (lk * lk)
-            env += h2
-            h2 = h2.astype(np.float32)
-            ex = np.exp(2j * np.pi * np.outer(d[:, 0], ux)).astype(np.complex64)
-            ey = np.exp(2j * np.pi * np.outer(d[:, 1], uy)).astype(np.complex64)
-            for b in range(len(d)):  # in place: H^2 e^{2 pi i d_b . u}, separable in x, y
-                np.multiply(h2, ey[b][:, None], out=tmp)
-                tmp *= ex[b][None, :]
-                fringe[b] += tmp
-        upper[0, rows] = len(h) * pixel_sum(env, wq) * scale
-        upper[1:1 + len(d), rows] = 2.0 * pixel_sum(np.ascontiguousarray(fringe.real), wq) * scale
-        upper[1 + len(d):, rows] = -2.0 * pixel_sum(np.ascontiguousarray(fringe.imag), wq) * scale
+        ys = slice(rows[0] * q, (rows[-1] + 1) * q)
+        h2 = band_envelope(x, y_all[ys], pixel_scale, flat_to_flat, rotation_deg, lam)
+        upper[0, rows] = len(h) * scale * pixel_sum(np.tensordot(c.sum(axis=1), h2, 1), wq)
+        h2 = np.ascontiguousarray(h2.transpose(1, 0, 2))  # (rows q, K, nx q)
+        for b, (left, ex) in enumerate(factors):
+            g = (ey[b, :, ys].T @ left).reshape(-1, len(ex)) @ ex
+            g = g.reshape(h2.shape)  # G_bj (rows q, K, nx q)
+            upper[1 + b, rows] = 2.0 * scale * pixel_sum(
+                np.einsum("yjx,yjx->yx", g.real, h2), wq)
+            upper[1 + len(d) + b, rows] = -2.0 * scale * pixel_sum(
+                np.einsum("yjx,yjx->yx", g.imag, h2), wq)
     # E and C are even, S is odd (H(-u) = H(u)): the lower rows are the upper ones reversed
     sign = np.r_[np.ones(1 + len(d)), -np.ones(len(d))][:, None, None]
     lower = sign * upper[:, : ny - top][:, ::-1, ::-1]
@@ -151,18 +163,18 @@ def _point_source(basis: np.ndarray) -> np.ndarray:
     return basis[0] + basis[COS].sum(axis=0)
 
 
-def _grid_shift(n_big: int, n: int, c: float) -> float:
-    """Shift (pixels) on the odd padded grid that puts its centred image at ``c`` pixels
-    from the centre of a cut of ``n`` (half a pixel off for even ``n``)."""
-    return c - (n_big - n - 2 * PAD) / 2
+def centred_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = MODEL_WAVELENGTHS
+                         ) -> np.ndarray:
+    """The unit point-source image E + sum C_b (Ny, Nx) of :func:`centred_basis`."""
+    return _point_source(centred_basis(geom, n_wavelengths=n_wavelengths))
 
 
 @lru_cache(maxsize=8)
 def _shifted_basis(key, n_wavelengths, cx, cy) -> np.ndarray:
     big = _centred_basis(*key, n_wavelengths)
     (ny, nx), (nby, nbx) = key[0], big.shape[1:]
-    ay, dy = _shift_matrices(nby, ny, _grid_shift(nby, ny, cy))
-    ax, dx = _shift_matrices(nbx, nx, _grid_shift(nbx, nx, cx))
+    ay, dy = _shift_matrices(nby, ny, grid_shift(nby, ny, cy))
+    ax, dx = _shift_matrices(nbx, nx, grid_shift(nbx, nx, cx))
     moved = ay @ big @ ax.T
     psf = _point_source(big)
     grad = [ay @ m @ dx.T for m in (big[0], psf)] + [dy @ m @ ax.T for m in (big[0], psf)]
@@ -282,66 +294,3 @@ def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
         flux = model.sum() / _point_source(basis).sum()
         ratio = noise.b / (noise.a * flux) if noise.a > 0 else float("inf")
     return FringeOperator(tuple(centre), p, cov, noise, ratio, p[TILT] @ move)
-
-
-#: Largest offset (pixels, each axis) of a source from the basis centre in the maps of
-#: :func:`response_maps`: 1.5 arcsec, beyond ``ami3 fit``'s default search radius
-#: (1.2 lambda / hole: 1.45 arcsec in F480M); the model sees nothing outside the maps (at
-#: 16 pixels the noise-weighted fit still kept 0.67 of a source's flux). Below PAD.
-RESPONSE_REACH = PAD - 1
-
-
-@dataclass(frozen=True)
-class ResponseMaps:
-    """The fit's response to a unit point source at detector offsets d from the basis
-    centre, on the grid ``offsets`` (n,) pixels of both axes (rows: dy, columns: dx).
-
-    rho : (21, n, n) complex, fringe coefficient over its value at d = 0 with the phase
-    of the source's position, exp(-2 pi i k_b . d), taken out (what is left is the fit's
-    envelope weighting, band smearing and cross-talk: smooth in d); gain : (n, n),
-    envelope coefficient over its value at 0; centring_gain (n, n) and moment (2, n, n)
-    pixels: the centring window's flux and first moment about the basis centre of the
-    same source, over the on-axis windowed flux (what places the basis centre on a
-    scene: its windowed photocentre).
-    """
-
-    offsets: np.ndarray
-    rho: np.ndarray
-    gain: np.ndarray
-    centring_gain: np.ndarray
-    moment: np.ndarray
-
-
-def response_maps(geom: SplodgeGeometry, op: FringeOperator, window: np.ndarray, *,
-                  reach: int = RESPONSE_REACH,
-                  n_wavelengths: int = MODEL_WAVELENGTHS) -> ResponseMaps:
-    """Response of the fit ``op`` to a unit point source at integer-pixel offsets
-    |d| <= ``reach`` from its basis centre (exact: the fit is linear, theta = P PSF(. - d)),
-    and of the centring ``window`` (ny, nx), centred there, to the same source. Costs
-    ~50 FFTs of the padded grid."""
-    big = _centred_basis(*_key(geom), int(n_wavelengths))
-    (ny, nx), (nby, nbx) = geom.shape, big.shape[1:]
-    cx, cy = op.centre
-    # the point source at the basis centre on the padded grid, in Fourier space: the
-    # band-limited shift of the whole periodic grid is a phase ramp
-    ky, kx = np.fft.fftfreq(nby)[:, None], np.fft.rfftfreq(nbx)[None, :]
-    psf_ft = np.fft.rfft2(_point_source(big)) * np.exp(
-        -2j * np.pi * (ky * _grid_shift(nby, ny, cy) + kx * _grid_shift(nbx, nx, cx)))
-    x = np.arange(nx) - (nx - 1) / 2.0 - cx
-    y = np.arange(ny) - (ny - 1) / 2.0 - cy
-    kernels = np.concatenate([op.operator[:1 + 2 * N_BASELINES].reshape(-1, ny, nx),
-                              np.stack([window, window * x[None, :], window * y[:, None]])])
-    # sum_x k(x) PSF(x - d) over the cut, which sits at [PAD, PAD + n) of the padded grid
-    # holding the PSF at the basis centre: a cross-correlation, by FFT (no wrap: reach < PAD)
-    pad = np.zeros((len(kernels), nby, nbx))
-    pad[:, PAD:PAD + ny, PAD:PAD + nx] = kernels
-    corr = np.fft.irfft2(np.conj(np.fft.rfft2(pad)) * psf_ft, s=(nby, nbx))
-    d = np.arange(-reach, reach + 1)
-    r = corr[:, (-d) % nby][:, :, (-d) % nbx]  # r[k, i, j]: source at (dx, dy) = (d[j], d[i])
-    z = r[1:1 + N_BASELINES] + 1j * r[1 + N_BASELINES:1 + 2 * N_BASELINES]
-    ramp = np.exp(2j * np.pi * (geom.freq[:, 0, None, None] * d[None, None, :]
-                                + geom.freq[:, 1, None, None] * d[None, :, None]))
-    o = reach
-    w = r[1 + 2 * N_BASELINES:]
-    return ResponseMaps(d.astype(float), z / z[:, o, o][:, None, None] * ramp,
-                        r[0] / r[0, o, o], w[0] / w[0, o, o], w[1:] / w[0, o, o])

@@ -65,26 +65,53 @@ def hexagon_transform(ux: np.ndarray, uy: np.ndarray, flat_to_flat: float,
     return _hexagon_sum(qx, qy, v, flat_to_flat)
 
 
+#: Rows of a frequency grid whose hexagon transform is evaluated at a time (in cache).
+_HEX_ROWS = 64
+
+
 def _hexagon_sum(qx: np.ndarray, qy: np.ndarray, v: np.ndarray, flat_to_flat: float
                  ) -> np.ndarray:
-    """The edge sum of :func:`hexagon_transform` at angular frequencies ``qx``, ``qy``."""
+    """The edge sum of :func:`hexagon_transform` at angular frequencies ``qx``, ``qy``.
+
+    On a grid (a row ``qx`` (1, nx) and a column ``qy`` (ny, 1)) every factor is a rank-2
+    product f1(qy) g1(qx) + f2(qy) g2(qx) of 1-D functions (sines by angle addition),
+    formed by a matrix product, ``_HEX_ROWS`` rows at a time; otherwise by broadcasting.
+    """
+    grid = qx.ndim == 2 and qy.ndim == 2 and qx.shape[0] == 1 and qy.shape[1] == 1
+    if grid and qy.shape[0] > _HEX_ROWS:
+        return np.concatenate([_hexagon_sum(qx, qy[i:i + _HEX_ROWS], v, flat_to_flat)
+                               for i in range(0, qy.shape[0], _HEX_ROWS)])
+
+    def rank2(fy, gx):  # fy[0] gx[0] + fy[1] gx[1]
+        if grid:
+            return np.stack([f.ravel() for f in fy], axis=1) @ np.stack([g.ravel() for g in gx])
+        return np.asarray(fy[0] * gx[0] + fy[1] * gx[1])
+
     r = flat_to_flat / np.sqrt(3.0)
-    q2 = qx * qx + qy * qy
-    total = np.zeros(np.broadcast_shapes(qx.shape, qy.shape))
-    for j in range(3):  # sines by angle addition: 1-D trig only when qx, qy span a grid
+    one_x, one_y = np.ones_like(qx), np.ones_like(qy)
+    total = 0.0
+    for j in range(3):
         e, m = 0.5 * (v[j + 1] - v[j]), 0.5 * (v[j + 1] + v[j])
-        qe = qx * e[0] + qy * e[1]
-        sin_qe = np.sin(qx * e[0]) * np.cos(qy * e[1]) + np.cos(qx * e[0]) * np.sin(qy * e[1])
-        sin_qm = np.sin(qx * m[0]) * np.cos(qy * m[1]) + np.cos(qx * m[0]) * np.sin(qy * m[1])
-        term = np.divide(sin_qe, qe, out=np.asarray(1.0 - qe * qe / 6.0),
-                         where=np.abs(qe) >= 1e-8)
-        term *= sin_qm
-        term *= qx * e[1] - qy * e[0]
-        total += term
+        ax, ay, bx, by = qx * e[0], qy * e[1], qx * m[0], qy * m[1]
+        qe = rank2((ay, one_y), (one_x, ax))
+        term = rank2((np.cos(ay), np.sin(ay)), (np.sin(ax), np.cos(ax)))  # sin(q . e)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            term /= qe
+        small = np.abs(qe) < 1e-8
+        if small.any():
+            term = np.where(small, 1.0 - qe * qe / 6.0, term)
+        term *= rank2((np.cos(by), np.sin(by)), (np.sin(bx), np.cos(bx)))  # sin(q . m)
+        term *= rank2((one_y, -e[0] * qy), (e[1] * qx, one_x))  # q x e
+        total = total + term
     total *= 4.0
-    area = np.sqrt(3.0) / 2.0 * flat_to_flat**2
-    return np.divide(total, q2, out=np.asarray(area * (1.0 - q2 * 5.0 * r * r / 48.0)),
-                     where=q2 * r * r >= 1e-6)
+    q2 = rank2((qy * qy, one_y), (one_x, qx * qx))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        total /= q2
+    small = q2 * r * r < 1e-6
+    if small.any():
+        area = np.sqrt(3.0) / 2.0 * flat_to_flat**2
+        total = np.where(small, area * (1.0 - q2 * 5.0 * r * r / 48.0), total)
+    return total
 
 
 def hexagon_autocorrelation(lx: np.ndarray, ly: np.ndarray, flat_to_flat: float,

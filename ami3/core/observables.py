@@ -31,14 +31,15 @@ from ami3.core.averaging import closure_amplitudes
 from ami3.core.cubes import chunks
 from ami3.core.fringes import (
     COS,
+    N_BASELINES,
     NOISE_SAMPLE,
     SIN,
     TILT,
     FringeOperator,
-    ResponseMaps,
+    centred_point_source,
     fringe_operator,
-    response_maps,
 )
+from ami3.core.response import ResponseMaps, padded_point_source, response_maps
 from ami3.core.splodges import (
     GRID_METHODS,
     METHODS,
@@ -316,8 +317,8 @@ class RawMeasurement:
     usable : (nints,) bool; plan : the ExtractionPlan used
     read_ratio : ``fringe`` method with noise weights: the weights' read-noise term
         (``ami3.core.fringes.FringeOperator``), else None
-    response : ``fringe`` method: the fit's response to off-centre sources
-        (``ami3.core.fringes.ResponseMaps``), else None
+    response : the extraction's response to off-centre sources, exact for the model
+        point source (``ami3.core.response.ResponseMaps``)
     """
 
     vis: np.ndarray
@@ -452,13 +453,51 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
             yield vis, v2, bias, bis, dc, c, bad
 
     cat = _collect(rows())
-    o = plan.options
-    centre = torch.as_tensor([op.centre], dtype=torch.float64)
-    window = centred_windows(plan.geom.shape, centre, o.window, o.window_radius,
-                             o.window_order)[0].numpy()
     cat["read_ratio"] = op.read_ratio
-    cat["response"] = response_maps(plan.geom, op, window)
+    kernels = op.operator[:1 + 2 * N_BASELINES].reshape(-1, *plan.geom.shape)  # E, C, S
+    cat["response"] = response_maps(centred_point_source(plan.geom), kernels,
+                                    _placed_window(plan, op.centre), op.centre, plan.geom.freq)
     return cat
+
+
+def _placed_window(plan: ExtractionPlan, centre: tuple[float, float]) -> np.ndarray:
+    """The plan's window (ny, nx) centred at ``centre`` (cx, cy) pixels from the cut's
+    centre."""
+    o = plan.options
+    c = torch.as_tensor([centre], dtype=torch.float64)
+    return centred_windows(plan.geom.shape, c, o.window, o.window_radius,
+                           o.window_order)[0].numpy()
+
+
+def fourier_kernels(plan: ExtractionPlan, centre: tuple[float, float],
+                    w: np.ndarray | None = None) -> np.ndarray:
+    """Real kernels (43, ny, nx) of a Fourier method with its window ``w`` (ny, nx; default
+    the plan's) at ``centre`` (cx, cy) pixels from the cut's centre: the flux (windowed
+    zero frequency), then the real and the imaginary parts of the 21 splodge estimates,
+    phases referenced to ``centre`` (the linear map ``ami3.core.response.response_maps``
+    takes)."""
+    ny, nx = plan.geom.shape
+    w = _placed_window(plan, centre) if w is None else w
+    cx, cy = centre
+    x, y = (a.numpy() for a in pixel_coordinates((ny, nx)))
+    if plan.options.method == "dft":  # w e^{-2 pi i k_b . (x - c)}
+        f = plan.freq[3:3 + N_BASELINES]
+        z = (np.exp(-2j * np.pi * f[:, 1, None, None] * (y[:, None] - cy))
+             * np.exp(-2j * np.pi * f[:, 0, None, None] * (x[None, :] - cx))) * w
+    else:  # the matched filter over the splodge's FFT pixels, as _grid_splodges
+        _, wt, kk = (a.numpy() for a in plan.grid_tensors("cpu", torch.float64))
+        ex = np.exp(-2j * np.pi * kk[..., 0, None] * (x - cx))  # (21, P, nx)
+        ey = np.exp(-2j * np.pi * kk[..., 1, None] * (y - cy))  # (21, P, ny)
+        z = np.matmul(np.swapaxes(ey * wt[..., None], 1, 2), ex) * w
+    return np.concatenate([w[None], z.real, z.imag])
+
+
+def fourier_response(plan: ExtractionPlan, centre: tuple[float, float]) -> ResponseMaps:
+    """Response maps of a Fourier method with its window at ``centre``: exact for the
+    model point source (band-sampled more coarsely, ``RESPONSE_WAVELENGTHS``)."""
+    psf = padded_point_source(plan.geom, pixel_mtf=plan.options.pixel_mtf)
+    w = _placed_window(plan, centre)
+    return response_maps(psf, fourier_kernels(plan, centre, w), w, centre, plan.geom.freq)
 
 
 def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n_iter):
@@ -546,6 +585,9 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
             centres = np.zeros((nints, 2))
             n_iter = max(n_iter, 4)
         cat = _run_chunks(images, plan, centres=centres, window_centre=None, n_iter=n_iter, **kw)
+    if options.method != "fringe":  # the window sat at wc, or followed each frame
+        cat["response"] = fourier_response(plan, wc if use_fixed else tuple(
+            float(v) for v in np.median(cat["c"], axis=0)))
     vis = cat["vis"].astype(np.complex128)
     bis = cat["bis"].astype(np.complex128)
     ca = closure_amplitudes(np.abs(vis))

@@ -218,6 +218,10 @@ MODEL_WAVELENGTHS = 41
 #: point-source transfer within 1e-7 (F480M) and 8e-7 (F380M) of 6 nodes, at 0.4 s of
 #: CPU per plan instead of 0.95 s (3 nodes: 3e-5 and 1.2e-4).
 PIXEL_NODES = 4
+#: Node rows of the model PSF evaluated at a time, and band samples of |phasors|^2 summed
+#: at a time (memory: 8 x 64 x nx q doubles).
+_PSF_ROWS = 64
+_PSF_BAND = 8
 
 
 def pixel_nodes(n: int, pixel_mtf: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -255,8 +259,10 @@ def model_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = MODEL_WAVE
     (``ami3.core.mtf.hexagon_transform``, hexagons rotated with the mask) times the sum
     of the holes' phasors; the intensity |E|^2 / (lambda^2 N_holes A_hole) is integrated
     over each pixel box by Gauss-Legendre quadrature (``pixel_mtf``; else sampled at the
-    pixel centres) and averaged over the filter's ``n_wavelengths`` band samples. Used to
-    normalise each method's response to a point source (cached; a copy is returned).
+    pixel centres) and averaged over the filter's ``n_wavelengths`` band samples (the
+    envelope interpolated between a few band nodes, :func:`band_interpolation`; only the
+    upper half evaluated, I(-x) = I(x)). Used to normalise each method's response to a
+    point source (cached; a copy is returned).
     """
     return _model_psf(tuple(geom.shape), tuple(geom.pixel_scale), geom.filter_name,
                       float(geom.flat_to_flat), float(geom.rotation_deg),
@@ -264,24 +270,124 @@ def model_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = MODEL_WAVE
                       bool(pixel_mtf)).copy()
 
 
+def chebyshev_weights(k: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Chebyshev nodes (K,) over [min k, max k] and the Lagrange weights (K, n) that
+    interpolate a function known there to the points ``k`` (n,): f(k_i) ~ sum_j w[j, i]
+    f(node_j). Where K >= n, the points themselves (weights = identity)."""
+    k = np.asarray(k, dtype=float)
+    if n_nodes >= len(k):
+        return k.copy(), np.eye(len(k))
+    lo, hi = k.min(), k.max()
+    nodes = 0.5 * (lo + hi) + 0.5 * (hi - lo) * np.cos(
+        (2 * np.arange(n_nodes) + 1) * np.pi / (2 * n_nodes))
+    # w[j, i] = prod_{m != j} (k_i - node_m) / (node_j - node_m)
+    same = np.eye(n_nodes, dtype=bool)[:, :, None]
+    ratio = (k - nodes[:, None])[None] / np.where(same, 1.0, nodes[:, None, None]
+                                                   - nodes[None, :, None])
+    return nodes, np.prod(np.where(same, 1.0, ratio), axis=1)
+
+
+def phase_nodes(rho: float, tol: float = 1e-13) -> int:
+    """Chebyshev nodes that interpolate exp(i rho t), |t| <= 1, within ``tol``: the
+    least K with the interpolation bound 2 (rho / 2)^K / K! <= tol."""
+    n, bound = 1, rho
+    while bound > tol:
+        n += 1
+        bound *= rho / (2 * n)
+    return n
+
+
+def band_interpolation(wl: np.ndarray, reach: float, flat_to_flat: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Wavelengths (K,) m at which to evaluate the hole envelope H^2(x s / lambda), and
+    the weights (K, n) interpolating it to the n band samples ``wl`` (m):
+    H^2 at wl[k] = sum_j weights[j, k] H^2 at node j.
+
+    At fixed x the envelope is an entire function of the wavenumber 1/lambda, smooth across
+    a band: Chebyshev nodes in 1/lambda over the samples' range, K = ceil(6.5 + 1.5 rho)
+    with rho = 2 pi r_vertex ``reach`` (1/lambda_min - 1/lambda_max) the band's phase span
+    of H^2 at the grid's largest angle ``reach`` (rad) (117 px: F480M rho = 1.0, K = 8;
+    F277W rho = 7.3, K = 18). Measured against every sample evaluated directly, grids of
+    31 to 129 px, all filters: the band-averaged model PSF and fringe basis within 2e-11 of
+    their peaks. Where K >= n, the samples themselves.
+    """
+    k = 1.0 / np.asarray(wl, dtype=float)
+    rho = 2.0 * np.pi * flat_to_flat / np.sqrt(3.0) * reach * (k.max() - k.min())
+    nodes, weights = chebyshev_weights(k, int(np.ceil(6.5 + 1.5 * rho)))
+    return 1.0 / nodes, weights
+
+
+def band_envelope(x: np.ndarray, y: np.ndarray, pixel_scale: tuple[float, float],
+                  flat_to_flat: float, rotation_deg: float, wavelengths: np.ndarray
+                  ) -> np.ndarray:
+    """Hole envelopes H^2 (K, ny, nx) m^4 at ``wavelengths`` (K,) m on the image-plane grid
+    ``x`` (nx,), ``y`` (ny,) pixels from the PSF centre (``ami3.core.mtf.
+    hexagon_transform``, hexagons rotated by ``rotation_deg``)."""
+    sx, sy = (p * MAS for p in pixel_scale)
+    return np.stack([hexagon_transform(x[None, :] * sx / lk, y[:, None] * sy / lk,
+                                       flat_to_flat, rotation_deg) ** 2 for lk in wavelengths])
+
+
+def grid_reach(x: np.ndarray, y: np.ndarray, pixel_scale: tuple[float, float]) -> float:
+    """Largest angle (rad) from the centre of the grid ``x`` (nx,), ``y`` (ny,) pixels."""
+    sx, sy = (p * MAS for p in pixel_scale)
+    return float(np.hypot(np.abs(x).max() * sx, np.abs(y).max() * sy))
+
+
+def node_phasors(freq: np.ndarray, n: int, pixel_mtf: bool = True) -> np.ndarray:
+    """exp(2 pi i ``freq`` x) (..., n q) at the :func:`pixel_nodes` x of ``n`` pixels, for
+    frequencies ``freq`` (...) cycles/pixel: products of the phasors of blocks of m ~
+    sqrt(n) pixels, of the pixels in a block and of the nodes in a pixel (trigonometry on
+    ~2 sqrt(n) + q points per frequency instead of n q)."""
+    f = 2j * np.pi * np.asarray(freq, dtype=float)[..., None]
+    m = int(np.ceil(np.sqrt(n)))
+    blocks = np.exp(f * (m * np.arange(-(-n // m)) - (n - 1) / 2.0))  # (..., n / m)
+    pixels = (blocks[..., :, None] * np.exp(f * np.arange(m))[..., None, :]).reshape(
+        f.shape[:-1] + (-1,))[..., :n]
+    offsets = np.exp(f * pixel_nodes(1, pixel_mtf)[0])  # (..., q)
+    out = np.empty(pixels.shape + offsets.shape[-1:], dtype=complex)
+    for i in range(offsets.shape[-1]):  # node i of every pixel
+        np.multiply(pixels, offsets[..., i, None], out=out[..., i])
+    return out.reshape(f.shape[:-1] + (-1,))
+
+
 @lru_cache(maxsize=16)
 def _model_psf(shape, pixel_scale, filter_name, flat_to_flat, rotation_deg, holes,
                n_wavelengths, pixel_mtf) -> np.ndarray:
+    # I(-x) = I(x) (real pupil): the pixel rows down to the centre one, the rest mirrored.
+    # The holes' |phasor sum|^2 at band sample k, 7 + 2 sum_b cos(2 pi d_b . u_k), is one
+    # matrix product of cos / sin factors in y and x; with the envelope at a few band nodes
+    # j, sum_k w_k / l_k^2 H_k^2 |P_k|^2 = sum_j H_j^2 sum_k c_jk |P_k|^2.
     ny, nx = shape
+    top = (ny + 1) // 2
     x, wq = pixel_nodes(nx, pixel_mtf)
-    y, _ = pixel_nodes(ny, pixel_mtf)
-    sx, sy = (p * MAS for p in pixel_scale)
+    y = pixel_nodes(ny, pixel_mtf)[0][: top * len(wq)]
     h = np.asarray(holes)
+    pairs = np.array(baseline_pairs(len(h)))
+    d = h[pairs[:, 1]] - h[pairs[:, 0]]  # (21, 2) m
     wl, wt = get_filter(filter_name).transmission(n_wavelengths)
-    img = np.zeros((ny, nx))
-    for lk, wk in zip(wl, wt, strict=True):
-        ux, uy = x * sx / lk, y * sy / lk
-        phasors = np.exp(-2j * np.pi * np.outer(uy, h[:, 1])) @ np.exp(
-            -2j * np.pi * np.outer(h[:, 0], ux))
-        field2 = hexagon_transform(ux[None, :], uy[:, None], flat_to_flat, rotation_deg) ** 2
-        inten = field2 * (phasors.real**2 + phasors.imag**2)
-        img += wk / (lk * lk) * pixel_sum(inten, wq)
+    lam, weights = band_interpolation(wl, grid_reach(x, y, pixel_scale), flat_to_flat)
+    c = weights * (wt / wl**2)  # (K, n)
+    ex = node_phasors(d[:, 0] * pixel_scale[0] * MAS / wl[:, None], nx, pixel_mtf)
+    ey = node_phasors(d[:, 1] * pixel_scale[1] * MAS / wl[:, None], ny, pixel_mtf)
+    fx = np.concatenate([np.full((len(wl), 1, len(x)), float(len(h))), 2 * ex.real,
+                         2 * ex.imag], axis=1)  # (n, 43, nx q)
+    del ex
+    nodes = np.empty((len(y), len(x)))
+    for r0 in range(0, len(y), _PSF_ROWS):
+        yb = y[r0:r0 + _PSF_ROWS]
+        rows = slice(r0, r0 + len(yb))
+        fy = np.concatenate([np.ones((len(wl), 1, len(yb))), ey.real[:, :, rows],
+                             -ey.imag[:, :, rows]], axis=1)
+        acc = np.zeros((len(c), len(yb) * len(x)))
+        for k in range(0, len(wl), _PSF_BAND):  # |P_k|^2 (band, rows, nx q), a few at a time
+            band = slice(k, k + _PSF_BAND)
+            p2 = np.matmul(fy[band].transpose(0, 2, 1), fx[band])
+            acc += c[:, band] @ p2.reshape(p2.shape[0], -1)
+        h2 = band_envelope(x, yb, pixel_scale, flat_to_flat, rotation_deg, lam)
+        nodes[rows] = np.einsum("jn,jn->n", h2.reshape(len(c), -1), acc).reshape(len(yb), -1)
+    upper = pixel_sum(nodes, wq)
+    img = np.concatenate([upper, upper[: ny - top][::-1, ::-1]])
     img *= psf_norm(pixel_scale, len(h), flat_to_flat)
     img.setflags(write=False)
     return img
-

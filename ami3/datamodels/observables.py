@@ -38,7 +38,7 @@ from ami3.instrument.mask import baseline_pairs, closure_quads, closure_triangle
 FRAME_COLUMNS = ("INT", "MJD", "FLUX", "FRINGE_POWER", "DX", "DY", "BADFRAC", "USABLE")
 #: EXTNAME of the per-integration metrics table in a rawoi file.
 FRAMES_EXTNAME = "AMI3_FRAMES"
-#: EXTNAME of the extraction's response to off-centre sources (ami3's fringe fit), carried
+#: EXTNAME of the extraction's response to off-centre sources (every ami3 extraction), carried
 #: from rawoi to oi and caloi (``ami3.modelling.response.ProductResponse`` reads it).
 RESPONSE_EXTNAME = "AMI3_RESPONSE"
 
@@ -97,7 +97,7 @@ class RawObservables:
     header : fits.Header, the primary header (provenance, AMI3* window/method cards)
     filename : the original input file name (used for naming products)
     response : astropy Table (EXTNAME ``RESPONSE_EXTNAME``) or None: how the extraction
-        sees a source away from the PSF centre, when it is not a windowed transform
+        sees a source away from the PSF centre (``ami3.core.response``)
     """
 
     vis: np.ndarray

@@ -98,7 +98,7 @@ class FitData:
     lca_err: np.ndarray = field(default_factory=lambda: np.zeros(0))
     ca_sta: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), dtype=int))
     ca_group: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
-    #: the extraction's own response maps when its product has them (ami3's fringe fit)
+    #: the extraction's own response maps when its product has them (ami3's products do)
     response: Any = None
 
     @property

@@ -8,9 +8,11 @@ Sky convention (ami-facts): u east, v north (metres), offsets (dRA, dDec) in mas
 where the band average is exact for a top-hat band in wavenumber of width
 EFF_BAND / EFF_WAVE^2: E = exp(-2 pi i sigma0 p) sinc(dsigma p) with p = u dRA + v dDec.
 An image-plane window of the extraction (``FovWindow``) multiplies each companion term
-by its response (``SceneModel.scene``: per baseline, window on the photocentre, for
-exact-frequency products; the product's own maps where it carries them, as ami3's fringe
-fit does (``response.ProductResponse``); a scalar ``fov_attenuation`` otherwise).
+by its response (``SceneModel.scene``: per baseline, window on the photocentre): the
+product's own maps where it carries them, as every ami3 extraction's does
+(``response.ProductResponse``); else, for exact-frequency products, the window's maps
+derived from its header cards (``response.window_response``); a scalar
+``fov_attenuation`` otherwise.
 Observables are formed from the band-averaged complex visibility: V2 = |V|^2 and
 CP = arg(V1 V2 V3) for the legs (u1, v1), (u2, v2), (-(u1 + u2), -(v1 + v2)).
 """

@@ -1,10 +1,14 @@
 """Per-baseline response of an extraction to off-axis sources.
 
-Two kinds: the maps of a windowed exact-frequency extraction, derived here from first
-principles (below), and the maps a product carries of its own extraction
-(``ProductResponse``: ami3's fringe fit writes the exact response of its linear fit,
-in detector pixels, as the AMI3_RESPONSE table; read as data, like any other table).
-Both give the same ``WindowResponse`` interface to ``SceneModel``.
+Two kinds: the maps a product carries of its own extraction (``ProductResponse``: every
+ami3 extraction writes the exact response of its linear map to the model point source,
+in detector pixels, as the AMI3_RESPONSE table; read as data, like any other table), and
+the maps of a windowed exact-frequency extraction derived here from first principles
+(below), for products without the table. Both give the same ``WindowResponse`` interface
+to ``SceneModel``. The first-principles maps are close near the centre but drift with
+separation: for ami3's ``dft`` default in F480M (noiseless dmag-4 binaries), the closure
+phases they predict miss by 0.2 / 0.7 / 2 / 5 / 12 / 15 % of the largest |CP| at 150 /
+300 / 500 / 700 / 1000 / 1300 mas, where the product's table misses by <= 0.4 %.
 
 An extraction that multiplies the image by a window w centred at c (the PSF centre it
 measured, i.e. the windowed photocentre of the scene) and takes the transform at the
