@@ -263,16 +263,18 @@ def test_exact_hexagon_transform_and_overlap():
     assert hexagon_autocorrelation(0.0, 0.83, f2f) == 0.0  # beyond the flat-to-flat width
 
 
-def _direct_model_psf(geom, n_wavelengths: int, pixel_mtf: bool) -> np.ndarray:
-    """The model PSF (ny, nx) by brute force: every band sample's H^2 |sum of the holes'
-    phasors|^2 on the whole node grid of ``splodges.pixel_nodes``, no symmetry, no
-    interpolation in wavelength."""
+def _direct_model_psf(geom, n_wavelengths: int, pixel_mtf: bool,
+                      at: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """The model PSF (ny, nx) by brute force, centred at ``at`` (cx, cy) pixels from the
+    cut's centre: every band sample's H^2 |sum of the holes' phasors|^2 on the whole node
+    grid of ``splodges.pixel_nodes``, no symmetry, no interpolation in wavelength."""
     from ami3.core.mtf import MAS, hexagon_transform
     from ami3.core.splodges import pixel_nodes, pixel_sum
     from ami3.instrument import get_filter
 
     x, wq = pixel_nodes(geom.shape[1], pixel_mtf)
     y, _ = pixel_nodes(geom.shape[0], pixel_mtf)
+    x, y = x - at[0], y - at[1]
     sx, sy = (p * MAS for p in geom.pixel_scale)
     img = np.zeros(geom.shape)
     for lk, wk in zip(*get_filter(geom.filter_name).transmission(n_wavelengths), strict=True):
@@ -304,6 +306,6 @@ def test_model_psf_matches_direct_band_sum(shape, filt, rot, pixel_mtf):
     assert len(band_interpolation(wl, 2e-5, geom.flat_to_flat)[0]) < MODEL_WAVELENGTHS
     fast = model_point_source(geom, pixel_mtf=pixel_mtf)
     direct = _direct_model_psf(geom, MODEL_WAVELENGTHS, pixel_mtf)
-    assert np.abs(fast - direct).max() < 1e-9 * direct.max()
+    assert np.abs(fast - direct).max() < 1e-11 * direct.max()  # measured <= 1.7e-12
     # the comparison resolves the band sampling: 40 samples instead of 41 is far off
     assert np.abs(_direct_model_psf(geom, 40, pixel_mtf) - direct).max() > 1e-7 * direct.max()

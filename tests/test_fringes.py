@@ -259,8 +259,8 @@ def test_jitter_is_followed():
 
 def test_response_maps_are_exact():
     """The maps the products carry are the fit's exact response: at integer offsets they
-    equal the operator applied to the moved point-source image (to 1e-6, the float32 FFT
-    the maps are made with; they are stored as float32), and on axis rho = gain = 1."""
+    equal the operator applied to the moved point-source image (to 1e-12), and on axis
+    rho = gain = 1."""
     import torch
 
     from ami3.core.response import RESPONSE_REACH, response_maps
@@ -286,8 +286,8 @@ def test_response_maps_are_exact():
         ramp = np.exp(2j * np.pi * (geom.freq[:, 0] * d[0] + geom.freq[:, 1] * d[1]))
         rho = (th[fringes.COS] + 1j * th[fringes.SIN]) / z0 * ramp
         worst = max(worst, np.abs(rho - maps.rho[:, o + d[1], o + d[0]]).max())
-        assert th[0] / th0[0] == pytest.approx(maps.gain[o + d[1], o + d[0]], abs=1e-6)
-    assert worst < 1e-6, worst
+        assert th[0] / th0[0] == pytest.approx(maps.gain[o + d[1], o + d[0]], abs=1e-12)
+    assert worst < 1e-12, worst
 
 
 @pytest.mark.parametrize("sep,dmag,pa,roll", BINARIES + [(350.0, 5.0, 60.0, 40.0)])
@@ -345,9 +345,10 @@ def _direct_centred_basis(geom, n_wavelengths: int) -> np.ndarray:
     """Centred basis (43, Ny, Nx) on the padded grid by brute force: every band sample's
     7 H^2, 2 H^2 cos, -2 H^2 sin on the whole node grid of ``splodges.pixel_nodes``, no
     symmetry, no interpolation in wavelength."""
+    from ami3.core.response import padded_shape
     from ami3.core.splodges import pixel_nodes, pixel_sum
 
-    ny, nx = (n + 2 * fringes.PAD + 1 - n % 2 for n in geom.shape)
+    ny, nx = padded_shape(geom.shape)
     x, wq = pixel_nodes(nx)
     y, _ = pixel_nodes(ny)
     sx, sy = (p * MAS for p in geom.pixel_scale)
@@ -376,7 +377,7 @@ def test_centred_basis_matches_direct_band_sum(shape, filt, rot):
     direct = _direct_centred_basis(geom, fringes.MODEL_WAVELENGTHS)
     assert fast.shape == direct.shape
     peak = np.abs(direct).max(axis=(1, 2))
-    assert (np.abs(fast - direct).max(axis=(1, 2)) / peak).max() < 1e-9
+    assert (np.abs(fast - direct).max(axis=(1, 2)) / peak).max() < 1e-10  # <= 2.6e-11
     # the comparison resolves the band sampling: 40 samples instead of 41 is far off
     coarse = _direct_centred_basis(geom, 40)
     assert (np.abs(coarse - direct).max(axis=(1, 2)) / peak).max() > 1e-7

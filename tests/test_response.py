@@ -21,9 +21,8 @@ from ami3.core.observables import (
     make_plan,
 )
 from ami3.core.response import (
-    PAD,
     RESPONSE_REACH,
-    grid_shift,
+    RESPONSE_WAVELENGTHS,
     padded_point_source,
     padded_shape,
     response_maps,
@@ -32,44 +31,61 @@ from ami3.core.response import (
 OFFSETS = ((3, -2), (-5, 4), (12, 9), (RESPONSE_REACH, -RESPONSE_REACH))
 
 
-def _moved(psf: np.ndarray, shape: tuple[int, int], at: tuple[float, float]) -> np.ndarray:
-    """The padded point source moved to ``at`` (pixels from the cut's centre) by a
-    band-limited shift, cut to ``shape``."""
-    (ny, nx), (nby, nbx) = shape, psf.shape
-    ky, kx = np.fft.fftfreq(nby)[:, None], np.fft.fftfreq(nbx)[None, :]
-    ramp = np.exp(-2j * np.pi * (ky * grid_shift(nby, ny, at[1]) + kx * grid_shift(nbx, nx, at[0])))
-    return np.fft.ifft2(np.fft.fft2(psf) * ramp).real[PAD:PAD + ny, PAD:PAD + nx]
-
-
-@pytest.mark.parametrize("method,shape", [("dft", (69, 69)), ("dft", (68, 68)),
-                                          ("fft", (69, 69))])
-def test_fourier_maps_are_the_extraction_of_moved_point_sources(method, shape):
+@pytest.mark.parametrize("method,shape,filt", [("dft", (69, 69), "F480M"),
+                                               ("dft", (68, 68), "F480M"),
+                                               ("dft", (69, 69), "F380M"),
+                                               ("fft", (69, 69), "F430M")])
+def test_fourier_maps_are_the_extraction_of_moved_point_sources(method, shape, filt):
     """At integer offsets d the maps equal the extraction itself (its DFT kernel, or the
     FFT and matched filter of a grid method, window fixed at the centre, phases
-    referenced there) applied to the model point source moved to centre + d: to 1e-6,
-    the float32 FFT the maps are made with."""
-    plan = make_plan(shape, PS, "F480M", ExtractOptions(method=method))
+    referenced there) applied to the model point source evaluated directly at centre + d
+    (brute force, ``test_extract._direct_model_psf``, with the maps' band sampling): the
+    band-limited shift the maps use is exact for these Nyquist-sampled filters to the
+    light it cannot hold (rho and gain within 1e-6, measured <= 2e-7); the centring
+    window's moments too (measured <= 9e-8 px)."""
+    from test_extract import _direct_model_psf
+
+    from ami3.core.splodges import splodge_geometry
+
+    plan = make_plan(shape, PS, filt, ExtractOptions(method=method))
     c = (0.23, -0.31)
     maps = fourier_response(plan, c)
-    psf = padded_point_source(plan.geom)
-    assert psf.shape == padded_shape(shape)
+    assert padded_point_source(plan.geom).shape == padded_shape(shape)
     cm = torch.tensor([c], dtype=torch.float64)
-    window = torch.as_tensor(_placed_window(plan, c))
+    window = _placed_window(plan, c)
+    geom = splodge_geometry(shape, PS, filt)
+    x = np.arange(shape[1]) - (shape[1] - 1) / 2.0 - c[0]
+    y = np.arange(shape[0]) - (shape[0] - 1) / 2.0 - c[1]
 
-    def extract(image):
+    def extract(at):
+        image = _direct_model_psf(geom, RESPONSE_WAVELENGTHS, True, at=at)
         img = torch.as_tensor(image)[None]
-        raw = _finish(_dft(img, plan.kernel("cpu", torch.float64, c)), img * window, cm, plan)
-        return raw.dc.numpy()[0], raw.splodges.numpy()[0]
+        raw = _finish(_dft(img, plan.kernel("cpu", torch.float64, c)),
+                      img * torch.as_tensor(window), cm, plan)
+        wi = window * image
+        return (raw.dc.numpy()[0], raw.splodges.numpy()[0],
+                np.array([np.sum(wi * x[None, :]), np.sum(wi * y[:, None])]))
 
-    dc0, z0 = extract(_moved(psf, shape, c))
+    dc0, z0, _ = extract(c)
     o = RESPONSE_REACH
     assert np.allclose(maps.rho[:, o, o], 1.0) and maps.gain[o, o] == pytest.approx(1.0)
     for d in OFFSETS:
-        dc, z = extract(_moved(psf, shape, (c[0] + d[0], c[1] + d[1])))
+        dc, z, mom = extract((c[0] + d[0], c[1] + d[1]))
         ramp = np.exp(2j * np.pi * (plan.geom.freq[:, 0] * d[0] + plan.geom.freq[:, 1] * d[1]))
-        assert np.abs(z / z0 * ramp - maps.rho[:, o + d[1], o + d[0]]).max() < 1e-6
-        assert dc / dc0 == pytest.approx(maps.gain[o + d[1], o + d[0]], abs=1e-6)
-        assert maps.centring_gain[o + d[1], o + d[0]] == pytest.approx(dc / dc0, abs=1e-6)
+        at = (slice(None), o + d[1], o + d[0])
+        assert np.abs(z / z0 * ramp - maps.rho[at]).max() < 1e-6, d
+        assert dc / dc0 == pytest.approx(maps.gain[at[1:]], abs=1e-6)
+        assert maps.centring_gain[at[1:]] == pytest.approx(dc / dc0, abs=1e-6)
+        assert np.abs(mom / dc0 - maps.moment[at]).max() < 1e-6  # pixels
+
+
+def test_undersampled_filters_carry_no_table(tmp_path):
+    """F277W is undersampled: the band-limited shift behind the maps aliases (the check
+    above gives rho off by 0.12 there), so its products carry no response table (the fit
+    falls back to the window model)."""
+    geom_free = extract_raw(np.ones((2, 69, 69)), PS, "F277W")
+    assert geom_free.response is None
+    assert extract_raw(np.ones((2, 69, 69)), PS, "F480M").response is not None
 
 
 def test_coarse_band_sampling_of_the_maps():
@@ -87,11 +103,11 @@ def test_coarse_band_sampling_of_the_maps():
     assert np.abs(coarse.gain - fine.gain).max() < 1e-4
 
 
-@pytest.mark.parametrize("method,sep,pa,roll,tol_frac", [
-    ("dft", 500.0, 60.0, 40.0, 0.03), ("dft", 1000.0, 200.0, 15.0, 0.03),
-    ("dft", 1300.0, 60.0, 40.0, 0.03), ("fft", 700.0, 60.0, 40.0, 0.03)])
+@pytest.mark.parametrize("method,sep,pa,roll,worst", [
+    ("dft", 500.0, 60.0, 40.0, 0.01), ("dft", 1000.0, 200.0, 15.0, 0.01),
+    ("dft", 1300.0, 60.0, 40.0, 0.01), ("fft", 700.0, 60.0, 40.0, 0.02)])
 def test_wide_binary_cp_matches_the_products_response(tmp_path, method, sep, pa, roll,
-                                                      tol_frac):
+                                                      worst):
     """Check 2 beyond the issue's separations, through the product's own response
     (SceneModel with the AMI3_RESPONSE maps): noiseless dmag-4 binaries, target CP minus
     the point source's, within max(0.02 deg, 3 % of |CP|) (measured 0.01-0.4 % of the
@@ -119,6 +135,36 @@ def test_wide_binary_cp_matches_the_products_response(tmp_path, method, sep, pa,
     assert model.response is not None and not model.smear
     dra, ddec = sep_pa_to_radec(sep, pa)
     expected = np.rad2deg(model.binary(dra, ddec, 10 ** -1.6)[1])
-    tol = np.maximum(0.02, tol_frac * np.abs(expected))
+    tol = np.maximum(0.02, 0.03 * np.abs(expected))
     assert np.abs(expected).max() > 0.5
     assert np.all(np.abs(cp - expected) <= tol), (np.abs(cp - expected) / tol).max()
+    assert np.abs(cp - expected).max() < worst * np.abs(expected).max()  # as measured
+
+
+def test_search_beyond_the_maps_is_flagged(tmp_path, caplog):
+    """The maps reach 1.5 arcsec (F480M): the default search stays inside them quietly; a
+    hand-set annulus beyond gets a warning naming the file (the model gives a companion
+    there no light)."""
+    import logging
+
+    from ami3.modelling import make_grid, make_terms
+    from ami3.modelling.data import fitdata_from_oifits
+    from ami3.steps.extract import ExtractStep
+
+    _, exp, _ = _sim(tmp_path, "p", nints=2, photons=1e7, offset_px=(0.2, 0.1), seed=3)
+    step = ExtractStep(save_results=False, save_oi=False)
+    step.run(exp)
+    data = fitdata_from_oifits(step.mean.to_oifits(), name="p_oi.fits")
+    reach = data.response.reach_mas
+    assert 1450 < reach < 1520  # 23 px at 65.3-65.7 mas/px
+    terms = make_terms([data], {"cp"})
+
+    def flagged() -> bool:
+        return any("p_oi.fits" in r.getMessage() and "AMI3_RESPONSE" in r.getMessage()
+                   for r in caplog.records)
+
+    with caplog.at_level(logging.WARNING, logger="ami3.modelling.search"):
+        make_grid(terms)
+        assert not flagged()
+        make_grid(terms, sep_range=(100.0, 2000.0))
+        assert flagged()

@@ -34,7 +34,7 @@ from functools import lru_cache
 import numpy as np
 
 from ami3.core.mtf import MAS
-from ami3.core.response import PAD, grid_shift
+from ami3.core.response import PAD, grid_shift, padded_shape
 from ami3.core.splodges import (
     MODEL_WAVELENGTHS,
     SplodgeGeometry,
@@ -86,7 +86,7 @@ def _centred_basis(shape, pixel_scale, filter_name, flat_to_flat, rotation_deg, 
     # H_k^2 = sum_j w_jk H_j^2) and G_bj(y, x) = sum_k c_jk ey_bk(y) ex_bk(x) a matrix
     # product (c_jk = w_jk wt_k / l_k^2), ex_bk itself interpolated in 1/lambda from its
     # value at r_b nodes (splodges.phase_nodes: within 1e-12)
-    ny, nx = (n + 2 * PAD + 1 - n % 2 for n in shape)  # odd, so the shift stays real
+    ny, nx = padded_shape(shape)  # odd, so the shift stays real
     top = (ny + 1) // 2  # pixel rows down to the centre one; the rest follow by symmetry
     x, wq = pixel_nodes(nx)
     y_all, _ = pixel_nodes(ny)

@@ -50,6 +50,7 @@ from ami3.core.splodges import (
     splodge_geometry,
 )
 from ami3.core.windows import WINDOW_KINDS, centred_windows, pixel_coordinates
+from ami3.instrument import get_filter
 from ami3.instrument.mask import triangle_baselines
 
 log = logging.getLogger(__name__)
@@ -318,7 +319,7 @@ class RawMeasurement:
     read_ratio : ``fringe`` method with noise weights: the weights' read-noise term
         (``ami3.core.fringes.FringeOperator``), else None
     response : the extraction's response to off-centre sources, exact for the model
-        point source (``ami3.core.response.ResponseMaps``)
+        point source (``ami3.core.response.ResponseMaps``); None for undersampled filters
     """
 
     vis: np.ndarray
@@ -432,7 +433,7 @@ def _collect(rows) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v, axis=0) for k, v in out.items()}
 
 
-def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
+def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, response):
     """As :func:`_run_chunks` for the ``fringe`` method: one fit operator for the exposure,
     noise-weighted from its first NOISE_SAMPLE integrations, those without missing pixels
     where any are complete (whatever ``chunk``; ``ami3.core.fringes``); also the weights'
@@ -454,9 +455,11 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
 
     cat = _collect(rows())
     cat["read_ratio"] = op.read_ratio
-    kernels = op.operator[:1 + 2 * N_BASELINES].reshape(-1, *plan.geom.shape)  # E, C, S
-    cat["response"] = response_maps(centred_point_source(plan.geom), kernels,
-                                    _placed_window(plan, op.centre), op.centre, plan.geom.freq)
+    if response:
+        kernels = op.operator[:1 + 2 * N_BASELINES].reshape(-1, *plan.geom.shape)  # E, C, S
+        cat["response"] = response_maps(centred_point_source(plan.geom), kernels,
+                                        _placed_window(plan, op.centre), op.centre,
+                                        plan.geom.freq)
     return cat
 
 
@@ -494,8 +497,10 @@ def fourier_kernels(plan: ExtractionPlan, centre: tuple[float, float],
 
 def fourier_response(plan: ExtractionPlan, centre: tuple[float, float]) -> ResponseMaps:
     """Response maps of a Fourier method with its window at ``centre``: exact for the
-    model point source (band-sampled more coarsely, ``RESPONSE_WAVELENGTHS``)."""
-    psf = padded_point_source(plan.geom, pixel_mtf=plan.options.pixel_mtf)
+    model point source (band-sampled more coarsely, ``RESPONSE_WAVELENGTHS``). Where the
+    window followed each integration, ``centre`` is their median: the maps move by ~2e-4
+    per 0.1 pixel of centre."""
+    psf = padded_point_source(plan.geom)  # the sky's sources are pixel-integrated
     w = _placed_window(plan, centre)
     return response_maps(psf, fourier_kernels(plan, centre, w), w, centre, plan.geom.freq)
 
@@ -560,6 +565,9 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
                  fixed_window) -> RawMeasurement:
     nints, ny, nx = np.shape(images)
     plan = make_plan((ny, nx), tuple(float(s) for s in pixel_scale), filter_name, options)
+    # the maps move the model point source by a band-limited shift: undersampled filters
+    # (F277W) alias, and a table known to be wrong is worse than none
+    response = get_filter(filter_name).nyquist
     n_iter = options.n_iter if options.n_iter is not None else (2 if centres is not None else 4)
     kw = dict(device=device, dtype=dtype, chunk=chunk)
     spread = None if centres is None else _spread(np.asarray(centres, dtype=float))
@@ -568,7 +576,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
     if options.method == "fringe":
         wc = _window_centre(images, centres, plan, device)
         cat = _run_fringe(images, plan, window_centre=wc,
-                          weighted=options.fringe_weights == "noise", **kw)
+                          weighted=options.fringe_weights == "noise", response=response, **kw)
         if _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:  # jitter, or noisy centres
             log.info("centres spread by %.3f pixels: the fringe fit follows them to first "
                      "order only", _spread(cat["c"]))
@@ -585,7 +593,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
             centres = np.zeros((nints, 2))
             n_iter = max(n_iter, 4)
         cat = _run_chunks(images, plan, centres=centres, window_centre=None, n_iter=n_iter, **kw)
-    if options.method != "fringe":  # the window sat at wc, or followed each frame
+    if options.method != "fringe" and response:  # window at wc, or following each frame
         cat["response"] = fourier_response(plan, wc if use_fixed else tuple(
             float(v) for v in np.median(cat["c"], axis=0)))
     vis = cat["vis"].astype(np.complex128)

@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.fft
+import torch
 
 from ami3.core.splodges import SplodgeGeometry, model_point_source
 
@@ -38,7 +38,7 @@ RESPONSE_REACH = PAD - 1
 #: Band samples of the padded point source behind the Fourier methods' maps: rho and gain
 #: are ratios, and 11 samples move them by < 1e-4 from 41 (F480M, whole reach).
 RESPONSE_WAVELENGTHS = 11
-#: Kernels transformed at a time (keeps the temporaries near 1 MB).
+#: Kernels transformed at a time (keeps the temporaries near 2 MB).
 _FFT_BLOCK = 8
 
 
@@ -91,32 +91,34 @@ def response_maps(psf: np.ndarray, kernels: np.ndarray, window: np.ndarray,
     kernels : (1 + 2 nbl, ny, nx) real: the flux kernel, then the real parts and the
     imaginary parts of the nbl baseline kernels; window : (ny, nx) the centring window,
     centred at ``centre``; freq : (nbl, 2) cycles/pixel, the splodge centres k_b.
-    Costs ~2 (nbl + 2) float32 FFTs of the padded grid (the maps are stored as float32).
+    Costs 2 (2 nbl + 4) float64 FFTs of the padded grid (torch, ~25 ms on one core for
+    69 x 69 cuts); float64, so the stored float32 maps round the same way on any machine.
     """
     ny, nx = window.shape
     nby, nbx = psf.shape
     nbl = (len(kernels) - 1) // 2
     cx, cy = centre
     # the point source moved to the centre: a band-limited shift of the periodic grid
-    ky, kx = np.fft.fftfreq(nby)[:, None], np.fft.rfftfreq(nbx)[None, :]
-    psf_ft = np.fft.rfft2(psf) * np.exp(
-        -2j * np.pi * (ky * grid_shift(nby, ny, cy) + kx * grid_shift(nbx, nx, cx)))
-    psf_ft = psf_ft.astype(np.complex64)
+    ky, kx = torch.fft.fftfreq(nby, dtype=torch.float64), torch.fft.rfftfreq(
+        nbx, dtype=torch.float64)
+    psf_ft = torch.fft.rfft2(torch.as_tensor(psf, dtype=torch.float64)) * torch.exp(
+        -2j * np.pi * (ky[:, None] * grid_shift(nby, ny, cy)
+                       + kx[None, :] * grid_shift(nbx, nx, cx)))
     x = np.arange(nx) - (nx - 1) / 2.0 - cx
     y = np.arange(ny) - (ny - 1) / 2.0 - cy
     kernels = np.concatenate([kernels, [window, window * x[None, :], window * y[:, None]]])
     d = np.arange(-reach, reach + 1)
+    iy, ix = torch.as_tensor((-d) % nby), torch.as_tensor((-d) % nbx)
     r = np.empty((len(kernels), d.size, d.size))  # r[k, i, j]: source at (d[j], d[i])
-    pad = np.zeros((_FFT_BLOCK, nby, nbx), dtype=np.float32)
+    pad = torch.zeros((_FFT_BLOCK, nby, nbx), dtype=torch.float64)
     for k0 in range(0, len(kernels), _FFT_BLOCK):  # a few at a time: small temporaries
-        block = kernels[k0:k0 + _FFT_BLOCK]
+        block = torch.as_tensor(kernels[k0:k0 + _FFT_BLOCK])
         # sum_x k(x) PSF(x - d) over the cut, which sits at [PAD, PAD + n) of the padded
         # grid: a cross-correlation, by FFT
         pad[:len(block), PAD:PAD + ny, PAD:PAD + nx] = block
-        spec = np.conj(scipy.fft.rfft2(pad[:len(block)], workers=1))
-        spec *= psf_ft
-        corr = scipy.fft.irfft2(spec, s=(nby, nbx), workers=1)
-        r[k0:k0 + len(block)] = corr[:, (-d) % nby][:, :, (-d) % nbx]
+        spec = torch.conj(torch.fft.rfft2(pad[:len(block)])) * psf_ft
+        corr = torch.fft.irfft2(spec, s=(nby, nbx))
+        r[k0:k0 + len(block)] = corr[:, iy][:, :, ix].numpy()
     z = r[1:1 + nbl] + 1j * r[1 + nbl:1 + 2 * nbl]
     ramp = (np.exp(2j * np.pi * freq[:, 1, None, None] * d[None, :, None])
             * np.exp(2j * np.pi * freq[:, 0, None, None] * d[None, None, :]))

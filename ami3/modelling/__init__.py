@@ -1,8 +1,8 @@
 """Scene modelling of interferometric observables (any OIFITS, v1 or v2).
 
 Binary (point companions around a point or uniform-disk primary) models with bandwidth
-smearing and optional field-of-view attenuation (for exact-frequency ami3 products: the
-windowed extraction's per-baseline response and photocentre centring); correlated-
+smearing and optional field-of-view attenuation (for ami3 products: the extraction's own
+per-baseline response maps, AMI3_RESPONSE, and photocentre centring); correlated-
 closure-phase statistics; vectorised grid search with joint multi-file fits and alias
 listing; emcee posteriors; 3-sigma detection limits (Absil et al. 2011 and
 injection-recovery) and their photon-noise floor from the facts-page formula.

@@ -145,7 +145,7 @@ class SceneModel:
         self.response: WindowResponse | None = None
         single = bool(self.u.size) and np.ptp(self.wave) == 0
         if single and data.response is not None:
-            # the extraction's own maps (ami3's fringe fit): its band smearing is in them
+            # the extraction's own maps (every ami3 product): its band smearing is in them
             self.response = data.response.for_points(self.u, self.v)
             self.smear = self.smear and self.response is None
         if self.response is None and not data.band_smeared and single:

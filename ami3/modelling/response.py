@@ -8,7 +8,10 @@ the maps of a windowed exact-frequency extraction derived here from first princi
 to ``SceneModel``. The first-principles maps are close near the centre but drift with
 separation: for ami3's ``dft`` default in F480M (noiseless dmag-4 binaries), the closure
 phases they predict miss by 0.2 / 0.7 / 2 / 5 / 12 / 15 % of the largest |CP| at 150 /
-300 / 500 / 700 / 1000 / 1300 mas, where the product's table misses by <= 0.4 %.
+300 / 500 / 700 / 1000 / 1300 mas, where the product's table misses by <= 0.4 %. A fit
+absorbs most of the difference into the companion's position: bright binaries fitted
+through these maps come out 0.1-0.4 mas closer in (500-1300 mas), within 0.04 mas through
+the table (``benchmarks/wide_binaries.py``).
 
 An extraction that multiplies the image by a window w centred at c (the PSF centre it
 measured, i.e. the windowed photocentre of the scene) and takes the transform at the
@@ -120,7 +123,9 @@ class DetectorResponse(WindowResponse):
 @dataclass(frozen=True)
 class ProductResponse:
     """An extraction's own response maps, read from its product (the ``AMI3_RESPONSE``
-    table ami3's fringe fit writes, ``ami3.datamodels.observables.response_table``).
+    table every ami3 extraction writes, ``ami3.datamodels.observables.response_table``).
+    Exact at the grid's integer pixel offsets; bilinear interpolation between them adds
+    up to ~1e-3 in rho (``dft``; ~4e-3 for the FFT-grid matched filters).
 
     offsets : (n,) pixels; rho : (nbl, n, n) complex; gain, centring_gain : (n, n);
     moment : (2, n, n) pixels; cd : (2, 2) mas/pixel; u, v : (nbl,) m of the baselines.
@@ -150,6 +155,13 @@ class ProductResponse:
         return cls(offsets, rho.reshape(nbl, n, n), np.asarray(t["GAIN"], float).reshape(n, n),
                    np.asarray(t["CGAIN"], float).reshape(n, n),
                    np.asarray(t["MOMENT"], float).T.reshape(2, n, n), cd, u, v)
+
+    @property
+    def reach_mas(self) -> float:
+        """Radius (mas) within which every sky offset lies on the maps (beyond it a model
+        source may fall off them and see no light): the circle inside the sky image of
+        the square of pixel offsets."""
+        return float(np.max(np.abs(self.offsets)) / np.max(np.hypot(*np.linalg.inv(self.cd).T)))
 
     def for_points(self, u: np.ndarray, v: np.ndarray, *, tol_m: float = 1e-3
                    ) -> DetectorResponse | None:

@@ -304,12 +304,28 @@ def make_grid(terms: list[Term], *, sep_range: tuple[float, float] | None = None
         dra = np.arange(min(x1, x2), max(x1, x2) + 0.5 * step, step)
         ddec = np.arange(min(y1, y2), max(y1, y2) + 0.5 * step, step)
         inside = np.ones((ddec.size, dra.size), dtype=bool)
-        return Grid(dra, ddec, inside)
-    rmin, rmax = sep_range if sep_range is not None else (0.5 * res, default_rmax(terms))
-    n = int(np.ceil(rmax / step))
-    axis = np.arange(-n, n + 1) * step
-    rr = np.hypot(*np.meshgrid(axis, axis))
-    return Grid(axis.copy(), axis.copy(), (rr >= rmin) & (rr <= rmax), (rmin, rmax))
+        grid = Grid(dra, ddec, inside)
+    else:
+        rmin, rmax = sep_range if sep_range is not None else (0.5 * res, default_rmax(terms))
+        n = int(np.ceil(rmax / step))
+        axis = np.arange(-n, n + 1) * step
+        rr = np.hypot(*np.meshgrid(axis, axis))
+        grid = Grid(axis.copy(), axis.copy(), (rr >= rmin) & (rr <= rmax), (rmin, rmax))
+    _warn_beyond_response(terms, grid)
+    return grid
+
+
+def _warn_beyond_response(terms: list[Term], grid: Grid) -> None:
+    """Warn when the grid reaches past a product's response maps, where the model gives
+    a companion no light (no sensitivity there; never a false detection)."""
+    rr = np.hypot(*np.meshgrid(grid.dra, grid.ddec))[grid.inside]
+    far = float(rr.max()) if rr.size else 0.0
+    for t in terms:
+        r = t.data.response
+        if r is not None and far > r.reach_mas:
+            log.warning("%s: the search reaches %.0f mas but the product's response maps "
+                        "(AMI3_RESPONSE) cover %.0f mas; the model sees no companion beyond",
+                        t.data.name, far, r.reach_mas)
 
 
 def default_rmax(terms: list[Term]) -> float:

@@ -166,7 +166,8 @@ class ExtractStep(Step):
                 raise ConfigError("steps.extract.device = 'cuda' but no CUDA device is available")
         if not filt.nyquist:
             self.log.warning("%s: %s is undersampled; long-baseline splodges alias and "
-                             "overlap, so its observables are unreliable", name, filt.name)
+                             "overlap, so its observables are unreliable (and its products "
+                             "carry no AMI3_RESPONSE table)", name, filt.name)
         opts = self._options(exposure)
         centres = _centres(exposure)
         if centres is None:
