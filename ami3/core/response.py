@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-import torch
+import scipy.fft
 
 from ami3.core.splodges import SplodgeGeometry, model_point_source
 
@@ -91,38 +91,37 @@ def response_maps(psf: np.ndarray, kernels: np.ndarray, window: np.ndarray,
     kernels : (1 + 2 nbl, ny, nx) real: the flux kernel, then the real parts and the
     imaginary parts of the nbl baseline kernels; window : (ny, nx) the centring window,
     centred at ``centre``; freq : (nbl, 2) cycles/pixel, the splodge centres k_b.
-    Costs 2 (2 nbl + 4) float64 FFTs of the padded grid (torch, ~25 ms on one core for
-    69 x 69 cuts); float64, so the stored float32 maps round the same way on any machine.
+    Costs 2 (2 nbl + 4) float64 FFTs of the padded grid (~28 ms on one core for 69 x 69
+    cuts); float64, so the stored float32 maps round the same way on any machine.
     """
     ny, nx = window.shape
     nby, nbx = psf.shape
     nbl = (len(kernels) - 1) // 2
     cx, cy = centre
     # the point source moved to the centre: a band-limited shift of the periodic grid
-    ky, kx = torch.fft.fftfreq(nby, dtype=torch.float64), torch.fft.rfftfreq(
-        nbx, dtype=torch.float64)
-    psf_ft = torch.fft.rfft2(torch.as_tensor(psf, dtype=torch.float64)) * torch.exp(
-        -2j * np.pi * (ky[:, None] * grid_shift(nby, ny, cy)
-                       + kx[None, :] * grid_shift(nbx, nx, cx)))
+    ky, kx = np.fft.fftfreq(nby)[:, None], np.fft.rfftfreq(nbx)[None, :]
+    psf_ft = scipy.fft.rfft2(psf, workers=1) * np.exp(
+        -2j * np.pi * (ky * grid_shift(nby, ny, cy) + kx * grid_shift(nbx, nx, cx)))
     x = np.arange(nx) - (nx - 1) / 2.0 - cx
     y = np.arange(ny) - (ny - 1) / 2.0 - cy
     kernels = np.concatenate([kernels, [window, window * x[None, :], window * y[:, None]]])
     d = np.arange(-reach, reach + 1)
-    iy, ix = torch.as_tensor((-d) % nby), torch.as_tensor((-d) % nbx)
     r = np.empty((len(kernels), d.size, d.size))  # r[k, i, j]: source at (d[j], d[i])
-    pad = torch.zeros((_FFT_BLOCK, nby, nbx), dtype=torch.float64)
+    pad = np.zeros((_FFT_BLOCK, nby, nbx))
     for k0 in range(0, len(kernels), _FFT_BLOCK):  # a few at a time: small temporaries
-        block = torch.as_tensor(kernels[k0:k0 + _FFT_BLOCK])
+        block = kernels[k0:k0 + _FFT_BLOCK]
         # sum_x k(x) PSF(x - d) over the cut, which sits at [PAD, PAD + n) of the padded
         # grid: a cross-correlation, by FFT
         pad[:len(block), PAD:PAD + ny, PAD:PAD + nx] = block
-        spec = torch.conj(torch.fft.rfft2(pad[:len(block)])) * psf_ft
-        corr = torch.fft.irfft2(spec, s=(nby, nbx))
-        r[k0:k0 + len(block)] = corr[:, iy][:, :, ix].numpy()
+        spec = np.conj(scipy.fft.rfft2(pad[:len(block)], workers=1))
+        spec *= psf_ft
+        corr = scipy.fft.irfft2(spec, s=(nby, nbx), workers=1)
+        r[k0:k0 + len(block)] = corr[:, (-d) % nby][:, :, (-d) % nbx]
     z = r[1:1 + nbl] + 1j * r[1 + nbl:1 + 2 * nbl]
     ramp = (np.exp(2j * np.pi * freq[:, 1, None, None] * d[None, :, None])
             * np.exp(2j * np.pi * freq[:, 0, None, None] * d[None, None, :]))
     o = reach
     w = r[1 + 2 * nbl:]
-    return ResponseMaps(d.astype(float), z / z[:, o, o][:, None, None] * ramp,
-                        r[0] / r[0, o, o], w[0] / w[0, o, o], w[1:] / w[0, o, o])
+    rho, gain, cgain = z / z[:, o, o][:, None, None] * ramp, r[0] / r[0, o, o], w[0] / w[0, o, o]
+    rho[:, o, o], gain[o, o], cgain[o, o] = 1.0, 1.0, 1.0  # not 1 + 1e-22 i: round-off
+    return ResponseMaps(d.astype(float), rho, gain, cgain, w[1:] / w[0, o, o])
