@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_extract import BINARIES, PS, _noisy, _sim
+from test_extract import BINARIES, PS, _direct_model_psf, _noisy, _sim
 
 from ami3.core import fringes
 from ami3.core.averaging import mean_observables
@@ -259,8 +259,9 @@ def test_jitter_is_followed():
 
 def test_response_maps_are_exact():
     """The maps the products carry are the fit's exact response: at integer offsets they
-    equal the operator applied to the moved point-source image (to 1e-12), and on axis
-    rho = gain = 1."""
+    equal the operator applied to the moved point-source image (to 1e-12), and to the
+    point source evaluated directly there (brute force, to 1e-6: the band-limited shift;
+    measured 1.7e-7); on axis rho = gain = 1."""
     import torch
 
     from ami3.core.response import RESPONSE_REACH, response_maps
@@ -287,6 +288,10 @@ def test_response_maps_are_exact():
         rho = (th[fringes.COS] + 1j * th[fringes.SIN]) / z0 * ramp
         worst = max(worst, np.abs(rho - maps.rho[:, o + d[1], o + d[0]]).max())
         assert th[0] / th0[0] == pytest.approx(maps.gain[o + d[1], o + d[0]], abs=1e-12)
+        direct = op.operator @ _direct_model_psf(geom, fringes.MODEL_WAVELENGTHS, True,
+                                                 at=(c[0] + d[0], c[1] + d[1])).ravel()
+        rho = (direct[fringes.COS] + 1j * direct[fringes.SIN]) / z0 * ramp
+        assert np.abs(rho - maps.rho[:, o + d[1], o + d[0]]).max() < 1e-6
     assert worst < 1e-12, worst
 
 

@@ -83,8 +83,7 @@ def test_undersampled_filters_carry_no_table(tmp_path):
     """F277W is undersampled: the band-limited shift behind the maps aliases (the check
     above gives rho off by 0.12 there), so its products carry no response table (the fit
     falls back to the window model)."""
-    geom_free = extract_raw(np.ones((2, 69, 69)), PS, "F277W")
-    assert geom_free.response is None
+    assert extract_raw(np.ones((2, 69, 69)), PS, "F277W").response is None
     assert extract_raw(np.ones((2, 69, 69)), PS, "F480M").response is not None
 
 
@@ -142,9 +141,9 @@ def test_wide_binary_cp_matches_the_products_response(tmp_path, method, sep, pa,
 
 
 def test_search_beyond_the_maps_is_flagged(tmp_path, caplog):
-    """The maps reach 1.5 arcsec (F480M): the default search stays inside them quietly; a
-    hand-set annulus beyond gets a warning naming the file (the model gives a companion
-    there no light)."""
+    """The maps reach 23 pixels, 1.5 arcsec: the default search and a box inside stay
+    quiet; a hand-set annulus beyond gets a warning naming the file (the model gives a
+    companion there no light)."""
     import logging
 
     from ami3.modelling import make_grid, make_terms
@@ -165,6 +164,8 @@ def test_search_beyond_the_maps_is_flagged(tmp_path, caplog):
 
     with caplog.at_level(logging.WARNING, logger="ami3.modelling.search"):
         make_grid(terms)
+        make_grid(terms, box=(-1000.0, 1000.0, -1000.0, 1000.0))
+        make_grid(terms, sep_range=(100.0, 2000.0), warn=False)
         assert not flagged()
         make_grid(terms, sep_range=(100.0, 2000.0))
         assert flagged()

@@ -73,12 +73,12 @@ def grid_shift(n_big: int, n: int, c: float) -> float:
     return c - (n_big - n - 2 * PAD) / 2
 
 
-def padded_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = RESPONSE_WAVELENGTHS,
-                        pixel_mtf: bool = True) -> np.ndarray:
-    """The model point source (Ny, Nx) on the padded grid of ``geom``'s cut, centred on
-    it (``ami3.core.splodges.model_point_source``; cached there)."""
+def padded_point_source(geom: SplodgeGeometry, *, n_wavelengths: int = RESPONSE_WAVELENGTHS
+                        ) -> np.ndarray:
+    """The pixel-integrated model point source (Ny, Nx) on the padded grid of ``geom``'s
+    cut, centred on it (``ami3.core.splodges.model_point_source``; cached there)."""
     return model_point_source(replace(geom, shape=padded_shape(geom.shape)),
-                              n_wavelengths=n_wavelengths, pixel_mtf=pixel_mtf)
+                              n_wavelengths=n_wavelengths)
 
 
 def response_maps(psf: np.ndarray, kernels: np.ndarray, window: np.ndarray,

@@ -363,7 +363,8 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
         try:
             response = ProductResponse.from_table(table)
         except (KeyError, ValueError, IndexError) as exc:
-            log.warning("%s: unreadable %s table (%s); using the window model instead",
+            log.warning("%s: unreadable %s table (%s); modelling the field from the "
+                        "header's window cards instead",
                         name, RESPONSE_EXTNAME, exc)
     return FitData(
         name=name, v2_u=v2["u"], v2_v=v2["v"], v2_wave=v2["wave"], v2_band=v2["band"],

@@ -229,8 +229,11 @@ def _limits(terms: list[Term], with_comp: list[Term], best: Companion, res: Sear
     g = res.grid
     span = max(np.ptp(g.dra), np.ptp(g.ddec))
     step = options.limits_step or max(g.step, span / 50.0)
-    grid = make_grid(terms, sep_range=options.sep_range, step=step, box=options.box)
-    if options.sep_range is None and options.box is None:
+    if options.sep_range is None and options.box is None:  # the search's own annulus
         r = np.hypot(*np.meshgrid(g.dra, g.ddec))[g.inside]
-        grid = make_grid(terms, sep_range=(float(r.min()), float(r.max())), step=step)
+        grid = make_grid(terms, sep_range=(float(r.min()), float(r.max())), step=step,
+                         warn=False)
+    else:  # the search has warned about this range already
+        grid = make_grid(terms, sep_range=options.sep_range, step=step, box=options.box,
+                         warn=False)
     return detection_limits(base, grid, ndof=res.ndof, chi2_base=chi2_base)

@@ -10,8 +10,8 @@ separation: for ami3's ``dft`` default in F480M (noiseless dmag-4 binaries), the
 phases they predict miss by 0.2 / 0.7 / 2 / 5 / 12 / 15 % of the largest |CP| at 150 /
 300 / 500 / 700 / 1000 / 1300 mas, where the product's table misses by <= 0.4 %. A fit
 absorbs most of the difference into the companion's position: bright binaries fitted
-through these maps come out 0.1-0.4 mas closer in (500-1300 mas), within 0.04 mas through
-the table (``benchmarks/wide_binaries.py``).
+through these maps come out up to 0.35 mas closer in (5-7 formal sigma at 1000-1300 mas),
+within 0.07 mas (2.3 sigma) through the table (``benchmarks/wide_binaries.py``).
 
 An extraction that multiplies the image by a window w centred at c (the PSF centre it
 measured, i.e. the windowed photocentre of the scene) and takes the transform at the

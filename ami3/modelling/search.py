@@ -288,14 +288,15 @@ class Grid:
 
 
 def make_grid(terms: list[Term], *, sep_range: tuple[float, float] | None = None,
-              step: float | None = None, box: tuple[float, float, float, float] | None = None
-              ) -> Grid:
+              step: float | None = None, box: tuple[float, float, float, float] | None = None,
+              warn: bool = True) -> Grid:
     """Grid from a separation annulus or a box (dRA1, dRA2, dDec1, dDec2), mas.
 
     Defaults: step = lambda_min / (4 B_max) (half the Nyquist step of the longest
     baseline's fringe, so every chi2 valley holds grid cells); annulus
     from lambda_min / (2 B_max) to the smaller of the bandwidth-smearing radius
     R lambda / B_max and 1.2 lambda / D of the apertures (D from OI_ARRAY when present).
+    ``warn``: log when the grid leaves a product's response maps (once per search).
     """
     res = resolution_mas(terms)
     step = float(step) if step else 0.25 * res
@@ -311,18 +312,20 @@ def make_grid(terms: list[Term], *, sep_range: tuple[float, float] | None = None
         axis = np.arange(-n, n + 1) * step
         rr = np.hypot(*np.meshgrid(axis, axis))
         grid = Grid(axis.copy(), axis.copy(), (rr >= rmin) & (rr <= rmax), (rmin, rmax))
-    _warn_beyond_response(terms, grid)
+    if warn:
+        _warn_beyond_response(terms, grid)
     return grid
 
 
 def _warn_beyond_response(terms: list[Term], grid: Grid) -> None:
     """Warn when the grid reaches past a product's response maps, where the model gives
-    a companion no light (no sensitivity there; never a false detection)."""
+    a companion no light (no sensitivity there; never a false detection). Half a grid
+    step of slack: a box's axes may run that far past its edge."""
     rr = np.hypot(*np.meshgrid(grid.dra, grid.ddec))[grid.inside]
     far = float(rr.max()) if rr.size else 0.0
     for t in terms:
         r = t.data.response
-        if r is not None and far > r.reach_mas:
+        if r is not None and far > r.reach_mas + 0.5 * grid.step:
             log.warning("%s: the search reaches %.0f mas but the product's response maps "
                         "(AMI3_RESPONSE) cover %.0f mas; the model sees no companion beyond",
                         t.data.name, far, r.reach_mas)
