@@ -169,3 +169,27 @@ def test_search_beyond_the_maps_is_flagged(tmp_path, caplog):
         assert not flagged()
         make_grid(terms, sep_range=(100.0, 2000.0))
         assert flagged()
+
+
+def test_bright_wide_companion_unbiased_through_the_pipeline(tmp_path):
+    """A dmag-4 companion at 1300 mas, 1e9 photons x 20 integrations, through the pipeline
+    (crop's phase-slope centres, then extract) and fitted through the product's table:
+    separation and dmag within 3 formal sigma (measured -0.0008 +- 0.0009 mag, +0.07 +-
+    0.05 mas). The extraction places its window on the mean image's windowed photocentre,
+    which the table's centring models; left at the crop's centre, the window sat ~0.1
+    pixel short of it and the dmag came out +0.0067 (7 sigma)."""
+    from test_modelling_pipeline import _simulate_and_reduce
+
+    from ami3.instrument.orientation import sep_pa_to_radec
+    from ami3.modelling import FitOptions, fit_companion, load_fitdata
+
+    sep, dmag = 1300.0, 4.0
+    pa = (0.07 * sep + 215.0) % 360.0
+    caloi, _ = _simulate_and_reduce(tmp_path, {"scene": "binary", "sep_mas": sep,
+                                               "pa_deg": pa, "dmag": dmag},
+                                    photons=1e9, nints=20, seed=830)
+    x, y = sep_pa_to_radec(sep, pa)
+    b = fit_companion([load_fitdata(caloi)], FitOptions(
+        box=(x - 150, x + 150, y - 150, y + 150), residual_search=False)).best
+    assert abs(b.sep_mas - sep) < 3 * b.sep_err_formal
+    assert abs(b.dmag[0] - dmag) < 3 * b.dmag_err_formal[0]

@@ -413,6 +413,37 @@ def _window_centre(images, centres, plan, device) -> tuple[float, float]:
     return tuple(float(v) for v in c[0].cpu().numpy())
 
 
+#: Fixed-point iterations of the window onto the mean image's windowed photocentre.
+PHOTOCENTRE_ITER = 8
+
+
+def _photocentre(images, start: tuple[float, float], plan: ExtractionPlan
+                 ) -> tuple[float, float]:
+    """The centre (cx, cy) pixels at which the plan's window sits on the windowed
+    photocentre of the mean of the first (up to 64) integrations, iterated from ``start``.
+
+    This is the placement the products' response tables model
+    (``ami3.modelling.response.window_centre``). For a point source it is the centre of
+    symmetry. For a bright companion far out, a phase-slope centre (the crop step's, or
+    the tilt columns') follows the companion less, and the companion's apparent flux
+    would then be mis-modelled by the window's slope there (~10 % per pixel at 20 pixels).
+    Without a window (``none``) the start is kept.
+    """
+    if plan.options.window == "none":
+        return start
+    mean = np.nanmean(np.asarray(images[:64], dtype=float), axis=0)
+    mean = np.where(np.isfinite(mean), mean, 0.0)
+    x, y = (a.numpy() for a in pixel_coordinates(plan.geom.shape))
+    c = tuple(float(v) for v in start)
+    for _ in range(PHOTOCENTRE_ITER):
+        wi = _placed_window(plan, c) * mean
+        total = float(np.sum(wi))
+        if not total > 0:
+            return start
+        c = (float(np.sum(wi * x[None, :])) / total, float(np.sum(wi * y[:, None])) / total)
+    return c
+
+
 def _spread(c: np.ndarray) -> float:
     lo, hi = np.percentile(c, [2, 98], axis=0)
     return float(np.max(hi - lo))
@@ -574,7 +605,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
     use_fixed = fixed_window if fixed_window is not None else (
         spread is None or spread <= FIXED_WINDOW_MAX_SPREAD)
     if options.method == "fringe":
-        wc = _window_centre(images, centres, plan, device)
+        wc = _photocentre(images, _window_centre(images, centres, plan, device), plan)
         cat = _run_fringe(images, plan, window_centre=wc,
                           weighted=options.fringe_weights == "noise", response=response, **kw)
         if _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:  # jitter, or noisy centres
@@ -582,7 +613,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
                      "order only", _spread(cat["c"]))
         use_fixed = True
     elif use_fixed:
-        wc = _window_centre(images, centres, plan, device)
+        wc = _photocentre(images, _window_centre(images, centres, plan, device), plan)
         cat = _run_chunks(images, plan, centres=None, window_centre=wc, n_iter=0, **kw)
         if fixed_window is None and _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:
             log.info("centres spread by %.3f pixels: re-centring the window on every "
