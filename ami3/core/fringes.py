@@ -209,8 +209,10 @@ def projection(basis: np.ndarray, variance: np.ndarray | None = None) -> np.ndar
     return np.linalg.solve(jw @ j.T, jw)
 
 
-def fit_noise(images: np.ndarray, basis: np.ndarray) -> tuple[NoiseModel, np.ndarray]:
-    """Noise model from the residuals of an unweighted fit of ``images`` (n, ny, nx).
+def fit_noise(images: np.ndarray, basis: np.ndarray, p: np.ndarray | None = None
+              ) -> tuple[NoiseModel, np.ndarray]:
+    """Noise model from the residuals of an unweighted fit of ``images`` (n, ny, nx)
+    (``p``: the unweighted ``projection(basis)``, when already at hand).
 
     Returns the NoiseModel and the mean fitted image (ny, nx). The residual variance of
     each pixel over the images (about its mean residual for n >= 2, so that a fixed model
@@ -222,7 +224,7 @@ def fit_noise(images: np.ndarray, basis: np.ndarray) -> tuple[NoiseModel, np.nda
     n = images.shape[0]
     j = basis.reshape(len(basis), -1)
     x = images.reshape(n, -1)
-    p = projection(basis)
+    p = projection(basis) if p is None else p
     fit = (x @ p.T) @ j
     resid = x - fit
     var = resid.var(axis=0, ddof=1) if n >= 2 else resid[0] ** 2
@@ -280,14 +282,15 @@ def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
     point source."""
     basis = shifted_basis(geom, centre)
     move = psf_gradient(geom, centre).reshape(2, -1).T  # (npix, 2)
-    noise, model = fit_noise(sample, basis)
+    uniform = projection(basis)
+    noise, model = fit_noise(sample, basis, uniform)
     peak = float(np.max(model))
     if peak <= 0 or noise.variance(np.full(1, peak))[0] < (NOISELESS * peak) ** 2:
         noise = None  # noiseless: fitted unweighted, no V2 bias
     var = None if noise is None else noise.variance(model)
     # one image: noise and model mismatch mix in its residuals
     weighted = weighted and var is not None and sample.shape[0] >= 2
-    p = projection(basis, var if weighted else None)
+    p = projection(basis, var) if weighted else uniform
     cov = np.zeros((len(p), len(p))) if var is None else (p * var.ravel()) @ p.T
     ratio = None
     if weighted:

@@ -402,13 +402,20 @@ def _clean(x, device, dtype) -> tuple[torch.Tensor, np.ndarray]:
     return _as_tensor(x, device, dtype), bad
 
 
-def _window_centre(images, centres, plan, device) -> tuple[float, float]:
+def _mean_image(images) -> np.ndarray:
+    """Mean (ny, nx) of the first (up to 64) integrations, non-finite pixels set to 0."""
+    mean = np.nanmean(np.asarray(images[:64], dtype=float), axis=0)
+    return np.where(np.isfinite(mean), mean, 0.0)
+
+
+def _window_centre(images, centres, plan, device, mean: np.ndarray | None = None
+                   ) -> tuple[float, float]:
     """One window centre for the exposure: median of the centres, else measured on the
-    mean of the first (up to 64) integrations."""
+    mean of the first (up to 64) integrations (``mean``, when already at hand)."""
     if centres is not None:
         return tuple(float(v) for v in np.median(np.asarray(centres, dtype=float), axis=0))
-    img, _ = _clean(np.nanmean(np.asarray(images[:64], dtype=float), axis=0)[None], device,
-                    torch.float64)
+    img = _as_tensor((_mean_image(images) if mean is None else mean)[None], device,
+                     torch.float64)
     c = _recentre(img, rough_centres(img), plan, plan.kernel(img.device, img.dtype), 5)
     return tuple(float(v) for v in c[0].cpu().numpy())
 
@@ -417,22 +424,22 @@ def _window_centre(images, centres, plan, device) -> tuple[float, float]:
 PHOTOCENTRE_ITER = 8
 
 
-def _photocentre(images, start: tuple[float, float], plan: ExtractionPlan
-                 ) -> tuple[float, float]:
+def _placement(images, centres, plan: ExtractionPlan, device) -> tuple[float, float]:
     """The centre (cx, cy) pixels at which the plan's window sits on the windowed
-    photocentre of the mean of the first (up to 64) integrations, iterated from ``start``.
+    photocentre of the mean of the first (up to 64) integrations, iterated from
+    :func:`_window_centre`.
 
     This is the placement the products' response tables model
     (``ami3.modelling.response.window_centre``). For a point source it is the centre of
     symmetry. For a bright companion far out, a phase-slope centre (the crop step's, or
     the tilt columns') follows the companion less, and the companion's apparent flux
     would then be mis-modelled by the window's slope there (~10 % per pixel at 20 pixels).
-    Without a window (``none``) the start is kept.
+    Without a window (``none``) :func:`_window_centre`'s centre is kept.
     """
     if plan.options.window == "none":
-        return start
-    mean = np.nanmean(np.asarray(images[:64], dtype=float), axis=0)
-    mean = np.where(np.isfinite(mean), mean, 0.0)
+        return _window_centre(images, centres, plan, device)
+    mean = _mean_image(images)
+    start = _window_centre(images, centres, plan, device, mean)
     x, y = (a.numpy() for a in pixel_coordinates(plan.geom.shape))
     c = tuple(float(v) for v in start)
     for _ in range(PHOTOCENTRE_ITER):
@@ -464,7 +471,7 @@ def _collect(rows) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v, axis=0) for k, v in out.items()}
 
 
-def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, response):
+def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
     """As :func:`_run_chunks` for the ``fringe`` method: one fit operator for the exposure,
     noise-weighted from its first NOISE_SAMPLE integrations, those without missing pixels
     where any are complete (whatever ``chunk``; ``ami3.core.fringes``); also the weights'
@@ -486,12 +493,16 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, 
 
     cat = _collect(rows())
     cat["read_ratio"] = op.read_ratio
-    if response:
-        kernels = op.operator[:1 + 2 * N_BASELINES].reshape(-1, *plan.geom.shape)  # E, C, S
-        cat["response"] = response_maps(centred_point_source(plan.geom), kernels,
-                                        _placed_window(plan, op.centre), op.centre,
-                                        plan.geom.freq)
+    cat["operator"] = op
     return cat
+
+
+def fringe_response(plan: ExtractionPlan, op: FringeOperator) -> ResponseMaps:
+    """Response maps of the fringe fit ``op``: its projection rows (E, C, S) on the
+    basis's own point source, the window placed at the basis centre."""
+    kernels = op.operator[:1 + 2 * N_BASELINES].reshape(-1, *plan.geom.shape)
+    return response_maps(centred_point_source(plan.geom), kernels,
+                         _placed_window(plan, op.centre), op.centre, plan.geom.freq)
 
 
 def _placed_window(plan: ExtractionPlan, centre: tuple[float, float]) -> np.ndarray:
@@ -596,24 +607,21 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
                  fixed_window) -> RawMeasurement:
     nints, ny, nx = np.shape(images)
     plan = make_plan((ny, nx), tuple(float(s) for s in pixel_scale), filter_name, options)
-    # the maps move the model point source by a band-limited shift: undersampled filters
-    # (F277W) alias, and a table known to be wrong is worse than none
-    response = get_filter(filter_name).nyquist
     n_iter = options.n_iter if options.n_iter is not None else (2 if centres is not None else 4)
     kw = dict(device=device, dtype=dtype, chunk=chunk)
     spread = None if centres is None else _spread(np.asarray(centres, dtype=float))
     use_fixed = fixed_window if fixed_window is not None else (
         spread is None or spread <= FIXED_WINDOW_MAX_SPREAD)
     if options.method == "fringe":
-        wc = _photocentre(images, _window_centre(images, centres, plan, device), plan)
+        wc = _placement(images, centres, plan, device)
         cat = _run_fringe(images, plan, window_centre=wc,
-                          weighted=options.fringe_weights == "noise", response=response, **kw)
+                          weighted=options.fringe_weights == "noise", **kw)
         if _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:  # jitter, or noisy centres
             log.info("centres spread by %.3f pixels: the fringe fit follows them to first "
                      "order only", _spread(cat["c"]))
         use_fixed = True
     elif use_fixed:
-        wc = _photocentre(images, _window_centre(images, centres, plan, device), plan)
+        wc = _placement(images, centres, plan, device)
         cat = _run_chunks(images, plan, centres=None, window_centre=wc, n_iter=0, **kw)
         if fixed_window is None and _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:
             log.info("centres spread by %.3f pixels: re-centring the window on every "
@@ -624,9 +632,13 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
             centres = np.zeros((nints, 2))
             n_iter = max(n_iter, 4)
         cat = _run_chunks(images, plan, centres=centres, window_centre=None, n_iter=n_iter, **kw)
-    if options.method != "fringe" and response:  # window at wc, or following each frame
-        cat["response"] = fourier_response(plan, wc if use_fixed else tuple(
-            float(v) for v in np.median(cat["c"], axis=0)))
+    response = None
+    # undersampled filters (F277W): the maps' band-limited shift aliases, and a table
+    # known to be wrong is worse than none
+    if get_filter(filter_name).nyquist:
+        response = (fringe_response(plan, cat["operator"]) if options.method == "fringe"
+                    else fourier_response(plan, wc if use_fixed else tuple(
+                        float(v) for v in np.median(cat["c"], axis=0))))
     vis = cat["vis"].astype(np.complex128)
     bis = cat["bis"].astype(np.complex128)
     ca = closure_amplitudes(np.abs(vis))
@@ -635,7 +647,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
                           bispectrum=bis, cp=np.rad2deg(np.angle(bis)), ca=ca,
                           flux=cat["dc"].astype(float), centres=cat["c"].astype(float),
                           badfrac=cat["bad"].astype(float), usable=usable, plan=plan,
-                          read_ratio=cat.get("read_ratio"), response=cat.get("response"))
+                          read_ratio=cat.get("read_ratio"), response=response)
 
 
 @dataclass(frozen=True)
