@@ -4,7 +4,7 @@ Usage: ``PYTHONPATH=. python benchmarks/vs_amical.py [--nints 1000] [--files 4]
 [--skip-speed] [--skip-amical] [--realisations 10] [--photons 1e6 1e8] [--noiseless]
 [--tgt-offset DX DY] [--cal-offset DX DY] [--jitter PX] [--read-noise TGT CAL]
 [--piston-nm NM] [--drift-nm NM] [--flat-error F] [--response] [--no-cache]
-[--method dft fringe]
+[--method dft fringe fringe:6]
 [--json PATH]``, or
 ``... --measure-real [DIR]`` to re-measure the realistic defaults below from the real
 program-1093 calints (``../shared/data/jwst-1093``).
@@ -145,7 +145,8 @@ for path in sys.argv[1:]:
     exp = open_calints(path)  # streamed: the cube is read block by block by crop
     crop = CropStep.call(exp)
     t1 = time.perf_counter()
-    step = ExtractStep(method=os.environ.get("AMI3_METHOD", "dft"))
+    method, _, reach = os.environ.get("AMI3_METHOD", "dft").partition(":")
+    step = ExtractStep(method=method, **({"fringe_reach": float(reach)} if reach else {}))
     step.run(crop)
     t2 = time.perf_counter()
     m = step.mean
@@ -426,7 +427,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--skip-speed", action="store_true", help="precision rows only")
     ap.add_argument("--skip-amical", action="store_true")
     ap.add_argument("--method", nargs="+", default=["dft"],
-                    help="ami3 extraction methods, one row each (dft, fringe, fft, ...)")
+                    help="ami3 extraction methods, one row each (dft, fringe, fft, ...; "
+                         "fringe:R sets fringe_reach = R pixels)")
     ap.add_argument("--realisations", type=int, default=10,
                     help="independent target/calibrator pairs per photon level")
     ap.add_argument("--photons", type=float, nargs="*", default=[1e6, 1e8],

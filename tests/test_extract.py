@@ -95,14 +95,19 @@ BINARIES = [(150.0, 2.0, 30.0, 0.0), (300.0, 4.0, 120.0, 75.0), (300.0, 2.0, 250
             (150.0, 4.0, 300.0, 310.0)]
 
 
+@pytest.mark.parametrize("method", ["dft", "fringe"])
 @pytest.mark.parametrize("sep,dmag,pa,roll", BINARIES)
-def test_binary_cp_matches_analytic_model(tmp_path, point, sep, dmag, pa, roll):
+def test_binary_cp_matches_analytic_model(tmp_path, point, sep, dmag, pa, roll, method):
+    """Check 2 against the bare analytic binary at the product's u, v: the exact-frequency
+    DFT and the fringe fit made exact for sources within 6 pixels (``fringe_reach``;
+    the plain fit misses by 2-13x the tolerance here: measured 0.85 of it at worst)."""
     common = dict(nints=1, noiseless=True, photons=1e7, roll_deg=roll, offset_px=(0.2, 0.1))
     pclean = point[1]  # a point source's closure phases do not depend on the roll
     _, bexp, bclean = _sim(tmp_path, "b", scene="binary", sep_mas=sep, pa_deg=pa, dmag=dmag,
                            **common)
-    mp = extract_raw(pclean, PS, "F480M")
-    mb = extract_raw(bclean, PS, "F480M")
+    opts = ExtractOptions(method=method, fringe_reach=6.0 if method == "fringe" else 0.0)
+    mp = extract_raw(pclean, PS, "F480M", options=opts)
+    mb = extract_raw(bclean, PS, "F480M", options=opts)
     cp = mb.cp[0] - mp.cp[0]
     u, v = _uv(bexp, mb.plan)
     dra, ddec = sep_pa_to_radec(sep, pa)

@@ -83,20 +83,25 @@ def point(tmp_path_factory):
 
 def test_cp_noise_beats_dft_under_read_noise(point):
     """The point of the method: with the real target's read noise (19 e-) at 1e6 photons
-    the fringe fit's per-integration CP scatter is well below the windowed DFT's
-    (measured 0.84; calibrated pairs in benchmarks/vs_amical.py: 0.89 of AMICAL's against
-    the DFT's 1.03), and the noise weights matter (against uniform weights: 0.86)."""
+    the fringe fit's per-integration CP scatter is well below the windowed DFT's, whose
+    calibrated noise is 1.03 of AMICAL's (benchmarks/vs_amical.py). Measured: 0.84 for
+    the plain fit, 0.92 when made exact for companions within 6 pixels (``fringe_reach``;
+    the estimator's own covariance predicts 0.92). The noise weights matter: uniform
+    weights give 0.86 (plain) and 1.06 (reach 6)."""
     imgs = _noisy(point, 1e6, 200, seed=21, read_e=19.0)
 
-    def scatter(opts):
-        m = extract_raw(imgs, PS, "F480M", options=opts)
+    def scatter(**kw):
+        m = extract_raw(imgs, PS, "F480M", options=ExtractOptions(**kw))
         return np.sqrt(np.mean(np.var(m.cp, axis=0, ddof=1)))
 
-    dft = scatter(ExtractOptions())
-    fit = scatter(FRINGE)
-    uniform = scatter(ExtractOptions(method="fringe", fringe_weights="uniform"))
-    assert fit < 0.92 * dft, fit / dft
-    assert fit < 0.95 * uniform, fit / uniform
+    dft = scatter()
+    fit = scatter(method="fringe")
+    faithful = scatter(method="fringe", fringe_reach=6.0)
+    assert fit < 0.9 * dft, fit / dft
+    assert faithful < 0.95 * dft, faithful / dft
+    assert fit < 0.95 * scatter(method="fringe", fringe_weights="uniform")
+    assert faithful < 0.9 * scatter(method="fringe", fringe_weights="uniform",
+                                    fringe_reach=6.0)
 
 
 def test_cp_noise_reaches_photon_floor(point):
@@ -190,8 +195,10 @@ def test_header_says_fringe_fit(tmp_path):
 def test_real_data_agrees_with_the_dft(shared_data):
     """Check 6 with the fringe fit, on program 1093 (F480M): HD 37093's closure phases are
     small, AB Dor minus HD 37093 shows AB Dor C, and that signal is the DFT's: the two
-    methods' calibrated closure phases correlate, with a slope of about the hole-envelope
-    attenuation of a 325 mas companion (0.90 in F480M; measured 0.95, correlation 0.994)."""
+    methods' calibrated closure phases correlate (measured 0.994), with a slope of about
+    the plain fit's hole-envelope attenuation of a 325 mas companion (0.90 in F480M;
+    measured 0.953). Made exact within 6 pixels (``fringe_reach``) the slope is about 1 /
+    the DFT window's own response there (~1.02; measured 1.050 +- 0.016)."""
     from test_extract_real import CAL, SCI, _mean
 
     fit = [_mean(shared_data / p, method="fringe") for p in (CAL, SCI)]
@@ -203,6 +210,10 @@ def test_real_data_agrees_with_the_dft(shared_data):
     assert np.corrcoef(diff, ref)[0, 1] > 0.9
     slope = np.dot(diff, ref) / np.dot(ref, ref)
     assert 0.85 < slope < 1.02, slope
+    exact = [_mean(shared_data / p, method="fringe", fringe_reach=6.0) for p in (CAL, SCI)]
+    assert np.sqrt(np.mean(exact[0].cp ** 2)) < 1.0
+    slope = np.dot(exact[1].cp - exact[0].cp, ref) / np.dot(ref, ref)
+    assert 0.98 < slope < 1.10, slope
 
 
 def test_fit_recovers_a_faint_companion_from_fringe_products(tmp_path):
@@ -295,14 +306,14 @@ def test_response_maps_are_exact():
     assert worst < 1e-12, worst
 
 
-@pytest.mark.parametrize("sep,dmag,pa,roll", BINARIES + [(350.0, 5.0, 60.0, 40.0)])
+@pytest.mark.parametrize("sep,dmag,pa,roll", BINARIES + [(350.0, 5.0, 60.0, 40.0),
+                                                    (600.0, 4.0, 150.0, 40.0)])
 def test_binary_cp_matches_the_products_response(tmp_path, sep, dmag, pa, roll):
     """Check 2 for the fringe fit, against the analytic binary seen through the product's
     own response (``ami3.modelling``'s SceneModel with the AMI3_RESPONSE maps): target CP
-    minus the point source's within max(0.02 deg, 3 % of |CP|) (measured <= 0.72 of the
-    tolerance, 0.07-0.33 % of the largest |CP|). Against the bare analytic model the fit
-    misses by 1.4-10 % of the largest |CP|: its companions are attenuated by the hole
-    envelope and leak into neighbouring baselines, which the maps record."""
+    minus the point source's within max(0.02 deg, 3 % of |CP|), also beyond the fit's
+    reach of 6 pixels (the 600 mas case, 9 px), where the maps record its attenuation.
+    Against the bare analytic model this is test_extract's check 2."""
     from dataclasses import replace
 
     from ami3.instrument.orientation import sep_pa_to_radec
@@ -386,3 +397,54 @@ def test_centred_basis_matches_direct_band_sum(shape, filt, rot):
     # the comparison resolves the band sampling: 40 samples instead of 41 is far off
     coarse = _direct_centred_basis(geom, 40)
     assert (np.abs(coarse - direct).max(axis=(1, 2)) / peak).max() > 1e-7
+
+
+def test_reach_makes_the_fit_exact_within_it_and_products_say_where_it_stops(tmp_path,
+                                                                              caplog):
+    """``fringe_reach``: the flux and visibility rows are exact (an ideal Fourier sample,
+    V_b = exp(-2 pi i k_b . d)) for point sources moved by integer d within the reach,
+    checked on images evaluated by brute force (to 5e-6; measured 1.3e-6 at 6 px, the
+    light the basis's band-limited shift loses beyond its padded grid), and close to it
+    between those offsets (measured |rho - 1| <= 3e-3 within 5 px, 1.4e-2 at 5.5 px); the
+    plain fit passes 0.84-0.91 of them at 6 px. Beyond the reach the response varies within a pixel,
+    so the product's maps carry SMOOTHR and a fit searching farther warns."""
+    import logging
+
+    from ami3.modelling import make_grid, make_terms
+    from ami3.modelling.data import fitdata_from_oifits
+    from ami3.steps.extract import ExtractStep
+
+    geom = splodge_geometry((69, 69), PS, "F480M")
+    c = (0.23, -0.31)
+    b = fringes.shifted_basis(geom, c)
+    on_axis = b[0] + b[fringes.COS].sum(axis=0)
+
+    def rho(op, d):  # the baselines' and the flux's response, over their values on axis
+        th = [op.operator @ _direct_model_psf(geom, fringes.MODEL_WAVELENGTHS, True,
+                                              at=(c[0] + x, c[1] + y)).ravel()
+              for x, y in ((0, 0), d)]
+        z0, z = (t[fringes.COS] + 1j * t[fringes.SIN] for t in th)
+        ramp = np.exp(2j * np.pi * geom.freq @ np.asarray(d, float))
+        return np.append(z / z0 * ramp, th[1][0] / th[0][0])
+
+    exact = fringes.fringe_operator(geom, c, on_axis[None] * 1e6, weighted=False, reach=6.0)
+    plain = fringes.fringe_operator(geom, c, on_axis[None] * 1e6, weighted=False)
+    for d in ((6, 0), (-4, 4), (1, -5)):
+        assert np.abs(rho(exact, d) - 1).max() < 5e-6
+    for d in ((0.5, 0.5), (2.5, 1.5), (3.5, -2.5), (3.5, 3.5), (0.3, 4.7)):
+        assert np.abs(rho(exact, d) - 1).max() < 5e-3, d
+    assert np.all(np.abs(rho(plain, (6, 0))) < 0.95)
+
+    _, exp, _ = _sim(tmp_path, "p", nints=2, photons=1e7, offset_px=(0.2, 0.1), seed=3)
+    step = ExtractStep(method="fringe", fringe_reach=6.0, save_results=False, save_oi=False)
+    step.run(exp)
+    data = fitdata_from_oifits(step.mean.to_oifits(), name="p_oi.fits")
+    assert data.response.smooth_px == 6.0
+    assert 380 < data.response.smooth_mas < 400
+    terms = make_terms([data], {"cp"})
+    with caplog.at_level(logging.WARNING, logger="ami3.modelling.search"):
+        make_grid(terms, sep_range=(30.0, 380.0))
+        assert not any("fringe_reach" in r.getMessage() for r in caplog.records)
+        make_grid(terms)
+        assert any("p_oi.fits" in r.getMessage() and "fringe_reach" in r.getMessage()
+                   for r in caplog.records)

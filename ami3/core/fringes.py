@@ -24,6 +24,22 @@ fitted to the residuals of an unweighted fit of the first integrations: the fit 
 the minimum-variance unbiased linear estimator, reaching the Cramér-Rao bound of the
 pixel-level Poisson + Gaussian likelihood (where the Fourier methods lose the read noise
 of the pixels their window keeps and the photons of those it rejects).
+
+That plain fit attenuates companions: a companion's fringes carry the hole envelope
+centred on the companion, which the star-centred basis does not hold, so their
+projection leaks into the envelope and neighbouring baselines (check 2 of issue 4 missed
+by 4-50x its tolerance at 150-300 mas). With ``reach`` > 0 the flux and visibility rows
+are instead the minimum-variance linear estimator that is unbiased for the basis *and*
+exact, like an ideal Fourier sample of the sky (flux 1, V_b = exp(-2 pi i k_b . d)), for
+point sources at every integer offset d within ``reach`` pixels
+(:func:`faithful_projection`); between those offsets the band-limited images interpolate
+it. Six pixels (~390 mas in F480M) cost 9 % in closure-phase noise under 19 e- of read
+noise (0.92 of the DFT's instead of 0.84) and nothing in the photon limit. Beyond the
+reach nothing pins the response, which then varies within a pixel (by 0.1-0.24 in rho
+between integer offsets at 6-12 px, against 0.005 for the plain fit), so the
+AMI3_RESPONSE maps, exact at integer offsets and interpolated between them, model a
+companion there only roughly: the products record the reach (card SMOOTHR) and
+``ami3 fit`` warns when its search goes beyond. Hence off by default.
 """
 
 from __future__ import annotations
@@ -32,6 +48,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+import scipy.linalg
 
 from ami3.core.mtf import MAS
 from ami3.core.response import PAD, grid_shift, padded_shape
@@ -274,12 +291,78 @@ class FringeOperator:
     tilt_gain: np.ndarray
 
 
+def reach_offsets(reach: float) -> np.ndarray:
+    """Integer pixel offsets (m, 2) (dx, dy) with 0 < |d| <= ``reach``, row by row."""
+    r = int(np.floor(reach))
+    g = np.arange(-r, r + 1)
+    d = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)  # (dx, dy)
+    keep = (np.sum(d * d, axis=1) <= reach * reach + 1e-9) & np.any(d != 0, axis=1)
+    return d[keep].astype(float)
+
+
+def moved_point_sources(geom: SplodgeGeometry, centre: tuple[float, float],
+                        offsets: np.ndarray, *, n_wavelengths: int = MODEL_WAVELENGTHS
+                        ) -> np.ndarray:
+    """Unit point-source images (m, ny, nx) at ``centre`` + each integer ``offsets`` (m, 2)
+    pixels (|d| <= PAD): the padded basis's point source moved to ``centre`` by a
+    band-limited shift (as :func:`shifted_basis`), then cut where each source sits."""
+    big = _point_source(_centred_basis(*_key(geom), int(n_wavelengths)))
+    (ny, nx), (nby, nbx) = geom.shape, big.shape
+    # rows/columns from PAD on, once round the periodic grid: the cut of a source moved a
+    # further integer d starts d earlier (f_{c+d}(g) = f_c(g - d))
+    ay = _shift_matrices(nby, nby, grid_shift(nby, ny, centre[1]))[0]
+    ax = _shift_matrices(nbx, nbx, grid_shift(nbx, nx, centre[0]))[0]
+    moved = ay @ big @ ax.T
+    o = offsets.astype(int)
+    return np.stack([moved[np.ix_((np.arange(ny) - dy) % nby, (np.arange(nx) - dx) % nbx)]
+                     for dx, dy in o])
+
+
+def faithful_projection(basis: np.ndarray, moved: np.ndarray, offsets: np.ndarray,
+                        freq: np.ndarray, variance: np.ndarray | None = None) -> np.ndarray:
+    """Rows E, C_b, S_b (43, npix) of the minimum-variance linear estimator that is
+    unbiased for the basis (as the least-squares fit) and also exact for point sources
+    moved by ``offsets`` (m, 2) pixels (images ``moved`` (m, ny, nx)): flux 1 and
+    V_b = exp(-2 pi i k_b . d), ``freq`` (21, 2) = k_b cycles/pixel, what an ideal Fourier
+    sample of the sky gives. Without these constraints a companion's fringes, whose
+    envelope sits at the companion, leak into the fit's envelope-centred terms.
+
+    With pixel weights w = 1 / variance (or 1) and S = [basis, moved] the constraint
+    images (npix, ncons), the estimator is T (S^T w S)^-1 S^T w, T the targets (ncons
+    columns); the constraints hold to ~1e-14 (the Gram matrix's condition number is
+    ~1e5 times that of S, so its Cholesky solve is refined twice).
+    """
+    s = np.concatenate([basis, moved]).reshape(len(basis) + len(moved), -1)
+    sw = np.ones(s.shape[1]) if variance is None else 1.0 / np.sqrt(variance.ravel())
+    phase = 2 * np.pi * offsets @ freq.T  # (m, 21)
+    targets = np.zeros((1 + 2 * N_BASELINES, s.shape[0]))
+    targets[:, :1 + 2 * N_BASELINES] = np.eye(1 + 2 * N_BASELINES)
+    targets[0, len(basis):] = 1.0
+    targets[COS, len(basis):] = np.cos(phase).T
+    targets[SIN, len(basis):] = -np.sin(phase).T
+    a = s * sw  # (ncons, npix)
+    a /= np.linalg.norm(a, axis=1)[:, None]
+    targets /= np.linalg.norm(s * sw, axis=1)[None, :]
+    try:  # Cholesky of the Gram matrix, refined twice: as exact as QR, 4x cheaper
+        gram = scipy.linalg.cho_factor(a @ a.T)
+    except np.linalg.LinAlgError:  # a^T = Q R: (a a^T)^-1 a = R^-1 Q^T
+        q, r = scipy.linalg.qr(a.T, mode="economic")
+        return scipy.linalg.solve_triangular(r, targets.T, trans="T").T @ q.T * sw
+    p = scipy.linalg.cho_solve(gram, targets.T).T @ a
+    for _ in range(2):
+        p += scipy.linalg.cho_solve(gram, (targets - p @ a.T).T).T @ a
+    return p * sw
+
+
 def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
-                    sample: np.ndarray, *, weighted: bool = True) -> FringeOperator:
+                    sample: np.ndarray, *, weighted: bool = True,
+                    reach: float = 0.0) -> FringeOperator:
     """The exposure's fit operator, noise-weighted from a ``sample`` (n, ny, nx) of its
     (NaN-free) integrations, or unweighted (its noise model still gives ``cov``): always
     for a single image, whose residuals cannot tell noise from a scene's departure from a
-    point source."""
+    point source. With ``reach`` > 0 (pixels) the flux and visibility rows are also exact
+    for point sources up to ``reach`` from the centre (:func:`faithful_projection`); the
+    tilt rows stay the fit's."""
     basis = shifted_basis(geom, centre)
     move = psf_gradient(geom, centre).reshape(2, -1).T  # (npix, 2)
     uniform = projection(basis)
@@ -291,6 +374,12 @@ def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
     # one image: noise and model mismatch mix in its residuals
     weighted = weighted and var is not None and sample.shape[0] >= 2
     p = projection(basis, var) if weighted else uniform
+    if reach > 0:
+        offsets = reach_offsets(reach)
+        p = p.copy()
+        p[:1 + 2 * N_BASELINES] = faithful_projection(
+            basis, moved_point_sources(geom, centre, offsets), offsets, geom.freq,
+            var if weighted else None)
     cov = np.zeros((len(p), len(p))) if var is None else (p * var.ravel()) @ p.T
     ratio = None
     if weighted:

@@ -69,7 +69,9 @@ class ExtractOptions:
     pixel_mtf : include the pixel-box transfer in the point-source model;
     n_iter : centring iterations (None: 2 with given centres, 4 without);
     fringe_weights : ``fringe`` method only: "noise" (photon + read noise fitted to the
-    data) or "uniform" pixel weights.
+    data) or "uniform" pixel weights; fringe_reach : ``fringe`` only, pixels: flux and
+    visibilities exact for point sources up to this far from the centre
+    (``ami3.core.fringes.faithful_projection``; 0, the default: the plain fit).
     """
 
     method: str = "dft"
@@ -83,6 +85,7 @@ class ExtractOptions:
     pixel_mtf: bool = True
     n_iter: int | None = None
     fringe_weights: str = "noise"
+    fringe_reach: float = 0.0
 
     def __post_init__(self) -> None:
         if self.fringe_weights not in FRINGE_WEIGHTS:
@@ -471,7 +474,7 @@ def _collect(rows) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v, axis=0) for k, v in out.items()}
 
 
-def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
+def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, reach):
     """As :func:`_run_chunks` for the ``fringe`` method: one fit operator for the exposure,
     noise-weighted from its first NOISE_SAMPLE integrations, those without missing pixels
     where any are complete (whatever ``chunk``; ``ami3.core.fringes``); also the weights'
@@ -479,7 +482,7 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted):
     sample, bad = _clean(images[:NOISE_SAMPLE], "cpu", torch.float64)
     sample = sample.numpy()
     op = fringe_operator(plan.geom, window_centre, sample[bad == 0] if np.any(bad == 0)
-                         else sample, weighted=weighted)
+                         else sample, weighted=weighted, reach=reach)
     if op.noise is not None:
         log.debug("fringe fit noise: var = %.4g model + %.4g", op.noise.a, op.noise.b)
     proj = torch.as_tensor(op.operator.T, dtype=dtype, device=device)
@@ -615,7 +618,8 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
     if options.method == "fringe":
         wc = _placement(images, centres, plan, device)
         cat = _run_fringe(images, plan, window_centre=wc,
-                          weighted=options.fringe_weights == "noise", **kw)
+                          weighted=options.fringe_weights == "noise",
+                          reach=options.fringe_reach, **kw)
         if _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:  # jitter, or noisy centres
             log.info("centres spread by %.3f pixels: the fringe fit follows them to first "
                      "order only", _spread(cat["c"]))

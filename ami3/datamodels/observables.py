@@ -248,7 +248,7 @@ class MeanObservables:
 
 def response_table(offsets: np.ndarray, rho: np.ndarray, gain: np.ndarray,
                    centring_gain: np.ndarray, moment: np.ndarray, cd_mas: np.ndarray,
-                   u: np.ndarray, v: np.ndarray) -> Table:
+                   u: np.ndarray, v: np.ndarray, *, smooth_px: float | None = None) -> Table:
     """The ``RESPONSE_EXTNAME`` table of an extraction's response to a unit point source
     at detector offsets (DX, DY) pixels from the PSF centre it fitted.
 
@@ -258,7 +258,9 @@ def response_table(offsets: np.ndarray, rho: np.ndarray, gain: np.ndarray,
     flux over its value on axis; centring_gain (n, n), moment (2, n, n) pixels: the
     centring window's flux and first moment of the source over the on-axis windowed flux;
     cd_mas : (2, 2) mas/pixel, (dRA cos Dec, dDec) = cd_mas (dx, dy). Rows run over dy,
-    then dx; values are float32.
+    then dx; values are float32. ``smooth_px``: the maps vary smoothly enough for
+    interpolation only within this radius (card SMOOTHR; ``fringe`` with a reach), else
+    everywhere.
     """
     dy, dx = np.meshgrid(offsets, offsets, indexing="ij")
     nbl = rho.shape[0]
@@ -276,6 +278,8 @@ def response_table(offsets: np.ndarray, rho: np.ndarray, gain: np.ndarray,
     for b in range(nbl):
         t.meta[f"RU{b + 1:02d}"] = float(u[b])
         t.meta[f"RV{b + 1:02d}"] = float(v[b])
+    if smooth_px is not None:
+        t.meta["SMOOTHR"] = float(smooth_px)
     t.meta["COMMENT"] = ["ami3 extraction response to off-centre point sources "
                          "(DX, DY pixels; CDi_j mas/pixel; RUnn, RVnn m)"]
     return t

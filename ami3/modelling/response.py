@@ -128,7 +128,9 @@ class ProductResponse:
     up to ~1e-3 in rho (``dft``; ~4e-3 for the FFT-grid matched filters).
 
     offsets : (n,) pixels; rho : (nbl, n, n) complex; gain, centring_gain : (n, n);
-    moment : (2, n, n) pixels; cd : (2, 2) mas/pixel; u, v : (nbl,) m of the baselines.
+    moment : (2, n, n) pixels; cd : (2, 2) mas/pixel; u, v : (nbl,) m of the baselines;
+    smooth_px : radius (pixels) beyond which the maps vary within a pixel and the
+    interpolation is unreliable (a ``fringe`` fit's reach, card SMOOTHR), None: nowhere.
     """
 
     offsets: np.ndarray
@@ -139,6 +141,7 @@ class ProductResponse:
     cd: np.ndarray
     u: np.ndarray
     v: np.ndarray
+    smooth_px: float | None = None
 
     @classmethod
     def from_table(cls, t) -> ProductResponse:
@@ -154,14 +157,25 @@ class ProductResponse:
         v = np.array([meta[f"RV{b + 1:02d}"] for b in range(nbl)], float)
         return cls(offsets, rho.reshape(nbl, n, n), np.asarray(t["GAIN"], float).reshape(n, n),
                    np.asarray(t["CGAIN"], float).reshape(n, n),
-                   np.asarray(t["MOMENT"], float).T.reshape(2, n, n), cd, u, v)
+                   np.asarray(t["MOMENT"], float).T.reshape(2, n, n), cd, u, v,
+                   float(meta["SMOOTHR"]) if "SMOOTHR" in meta else None)
 
     @property
     def reach_mas(self) -> float:
         """Radius (mas) within which every sky offset lies on the maps (beyond it a model
         source may fall off them and see no light): the circle inside the sky image of
         the square of pixel offsets."""
-        return float(np.max(np.abs(self.offsets)) / np.max(np.hypot(*np.linalg.inv(self.cd).T)))
+        return self._sky_radius(float(np.max(np.abs(self.offsets))))
+
+    @property
+    def smooth_mas(self) -> float:
+        """Radius (mas) within which the interpolated maps can be trusted."""
+        return self.reach_mas if self.smooth_px is None else min(
+            self.reach_mas, self._sky_radius(self.smooth_px))
+
+    def _sky_radius(self, px: float) -> float:
+        """The largest sky radius (mas) inside the sky image of a detector radius."""
+        return px / float(np.max(np.hypot(*np.linalg.inv(self.cd).T)))
 
     def for_points(self, u: np.ndarray, v: np.ndarray, *, tol_m: float = 1e-3
                    ) -> DetectorResponse | None:

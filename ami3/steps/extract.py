@@ -86,6 +86,7 @@ def product_header(exposure: Exposure, opts: ExtractOptions,
     if fringe:
         h["AMI3FWGT"] = (opts.fringe_weights if read_ratio is not None else "uniform",
                          "fringe-fit pixel weights")
+        h["AMI3FRCH"] = (opts.fringe_reach, "[pix] fringe fit exact for sources this near")
         if read_ratio is not None:
             h["AMI3FRDR"] = (min(float(read_ratio), 1e30),
                              "fringe weights: var ~ PSF fraction + this")
@@ -111,9 +112,16 @@ class ExtractStep(Step):
     spec = (
         Param("method", str, "dft", "splodge sampling: exact-frequency matrix DFT, matched "
               "filters on the FFT grid, or an image-plane fit of the fringes (fringe: "
-              "lowest noise, companions attenuated by the hole envelope)", choices=METHODS),
+              "lowest noise, companions attenuated by the hole envelope unless fringe_reach "
+              "> 0)", choices=METHODS),
         Param("fringe_weights", str, "noise", "fringe method's pixel weights: photon + read "
               "noise fitted to the data, or uniform", choices=FRINGE_WEIGHTS),
+        Param("fringe_reach", float, 0.0, "fringe method: flux and visibilities exact (an "
+              "ideal Fourier sample) for companions up to this far from the star, pixels; "
+              "6 covers ~390 mas in F480M for 7-10 % more noise; beyond it the response "
+              "varies within a pixel, which the response maps cannot follow (0: the plain "
+              "fit, companions attenuated by the hole envelope, smoothly)",
+              bounds=(0.0, 12.0)),
         Param("window", str, "supergauss", "image-plane window", choices=WINDOW_KINDS),
         Param("window_radius", float, 24.0, "window radius, pixels (1/e radius of the "
               "super-Gaussian, half width of the Hanning)", bounds=(2.0, 500.0)),
@@ -140,7 +148,8 @@ class ExtractStep(Step):
                               window_radius=self.window_radius, window_order=self.window_order,
                               rotation_deg=self.rotation, scale=self.scale,
                               flat_to_flat=self.flat_to_flat,
-                              fringe_weights=self.fringe_weights)
+                              fringe_weights=self.fringe_weights,
+                              fringe_reach=self.fringe_reach)
         if not self.mask_search:
             return opts
         fit = search_mask(exposure.sci, exposure.meta.pixel_scale, exposure.meta.filter,
@@ -182,8 +191,9 @@ class ExtractStep(Step):
         if m.response is not None:
             cd = exposure_cd(exposure.meta.cd, exposure.meta.pa_aper, exposure.meta.pixel_scale)
             r = m.response
+            smooth = opts.fringe_reach if opts.method == "fringe" and opts.fringe_reach else None
             response = response_table(r.offsets, r.rho, r.gain, r.centring_gain, r.moment,
-                                      cd * 3.6e6, uv[:, 0], uv[:, 1])
+                                      cd * 3.6e6, uv[:, 0], uv[:, 1], smooth_px=smooth)
         raw = RawObservables(
             vis=m.vis, v2=m.v2, v2_bias=m.v2_bias, bispectrum=m.bispectrum, cp=m.cp, ca=m.ca,
             frames=frames_table(m, _mjd(exposure, info.int_time)), u=uv[:, 0], v=uv[:, 1],
