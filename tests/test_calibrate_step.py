@@ -156,6 +156,12 @@ def test_extraction_mismatch_names_both_files():
         CalibrateStep().run_with(target, [cal])
     cal.header["AMI3MTHD"] = "fringe"
     CalibrateStep().run_with(target, [cal])  # the same extraction: fine
+    target.header["AMI3FRCH"], cal.header["AMI3FRCH"] = 6.0, 0.0  # exact within 6 px or not
+    with pytest.raises(InputDataError, match=r"caldft_oi\.fits.*AMI3FRCH.*sci_oi\.fits"):
+        CalibrateStep().run_with(target, [cal])
+    del cal.header["AMI3FRCH"]  # a fringe product from before the card: reach 0
+    with pytest.raises(InputDataError, match=r"AMI3FRCH"):
+        CalibrateStep().run_with(target, [cal])
 
 
 def test_no_calibrator_writes_flagged_uncalibrated_product(tmp_path, caplog):

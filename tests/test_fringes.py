@@ -86,8 +86,8 @@ def test_cp_noise_beats_dft_under_read_noise(point):
     the fringe fit's per-integration CP scatter is well below the windowed DFT's, whose
     calibrated noise is 1.03 of AMICAL's (benchmarks/vs_amical.py). Measured: 0.84 for
     the plain fit, 0.92 when made exact for companions within 6 pixels (``fringe_reach``;
-    the estimator's own covariance predicts 0.92). The noise weights matter: uniform
-    weights give 0.86 (plain) and 1.06 (reach 6)."""
+    the estimator's own covariance predicts 0.92). The noise weights matter: they take
+    14 % off either (against uniform weights: 0.864 and 0.865)."""
     imgs = _noisy(point, 1e6, 200, seed=21, read_e=19.0)
 
     def scatter(**kw):
@@ -159,15 +159,17 @@ def test_result_does_not_depend_on_chunk(point):
     assert np.abs(small.cp - ref.cp).max() < 1e-3
 
 
-@pytest.mark.parametrize("weights", ["noise", "uniform"])
-def test_v2_bias_is_removed(point, weights):
+@pytest.mark.parametrize("weights,reach", [("noise", 0.0), ("uniform", 0.0), ("noise", 6.0)])
+def test_v2_bias_is_removed(point, weights, reach):
     """The V2 bias from the fit's own noise model (the coefficients' covariance, to second
     order in the noise of theta_E): at 1e4 photons under 18 e- of read noise a point
     source's mean V2 over 400 integrations stays at its noiseless value (mean pull over
     the 21 correlated baselines, measured -0.25 at seed 3, 0.02 and -0.05 at seeds 4 and
     5), where |V|^2 is biased high by many errors (measured 5.3-5.6); with uniform
-    weights too, whose bias comes from the same noise model."""
-    opts = ExtractOptions(method="fringe", fringe_weights=weights)
+    weights too, whose bias comes from the same noise model, and with the rows made exact
+    within 6 pixels (their own covariance; measured -0.32, -0.15, 0.40 at seeds 3-5, and
+    1.9-2.6 with the plain fit's covariance instead)."""
+    opts = ExtractOptions(method="fringe", fringe_weights=weights, fringe_reach=reach)
     v2_true = np.abs(extract_raw(point, PS, "F480M", options=opts).vis[0]) ** 2
     m = extract_raw(_noisy(point, 1e4, 400, seed=3, read_e=18.3), PS, "F480M",
                     options=opts)
@@ -306,14 +308,15 @@ def test_response_maps_are_exact():
     assert worst < 1e-12, worst
 
 
-@pytest.mark.parametrize("sep,dmag,pa,roll", BINARIES + [(350.0, 5.0, 60.0, 40.0),
-                                                    (600.0, 4.0, 150.0, 40.0)])
-def test_binary_cp_matches_the_products_response(tmp_path, sep, dmag, pa, roll):
+@pytest.mark.parametrize("sep,dmag,pa,roll,reach", [
+    *(b + (0.0,) for b in BINARIES), (350.0, 5.0, 60.0, 40.0, 0.0),
+    (600.0, 4.0, 150.0, 40.0, 0.0), (300.0, 2.0, 250.0, 200.0, 6.0)])
+def test_binary_cp_matches_the_products_response(tmp_path, sep, dmag, pa, roll, reach):
     """Check 2 for the fringe fit, against the analytic binary seen through the product's
     own response (``ami3.modelling``'s SceneModel with the AMI3_RESPONSE maps): target CP
-    minus the point source's within max(0.02 deg, 3 % of |CP|), also beyond the fit's
-    reach of 6 pixels (the 600 mas case, 9 px), where the maps record its attenuation.
-    Against the bare analytic model this is test_extract's check 2."""
+    minus the point source's within max(0.02 deg, 3 % of |CP|): the plain fit out to 600
+    mas, where the maps record its attenuation, and the fit made exact within 6 pixels
+    inside that reach. Against the bare analytic model this is test_extract's check 2."""
     from dataclasses import replace
 
     from ami3.instrument.orientation import sep_pa_to_radec
@@ -322,10 +325,12 @@ def test_binary_cp_matches_the_products_response(tmp_path, sep, dmag, pa, roll):
     from ami3.steps.extract import ExtractStep
 
     common = dict(nints=2, noiseless=True, photons=1e7, roll_deg=roll, offset_px=(0.2, 0.1))
-    point = extract_raw(_sim(tmp_path, "p", **common)[2], PS, "F480M", options=FRINGE)
+    opts = ExtractOptions(method="fringe", fringe_reach=reach)
+    point = extract_raw(_sim(tmp_path, "p", **common)[2], PS, "F480M", options=opts)
     _, exp, _ = _sim(tmp_path, "b", scene="binary", sep_mas=sep, pa_deg=pa, dmag=dmag,
                      **common)
-    step = ExtractStep(method="fringe", save_results=False, save_oi=False)
+    step = ExtractStep(method="fringe", fringe_reach=reach, save_results=False,
+                       save_oi=False)
     step.run(exp)
     cp = step.mean.cp - np.rad2deg(np.angle(point.bispectrum.mean(axis=0)))
     ones = {k: np.ones_like(getattr(step.mean, k)) for k in
@@ -405,9 +410,10 @@ def test_reach_makes_the_fit_exact_within_it_and_products_say_where_it_stops(tmp
     V_b = exp(-2 pi i k_b . d)) for point sources moved by integer d within the reach,
     checked on images evaluated by brute force (to 5e-6; measured 1.3e-6 at 6 px, the
     light the basis's band-limited shift loses beyond its padded grid), and close to it
-    between those offsets (measured |rho - 1| <= 3e-3 within 5 px, 1.4e-2 at 5.5 px); the
-    plain fit passes 0.84-0.91 of them at 6 px. Beyond the reach the response varies within a pixel,
-    so the product's maps carry SMOOTHR and a fit searching farther warns."""
+    between those offsets (measured |rho - 1| <= 3e-3 at these points within 5 px, 7e-3
+    at worst on a 0.25 px grid, 1.4e-2 at 5.5 px); the plain fit passes 0.84-0.91 of them
+    at 6 px. Beyond the reach the response varies within a pixel, so the product's maps
+    carry SMOOTHR (the reach less 1 pixel, ~327 mas) and a fit searching farther warns."""
     import logging
 
     from ami3.modelling import make_grid, make_terms
@@ -439,12 +445,29 @@ def test_reach_makes_the_fit_exact_within_it_and_products_say_where_it_stops(tmp
     step = ExtractStep(method="fringe", fringe_reach=6.0, save_results=False, save_oi=False)
     step.run(exp)
     data = fitdata_from_oifits(step.mean.to_oifits(), name="p_oi.fits")
-    assert data.response.smooth_px == 6.0
-    assert 380 < data.response.smooth_mas < 400
+    assert data.response.smooth_px == 5.0
+    assert 320 < data.response.smooth_mas < 330
     terms = make_terms([data], {"cp"})
     with caplog.at_level(logging.WARNING, logger="ami3.modelling.search"):
-        make_grid(terms, sep_range=(30.0, 380.0))
+        make_grid(terms, sep_range=(30.0, 320.0))
         assert not any("fringe_reach" in r.getMessage() for r in caplog.records)
         make_grid(terms)
         assert any("p_oi.fits" in r.getMessage() and "fringe_reach" in r.getMessage()
                    for r in caplog.records)
+
+
+def test_reach_constraints_hold_at_the_largest_reach():
+    """At the largest reach (12 px, F430M, uniform weights) the Gram matrix of the
+    constraints is ill-conditioned (~1e17): the refined Cholesky solve alone left
+    residuals of 1e-7 and rows 3 % above their minimum variance, so the solve falls back
+    to QR (measured 6e-15)."""
+    geom = splodge_geometry((69, 69), PS, "F430M")
+    c = (0.19, -0.21)
+    b = fringes.shifted_basis(geom, c)
+    psf = b[0] + b[fringes.COS].sum(axis=0)
+    op = fringes.fringe_operator(geom, c, psf[None] * 1e6, weighted=False, reach=12.0)
+    offsets = fringes.reach_offsets(12.0)
+    th = fringes.moved_point_sources(geom, c, offsets).reshape(len(offsets), -1) @ op.operator.T
+    v = th[:, fringes.COS] + 1j * th[:, fringes.SIN]
+    assert np.abs(v - np.exp(-2j * np.pi * offsets @ geom.freq.T)).max() < 1e-12
+    assert np.abs(th[:, 0] - 1).max() < 1e-12

@@ -35,11 +35,13 @@ point sources at every integer offset d within ``reach`` pixels
 (:func:`faithful_projection`); between those offsets the band-limited images interpolate
 it. Six pixels (~390 mas in F480M) cost 9 % in closure-phase noise under 19 e- of read
 noise (0.92 of the DFT's instead of 0.84) and nothing in the photon limit. Beyond the
-reach nothing pins the response, which then varies within a pixel (by 0.1-0.24 in rho
-between integer offsets at 6-12 px, against 0.005 for the plain fit), so the
-AMI3_RESPONSE maps, exact at integer offsets and interpolated between them, model a
-companion there only roughly: the products record the reach (card SMOOTHR) and
-``ami3 fit`` warns when its search goes beyond. Hence off by default.
+reach nothing pins the response, which then varies within a pixel, so the AMI3_RESPONSE
+maps, exact at integer offsets and interpolated between them, model a companion there
+only roughly (closure phases of noiseless dmag-4 binaries 8-15x the check-2 tolerance
+off at 450-1200 mas for reach 6, where the plain fit's maps stay within it); already
+at 380 mas, where a map cell has corners beyond the reach, 2-3x. The products record
+where the maps hold (card SMOOTHR: the reach less 1 pixel) and ``ami3 fit`` warns when
+its search goes beyond. Hence off by default.
 """
 
 from __future__ import annotations
@@ -329,8 +331,9 @@ def faithful_projection(basis: np.ndarray, moved: np.ndarray, offsets: np.ndarra
 
     With pixel weights w = 1 / variance (or 1) and S = [basis, moved] the constraint
     images (npix, ncons), the estimator is T (S^T w S)^-1 S^T w, T the targets (ncons
-    columns); the constraints hold to ~1e-14 (the Gram matrix's condition number is
-    ~1e5 times that of S, so its Cholesky solve is refined twice).
+    columns), solved through the Gram matrix (condition number cond(S)^2) by Cholesky,
+    refined twice, or by QR where that leaves constraint residuals above 1e-12 (reach
+    >~ 9 pixels); the constraints then hold to <= 1e-12 (measured ~1e-14 at reach 6).
     """
     s = np.concatenate([basis, moved]).reshape(len(basis) + len(moved), -1)
     sw = np.ones(s.shape[1]) if variance is None else 1.0 / np.sqrt(variance.ravel())
@@ -351,6 +354,9 @@ def faithful_projection(basis: np.ndarray, moved: np.ndarray, offsets: np.ndarra
     p = scipy.linalg.cho_solve(gram, targets.T).T @ a
     for _ in range(2):
         p += scipy.linalg.cho_solve(gram, (targets - p @ a.T).T).T @ a
+    if np.abs(targets - p @ a.T).max() > 1e-12:  # too ill-conditioned (reach >~ 9): QR
+        q, r = scipy.linalg.qr(a.T, mode="economic")
+        p = scipy.linalg.solve_triangular(r, targets.T, trans="T").T @ q.T
     return p * sw
 
 

@@ -57,6 +57,8 @@ log = logging.getLogger(__name__)
 
 
 FRINGE_WEIGHTS = ("noise", "uniform")
+#: Largest ``fringe_reach``, pixels (the moved point sources stay well inside the padding).
+FRINGE_MAX_REACH = 12.0
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,9 @@ class ExtractOptions:
         if self.fringe_weights not in FRINGE_WEIGHTS:
             raise ValueError(f"unknown fringe_weights {self.fringe_weights!r}; use one of "
                              f"{', '.join(FRINGE_WEIGHTS)}")
+        if not 0.0 <= self.fringe_reach <= FRINGE_MAX_REACH:
+            raise ValueError(f"fringe_reach must be 0-{FRINGE_MAX_REACH:g} pixels, got "
+                             f"{self.fringe_reach}")
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; use one of {', '.join(METHODS)}")
         if self.window not in WINDOW_KINDS:

@@ -130,7 +130,8 @@ class ProductResponse:
     offsets : (n,) pixels; rho : (nbl, n, n) complex; gain, centring_gain : (n, n);
     moment : (2, n, n) pixels; cd : (2, 2) mas/pixel; u, v : (nbl,) m of the baselines;
     smooth_px : radius (pixels) beyond which the maps vary within a pixel and the
-    interpolation is unreliable (a ``fringe`` fit's reach, card SMOOTHR), None: nowhere.
+    interpolation is unreliable (a ``fringe`` fit's reach less 1 pixel, card SMOOTHR), None:
+    nowhere.
     """
 
     offsets: np.ndarray

@@ -329,10 +329,10 @@ def _warn_beyond_response(terms: list[Term], grid: Grid) -> None:
             log.warning("%s: the search reaches %.0f mas but the product's response maps "
                         "(AMI3_RESPONSE) cover %.0f mas; the model sees no companion beyond",
                         t.data.name, far, r.reach_mas)
-        elif r is not None and far > r.smooth_mas + 0.5 * grid.step:
+        elif r is not None and far > r.smooth_mas:
             log.warning("%s: the search reaches %.0f mas but the product's extraction is "
-                        "exact only within %.0f mas (fringe_reach); beyond, its response "
-                        "varies within a pixel and the model is approximate",
+                        "modelled reliably only within %.0f mas (fringe_reach); beyond, its "
+                        "response varies within a pixel and the model is approximate",
                         t.data.name, far, r.smooth_mas)
 
 

@@ -93,7 +93,15 @@ def _mode(obs: MeanObservables) -> tuple[str, str]:
 
 
 #: Extraction header cards (ami3 extract) a calibrator must share with its target.
-EXTRACTION_KEYS = ("AMI3MTHD", "AMI3WTYP", "AMI3WSIZ", "AMI3WORD")
+EXTRACTION_KEYS = ("AMI3MTHD", "AMI3WTYP", "AMI3WSIZ", "AMI3WORD", "AMI3FRCH")
+
+
+def _extraction_card(header, key: str):
+    """An extraction card's value; a fringe product from before ``fringe_reach`` is a
+    reach of 0."""
+    if key == "AMI3FRCH" and header.get("AMI3MTHD") == "fringe":
+        return header.get(key, 0.0)
+    return header.get(key)
 
 
 def check_compatible(target: MeanObservables, cal: MeanObservables) -> None:
@@ -105,7 +113,7 @@ def check_compatible(target: MeanObservables, cal: MeanObservables) -> None:
                              f"target {_name(target)} ({tf}/{tp or '?'}): filter and pupil "
                              "must be the same")
     for key in EXTRACTION_KEYS:  # the same extraction, or the transfer does not cancel
-        tv, cv = target.header.get(key), cal.header.get(key)
+        tv, cv = (_extraction_card(o.header, key) for o in (target, cal))
         if tv is not None and cv is not None and tv != cv:
             raise InputDataError(f"calibrator {_name(cal)} was extracted with {key} = {cv!r}, "
                                  f"target {_name(target)} with {tv!r}: they must match")

@@ -10,6 +10,7 @@ from astropy.table import Table
 
 from ami3.core.averaging import mean_observables
 from ami3.core.observables import (
+    FRINGE_MAX_REACH,
     FRINGE_WEIGHTS,
     ExtractOptions,
     RawMeasurement,
@@ -97,6 +98,11 @@ def product_header(exposure: Exposure, opts: ExtractOptions,
     return h
 
 
+#: Pixels inside a fringe fit's reach where its maps stop being reliable: a bilinear cell
+#: needs its four integer corners inside the reach (review: the maps of a reach-6 fit miss
+#: by 0.2-0.8x the check-2 tolerance at <= 360 mas, 1.9-3.4x at 380 mas, 8-15x beyond).
+SMOOTH_MARGIN = 1.0
+
 class ExtractStep(Step):
     """Complex visibilities, V2, closure phases and amplitudes of every integration.
 
@@ -118,10 +124,10 @@ class ExtractStep(Step):
               "noise fitted to the data, or uniform", choices=FRINGE_WEIGHTS),
         Param("fringe_reach", float, 0.0, "fringe method: flux and visibilities exact (an "
               "ideal Fourier sample) for companions up to this far from the star, pixels; "
-              "6 covers ~390 mas in F480M for 7-10 % more noise; beyond it the response "
-              "varies within a pixel, which the response maps cannot follow (0: the plain "
-              "fit, companions attenuated by the hole envelope, smoothly)",
-              bounds=(0.0, 12.0)),
+              "6 for 7-10 % more noise, its response maps then reliable to 5 px, ~330 mas in "
+              "F480M; beyond, the response varies within a pixel, which the maps cannot "
+              "follow (0: the plain fit, companions attenuated by the hole envelope, "
+              "smoothly)", bounds=(0.0, FRINGE_MAX_REACH)),
         Param("window", str, "supergauss", "image-plane window", choices=WINDOW_KINDS),
         Param("window_radius", float, 24.0, "window radius, pixels (1/e radius of the "
               "super-Gaussian, half width of the Hanning)", bounds=(2.0, 500.0)),
@@ -191,7 +197,8 @@ class ExtractStep(Step):
         if m.response is not None:
             cd = exposure_cd(exposure.meta.cd, exposure.meta.pa_aper, exposure.meta.pixel_scale)
             r = m.response
-            smooth = opts.fringe_reach if opts.method == "fringe" and opts.fringe_reach else None
+            smooth = (max(opts.fringe_reach - SMOOTH_MARGIN, 0.0) if opts.method == "fringe"
+                      and opts.fringe_reach else None)
             response = response_table(r.offsets, r.rho, r.gain, r.centring_gain, r.moment,
                                       cd * 3.6e6, uv[:, 0], uv[:, 1], smooth_px=smooth)
         raw = RawObservables(
