@@ -46,7 +46,31 @@ def test_cli_fit_writes_products_with_the_issue_keys(shared_data, tmp_path, caps
     for suffix in ("chi2map.png", "limits.fits", "limits.csv", "limits.png"):
         assert (tmp_path / f"pionier_axcir_{suffix}").stat().st_size > 0
     assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temporaries
-    assert "sep 29." in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "sep 29." in printed and "ambiguous" not in printed  # a clear detection
+
+
+def test_cli_fit_says_when_minima_compete(tmp_path, capsys, monkeypatch):
+    """Competing minima within delta chi2 9 of the best are called ambiguous (a single
+    F480M file of AB Dor: AB Dor C third, 0.9 behind ~1 arcsec aliases)."""
+    from types import SimpleNamespace
+
+    import ami3.modelling
+    import ami3.modelling.products as products
+
+    best = SimpleNamespace(sep_mas=988.0, sep_err=1.5, pa_deg=221.0, pa_err=0.1,
+                           dmag=[4.17], dmag_err=[0.03], flux_ratio=[0.0216], nsigma=40.0)
+    minima = [SimpleNamespace(sep_pa=(988.0, 221.0), chi2=73.3),
+              SimpleNamespace(sep_pa=(327.4, 280.8), chi2=74.2),
+              SimpleNamespace(sep_pa=(582.0, 164.0), chi2=95.0)]
+    result = SimpleNamespace(best=best, minima=minima, chi2_red=2.09, ndof=35)
+    monkeypatch.setattr(ami3.modelling, "fit_companion", lambda datas, opts: result)
+    monkeypatch.setattr(ami3.modelling, "load_fitdata", lambda f: None)
+    monkeypatch.setattr(products, "write_products", lambda *a: [])
+    assert main(["fit", str(tmp_path / "x.fits"), "--output-dir", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    assert "ambiguous: 1 other solution(s)" in printed
+    assert "minimum 2: sep 327.40" in printed
 
 
 def test_cli_fit_rejects_bad_observables(shared_data, tmp_path):
