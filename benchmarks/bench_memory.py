@@ -59,7 +59,10 @@ def worker(path: str, files: int, save: bool, method: str) -> None:
         pipe = build_pipeline({"output_dir": out})
         for alias in EXPOSURE_STEPS:
             pipe.steps[alias].params["save_results"] = save
-        pipe.steps["extract"].params["method"] = method
+        name, _, reach = method.partition(":")  # fringe:6 = fringe with fringe_reach 6
+        pipe.steps["extract"].params["method"] = name
+        if reach:
+            pipe.steps["extract"].params["fringe_reach"] = float(reach)
         t, c = time.perf_counter(), time.process_time()
         after = []
         for _ in range(files):
@@ -81,7 +84,8 @@ def main() -> None:
     ap.add_argument("--nints", type=int, nargs="+", default=[250, 1000, 4000])
     ap.add_argument("--files", type=int, default=4, help="exposures per process")
     ap.add_argument("--no-save", action="store_true", help="write no products")
-    ap.add_argument("--method", default="dft", help="extraction method (dft, fringe, ...)")
+    ap.add_argument("--method", default="dft",
+                    help="extraction method (dft, fringe, ...; fringe:R sets fringe_reach = R)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:

@@ -430,14 +430,14 @@ def find_centres(images, *, filter_name: str,
     n_iter : Newton iterations on the mean frame
     start : starting (x, y); default ``coarse_centre``
     refine_px : offset from the mean centre beyond which an integration is re-measured
-    threads : torch CPU threads while measuring (None: torch's setting); one is cheapest
+    threads : torch and BLAS CPU threads while measuring (None: as set); one is cheapest
         on small or shared machines
     chunk : integrations measured together (the results depend on it only in the last
         bits of float32 matrix products)
     """
-    from ami3.core.observables import torch_threads
+    from ami3.core.observables import cpu_threads
 
-    with torch_threads(threads):
+    with cpu_threads(threads):
         return _find_centres(images, filter_name, pixel_scale_mas, method, window_sigma,
                              n_iter, start, refine_px, max(int(chunk), 1))
 

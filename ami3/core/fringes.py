@@ -332,8 +332,9 @@ def faithful_projection(basis: np.ndarray, moved: np.ndarray, offsets: np.ndarra
     With pixel weights w = 1 / variance (or 1) and S = [basis, moved] the constraint
     images (npix, ncons), the estimator is T (S^T w S)^-1 S^T w, T the targets (ncons
     columns), solved through the Gram matrix (condition number cond(S)^2) by Cholesky,
-    refined twice, or by QR where that leaves constraint residuals above 1e-12 (reach
-    >~ 9 pixels); the constraints then hold to <= 1e-12 (measured ~1e-14 at reach 6).
+    refined twice, or by QR where that leaves constraint residuals above 1e-10 (reach
+    >~ 9 pixels: 1e-8 at 12 in F430M, with rows 0.1-3 % above their minimum variance);
+    measured ~5e-15 either way.
     """
     s = np.concatenate([basis, moved]).reshape(len(basis) + len(moved), -1)
     sw = np.ones(s.shape[1]) if variance is None else 1.0 / np.sqrt(variance.ravel())
@@ -343,21 +344,23 @@ def faithful_projection(basis: np.ndarray, moved: np.ndarray, offsets: np.ndarra
     targets[0, len(basis):] = 1.0
     targets[COS, len(basis):] = np.cos(phase).T
     targets[SIN, len(basis):] = -np.sin(phase).T
-    a = s * sw  # (ncons, npix)
-    a /= np.linalg.norm(a, axis=1)[:, None]
-    targets /= np.linalg.norm(s * sw, axis=1)[None, :]
+    a = s * sw  # (ncons, npix), rows normalised (targets with them)
+    norm = np.linalg.norm(a, axis=1)
+    a /= norm[:, None]
+    targets /= norm[None, :]
     try:  # Cholesky of the Gram matrix, refined twice: as exact as QR, 4x cheaper
         gram = scipy.linalg.cho_factor(a @ a.T)
-    except np.linalg.LinAlgError:  # a^T = Q R: (a a^T)^-1 a = R^-1 Q^T
-        q, r = scipy.linalg.qr(a.T, mode="economic")
-        return scipy.linalg.solve_triangular(r, targets.T, trans="T").T @ q.T * sw
-    p = scipy.linalg.cho_solve(gram, targets.T).T @ a
-    for _ in range(2):
-        p += scipy.linalg.cho_solve(gram, (targets - p @ a.T).T).T @ a
-    if np.abs(targets - p @ a.T).max() > 1e-12:  # too ill-conditioned (reach >~ 9): QR
-        q, r = scipy.linalg.qr(a.T, mode="economic")
-        p = scipy.linalg.solve_triangular(r, targets.T, trans="T").T @ q.T
-    return p * sw
+    except np.linalg.LinAlgError:
+        gram = None
+    if gram is not None:
+        p = scipy.linalg.cho_solve(gram, targets.T).T @ a
+        for _ in range(2):
+            p += scipy.linalg.cho_solve(gram, (targets - p @ a.T).T).T @ a
+        # constraint residual in the targets' own units (flux 1, |V| 1)
+        if np.abs((targets - p @ a.T) * norm).max() <= 1e-10:
+            return p * sw
+    q, r = scipy.linalg.qr(a.T, mode="economic")  # a^T = Q R: (a a^T)^-1 a = R^-1 Q^T
+    return scipy.linalg.solve_triangular(r, targets.T, trans="T").T @ q.T * sw
 
 
 def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],

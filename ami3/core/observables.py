@@ -570,20 +570,26 @@ def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n
 
 
 @contextmanager
-def torch_threads(n: int | None):
-    """Run the block with ``n`` torch intra-op threads (None: leave as is), then restore.
+def cpu_threads(n: int | None):
+    """Run the block with ``n`` torch intra-op threads and BLAS threads (threadpoolctl;
+    None: leave both as they are), then restore.
 
-    The per-chunk work is many small tensor operations; on a shared or small machine one
-    thread per process is fastest (several threads spin against each other).
+    The work is many small tensor and matrix operations; on a shared or small machine one
+    thread per process is fastest (several threads spin against each other: the fringe
+    fit's 157 x 157 constraint solve took 44 ms on 2 BLAS threads, 1 ms on one).
     """
-    old = torch.get_num_threads()
-    if n:
-        torch.set_num_threads(int(n))
-    try:
+    if not n:
         yield
+        return
+    from threadpoolctl import threadpool_limits
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        with threadpool_limits(limits=int(n)):
+            yield
     finally:
-        if n:
-            torch.set_num_threads(old)
+        torch.set_num_threads(old)
 
 
 def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
@@ -606,7 +612,7 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
         FIXED_WINDOW_MAX_SPREAD pixels
     threads : torch CPU threads while extracting (None: torch's setting)
     """
-    with torch_threads(threads if str(device) == "cpu" else None):
+    with cpu_threads(threads if str(device) == "cpu" else None):
         return _extract_raw(images, pixel_scale, filter_name, centres=centres, options=options,
                             device=device, chunk=chunk, dtype=dtype, fixed_window=fixed_window)
 

@@ -135,7 +135,7 @@ class ExtractStep(Step):
         Param("device", str, "cpu", "torch device", choices=("cpu", "cuda")),
         Param("chunk", int, 256, "integrations per batch (memory stays flat)",
               bounds=(1, 100000)),
-        Param("threads", int, 1, "torch CPU threads while extracting (0: torch's default); "
+        Param("threads", int, 1, "CPU threads (torch and BLAS) while extracting (0: as set); "
               "1 is fastest on small or shared machines", bounds=(0, 256)),
         Param("mask_search", bool, False, "measure the mask rotation/scale from the data"),
         Param("rotation", float, 0.0, "mask rotation, deg (start of the search)",
