@@ -61,13 +61,16 @@ def test_basis_is_the_model_psf_and_shifts_exactly():
     assert (np.abs(wrong - direct).max(axis=(1, 2)) / np.abs(direct).max(axis=(1, 2))).min() > 1e-2
 
 
-def test_point_source_noiseless_offset(tmp_path):
-    """Check 1 for the fringe fit: a point source off the pixel centre gives CP ~ 0 and
-    closure amplitudes ~ 1 (measured 0.0044 deg and 4e-4: the simulator's 11 band samples
-    against the basis's 41), its centre to 1e-5 pixel and |V| ~ 1 by construction."""
+@pytest.mark.parametrize("reach", [0.0, 6.0])
+def test_point_source_noiseless_offset(tmp_path, reach):
+    """Check 1 for the fringe fit, plain and exact within 6 pixels: a point source off the
+    pixel centre gives CP ~ 0 and closure amplitudes ~ 1 (measured <= 1e-4 deg, and
+    2.7e-4 plain, 6.3e-4 with the reach: the simulator's 11 band samples against the
+    basis's 41), its centre to 1e-5 pixel and |V| ~ 1 by construction."""
     _, _, clean = _sim(tmp_path, "pt", nints=2, noiseless=True, offset_px=(0.3, -0.2),
                        photons=1e7)
-    m = extract_raw(clean, PS, "F480M", options=FRINGE)
+    m = extract_raw(clean, PS, "F480M",
+                    options=ExtractOptions(method="fringe", fringe_reach=reach))
     assert np.abs(m.cp).max() <= 0.01
     assert np.abs(m.ca - 1).max() <= 1e-3
     assert np.allclose(m.centres, [0.3, -0.2], atol=1e-4)
@@ -115,23 +118,26 @@ def test_cp_noise_reaches_photon_floor(point):
     assert 0.85 <= ratio <= 0.97, ratio
 
 
-def test_cp_noise_scales_without_floor(point):
+@pytest.mark.parametrize("reach", [0.0, 6.0])
+def test_cp_noise_scales_without_floor(point, reach):
     """Check 4: per-integration CP scatter falls as 1/sqrt(photons) from 1e6 to 1e9."""
     photons = np.array([1e6, 1e7, 1e8, 1e9])
+    opts = ExtractOptions(method="fringe", fringe_reach=reach)
     rms = []
     for k, n in enumerate(photons):
-        m = extract_raw(_noisy(point, n, 40, seed=100 + k), PS, "F480M", options=FRINGE)
+        m = extract_raw(_noisy(point, n, 40, seed=100 + k), PS, "F480M", options=opts)
         rms.append(np.median(np.std(m.cp, axis=0, ddof=1)))
     scaled = np.array(rms) * np.sqrt(photons)
     assert np.all(np.abs(scaled / scaled[0] - 1) < 0.2), scaled / scaled[0]
 
 
-def test_errors_are_honest(point):
+@pytest.mark.parametrize("reach", [0.0, 6.0])
+def test_errors_are_honest(point, reach):
     """Check 3: the scatter of the mean CP over 20 realisations matches its errors."""
     means, errs = [], []
     for k in range(20):
         m = extract_raw(_noisy(point, 1e6, 25, seed=k, read_e=18.3), PS, "F480M",
-                        options=FRINGE)
+                        options=ExtractOptions(method="fringe", fringe_reach=reach))
         avg = mean_observables(m.vis, m.v2, m.bispectrum)
         means.append(avg.cp)
         errs.append(avg.cp_err)
