@@ -3,24 +3,26 @@
 Every ami3 extraction is linear in the image once placed, z_b = sum_x K_b(x) I(x), so
 its noise and its response to a companion follow exactly from its kernels and the model
 point source, without simulating (``vs_amical.py`` measures the same things on simulated
-pairs, ~2 min, and agrees: ``dft`` 0.0916 deg here against 0.0942 +- 0.005 measured at 1e6,
-0.0075 against 0.0074 at 1e8, response 0.988 against 0.991; ``fringe:6`` 0.0840 against
-0.0845). For each estimator:
+pairs, ~2 min, and agrees within its errors: ``dft`` 0.0916 deg here against 0.0942 +-
+0.005 measured at 1e6, 0.0075 against 0.0074 at 1e8; ``fringe:6`` 0.0841 against 0.0845;
+responses as measured). For each estimator:
 
 - calibrated CP rms (deg) of 100-integration point-source pairs at 1e6 and 1e8 photons
   per integration, under the pairs' conditions of ``vs_amical.py`` (sub-pixel offsets and
   read noise measured on the real program-1093 cubes): the linearised photon + read noise
   of every pixel, var = N PSF + sigma_read^2, through the kernels (no pistons, no jitter);
 - the companion response of ``vs_amical.py --response``: rms over its dmag-5 binaries
-  (100-350 mas) and the 35 triangles of the closure phases against those of an ideal
-  Fourier sample of the sky;
+  (100-350 mas, placed as the simulator places them) and the 35 triangles of the closure
+  phases against the band-smeared analytic truth's (for a noise-weighted fit, under its
+  weights: ``vs_amical.py`` measures noiseless binaries, which the fit takes unweighted);
 - and the Cramer-Rao bound of the pixel-level likelihood for the point source's closure
   phases (any unbiased estimator).
 
-AMICAL (measured there: 0.0918 deg at 1e6, 0.0107 at 1e8, response 0.978) sits on the
-Fourier windows' frontier. The windows trade noise under read noise for response; the
-fringe fit's noise weights beat the frontier, and its ``fringe_reach`` buys the response
-back. ~20 s of CPU.
+AMICAL (measured there: 0.0918 deg at 1e6, 0.0107 at 1e8, response 0.978) sits near the
+Fourier windows' frontier: within the few per cent between these figures and the
+simulations, no window is clearly below it. The windows trade noise under read noise for
+response; the fringe fit's noise weights beat the frontier, and its ``fringe_reach`` buys
+the response back. ~6 s of CPU.
 
     python benchmarks/estimator_frontier.py
 """
@@ -44,8 +46,15 @@ from vs_amical import (  # noqa: E402  (the pairs' conditions, one definition)
 
 from ami3.core import fringes  # noqa: E402
 from ami3.core.observables import ExtractOptions, fourier_kernels, make_plan  # noqa: E402
-from ami3.instrument import PIXEL_SCALE_MAS  # noqa: E402
+from ami3.instrument import (  # noqa: E402
+    PIXEL_SCALE_MAS,
+    aperture_pa,
+    get_filter,
+    sky_to_detector,
+)
 from ami3.instrument.mask import triangle_baselines  # noqa: E402
+from ami3.instrument.orientation import sep_pa_to_radec  # noqa: E402
+from ami3.simulate import SimParams  # noqa: E402
 
 SHAPE = (69, 69)
 PHOTONS = (1e6, 1e8)
@@ -74,16 +83,20 @@ def cp_variance(kernels: np.ndarray, psf: np.ndarray, photons: float, read: floa
 
 
 def response(kernels: np.ndarray, geom, centre) -> float:
-    """CP rms of the dmag-5 binaries over an ideal Fourier sample's."""
+    """CP rms of the dmag-5 binaries over the band-smeared analytic truth's, as
+    ``vs_amical.companion_response`` (binaries placed as the simulator places them)."""
     f = 10 ** (-0.4 * RESPONSE_DMAG)
-    d = np.array([(sep * np.sin(np.deg2rad(pa)) / PIXEL_SCALE_MAS[0],
-                   sep * np.cos(np.deg2rad(pa)) / PIXEL_SCALE_MAS[1])
+    sim = SimParams()
+    pa_aper = aperture_pa(sim.roll_deg, sim.v3i_yang_deg)
+    d = np.array([sky_to_detector(*sep_pa_to_radec(sep, pa), pa_aper)
                   for sep, pa in RESPONSE_POSITIONS])
     images = point_sources(geom, centre, np.vstack([[0.0, 0.0], d]))
     z = np.einsum("byx,myx->mb", kernels, images)
     meas = CLOSURE @ np.angle(1 + f * z[1:] / z[0]).T
-    ideal = CLOSURE @ np.angle(1 + f * np.exp(-2j * np.pi * d @ geom.freq.T)).T
-    return float(np.sqrt(np.mean(meas**2) / np.mean(ideal**2)))
+    cycles = d @ geom.freq.T  # k_b . d: the truth's (u dRA + v dDec) / lambda
+    smear = np.sinc(cycles * get_filter("F480M").bandwidth / geom.wavelength)
+    truth = CLOSURE @ np.angle(1 + f * np.exp(-2j * np.pi * cycles) * smear).T
+    return float(np.sqrt(np.mean(meas**2) / np.mean(truth**2)))
 
 
 def dft_kernels(radius: float, order: float):

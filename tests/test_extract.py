@@ -314,3 +314,24 @@ def test_model_psf_matches_direct_band_sum(shape, filt, rot, pixel_mtf):
     assert np.abs(fast - direct).max() < 1e-11 * direct.max()  # measured <= 1.7e-12
     # the comparison resolves the band sampling: 40 samples instead of 41 is far off
     assert np.abs(_direct_model_psf(geom, 40, pixel_mtf) - direct).max() > 1e-7 * direct.max()
+
+
+def test_cpu_threads_restores_torch_and_blas_threads():
+    """``cpu_threads(n)`` sets torch's and the BLAS pools' threads for the block and puts
+    them back afterwards, also when the block raises; None leaves them alone."""
+    from threadpoolctl import threadpool_info
+
+    from ami3.core.observables import cpu_threads
+
+    def blas() -> list[int]:
+        return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
+    before = (torch.get_num_threads(), blas())
+    with cpu_threads(1):
+        assert torch.get_num_threads() == 1 and set(blas()) <= {1}
+    assert (torch.get_num_threads(), blas()) == before
+    with pytest.raises(RuntimeError), cpu_threads(1):
+        raise RuntimeError("inside")
+    assert (torch.get_num_threads(), blas()) == before
+    with cpu_threads(None):
+        assert (torch.get_num_threads(), blas()) == before

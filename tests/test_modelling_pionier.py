@@ -51,8 +51,10 @@ def test_cli_fit_writes_products_with_the_issue_keys(shared_data, tmp_path, caps
 
 
 def test_cli_fit_says_when_minima_compete(tmp_path, capsys, monkeypatch):
-    """Competing minima within delta chi2 9 of the best are called ambiguous (a single
-    F480M file of AB Dor: AB Dor C third, 0.9 behind ~1 arcsec aliases)."""
+    """Competing minima within delta chi2 9 of the best, scaled by chi2_red as the
+    significances are, are called ambiguous (as for a single F480M file of AB Dor: AB Dor
+    C 0.9 behind ~1 arcsec aliases); here a rival at 0.9 and one at 15 raw (7.2 scaled
+    by chi2_red 2.09) count, one at 21.7 raw (10.4 scaled) does not."""
     from types import SimpleNamespace
 
     import ami3.modelling
@@ -62,6 +64,7 @@ def test_cli_fit_says_when_minima_compete(tmp_path, capsys, monkeypatch):
                            dmag=[4.17], dmag_err=[0.03], flux_ratio=[0.0216], nsigma=40.0)
     minima = [SimpleNamespace(sep_pa=(988.0, 221.0), chi2=73.3),
               SimpleNamespace(sep_pa=(327.4, 280.8), chi2=74.2),
+              SimpleNamespace(sep_pa=(661.0, 161.5), chi2=88.3),
               SimpleNamespace(sep_pa=(582.0, 164.0), chi2=95.0)]
     result = SimpleNamespace(best=best, minima=minima, chi2_red=2.09, ndof=35)
     monkeypatch.setattr(ami3.modelling, "fit_companion", lambda datas, opts: result)
@@ -69,7 +72,7 @@ def test_cli_fit_says_when_minima_compete(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(products, "write_products", lambda *a: [])
     assert main(["fit", str(tmp_path / "x.fits"), "--output-dir", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
-    assert "ambiguous: 1 other solution(s)" in printed
+    assert "ambiguous: 2 other solution(s)" in printed and "chi2_red 2.09" in printed
     assert "minimum 2: sep 327.40" in printed
 
 

@@ -250,13 +250,10 @@ def _run_group(task: GroupTask, ctx: WorkerContext, adapter) -> TaskResult:
 
 @contextmanager
 def _thread_limits(n: int):
-    """BLAS and OpenMP pools limited to ``n`` threads for the task (threadpoolctl, when
-    installed): the same on every engine, and no oversubscription with several workers."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - optional; torch's threads are pinned anyway
-        yield
-        return
+    """BLAS and OpenMP pools limited to ``n`` threads for the task (threadpoolctl): the
+    same on every engine, and no oversubscription with several workers."""
+    from threadpoolctl import threadpool_limits
+
     with threadpool_limits(limits=n):
         yield
 

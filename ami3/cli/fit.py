@@ -10,10 +10,12 @@ from ami3.errors import ConfigError
 OBS_CHOICES = ("cp", "v2", "ca")
 
 
-#: Competing minima closer than this in chi2 make the answer ambiguous (~3 sigma for one
-#: parameter); e.g. a single F480M file of AB Dor puts AB Dor C (327 mas) third, 0.9
-#: behind ~1 arcsec aliases, where the three filters together single it out.
+#: Competing minima closer than this in chi2 (scaled by max(1, chi2_red), as the
+#: significances are) make the answer ambiguous: a likelihood ratio under ~90. E.g. a
+#: single F480M file of AB Dor puts AB Dor C (327 mas) third, 0.9 behind ~1 arcsec
+#: aliases, where the three filters together single it out.
 AMBIGUOUS_DCHI2 = 9.0
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
@@ -78,11 +80,14 @@ def run(args: argparse.Namespace) -> int:
           f"{b.pa_err:.2f} deg, dmag {b.dmag[0]:.3f} +- {b.dmag_err[0]:.3f} "
           f"(flux ratio {b.flux_ratio[0]:.5f}), {b.nsigma:.1f} sigma, chi2_red "
           f"{result.chi2_red:.3f} on {result.ndof} dof")
-    close = [m for m in result.minima[1:] if m.chi2 - result.minima[0].chi2 < AMBIGUOUS_DCHI2]
+    scale = max(float(result.chi2_red), 1.0)
+    close = [m for m in result.minima[1:]
+             if (m.chi2 - result.minima[0].chi2) / scale < AMBIGUOUS_DCHI2]
     if close:
+        scaled = f", chi2 scaled by chi2_red {scale:.2f}" if scale > 1 else ""
         print(f"  ambiguous: {len(close)} other solution(s) within delta chi2 "
-              f"{AMBIGUOUS_DCHI2:g} (the closest below); fit several filters together, or narrow "
-              "--sep-range / --search-box, to decide")
+              f"{AMBIGUOUS_DCHI2:g}{scaled} (the closest below); fit several filters "
+              "together, or narrow --sep-range / --search-box, to decide")
     for k, m in enumerate(result.minima[1:5], start=2):
         print(f"  minimum {k}: sep {m.sep_pa[0]:.2f} mas, PA {m.sep_pa[1]:.1f} deg, "
               f"delta chi2 {m.chi2 - result.minima[0].chi2:.1f}")

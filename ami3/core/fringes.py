@@ -332,9 +332,9 @@ def faithful_projection(basis: np.ndarray, moved: np.ndarray, offsets: np.ndarra
     With pixel weights w = 1 / variance (or 1) and S = [basis, moved] the constraint
     images (npix, ncons), the estimator is T (S^T w S)^-1 S^T w, T the targets (ncons
     columns), solved through the Gram matrix (condition number cond(S)^2) by Cholesky,
-    refined twice, or by QR where that leaves constraint residuals above 1e-10 (reach
-    >~ 9 pixels: 1e-8 at 12 in F430M, with rows 0.1-3 % above their minimum variance);
-    measured ~5e-15 either way.
+    refined twice, or by QR where that leaves constraint residuals above 1e-10 (first at
+    reach 12, uniform weights: 1e-8 in F430M, with rows 0.1-3 % above their minimum
+    variance). Measured residuals: ~5e-15 at reach 6, up to 4e-11 at 11-12.
     """
     s = np.concatenate([basis, moved]).reshape(len(basis) + len(moved), -1)
     sw = np.ones(s.shape[1]) if variance is None else 1.0 / np.sqrt(variance.ravel())

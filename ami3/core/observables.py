@@ -610,7 +610,7 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
     fixed_window : one window for all integrations (fast path) or one re-centred window
         per integration; None: fixed unless the centres spread by more than
         FIXED_WINDOW_MAX_SPREAD pixels
-    threads : torch CPU threads while extracting (None: torch's setting)
+    threads : torch and BLAS CPU threads while extracting (None: as set)
     """
     with cpu_threads(threads if str(device) == "cpu" else None):
         return _extract_raw(images, pixel_scale, filter_name, centres=centres, options=options,
