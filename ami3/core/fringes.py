@@ -293,6 +293,18 @@ class FringeOperator:
     tilt_gain: np.ndarray
 
 
+#: Pixels inside a fit's reach where its response maps stop being reliable: a bilinear
+#: cell needs its four integer corners inside the reach (the maps of a reach-6 fit miss by
+#: 0.2-0.8x the check-2 tolerance at <= 360 mas, 1.9-3.4x at 380 mas, 8-15x beyond).
+SMOOTH_MARGIN = 1.0
+
+
+def smooth_reach(reach: float) -> float | None:
+    """Radius (pixels) within which the maps of a fit with ``reach`` can be interpolated
+    (None: everywhere, the plain fit)."""
+    return max(reach - SMOOTH_MARGIN, 0.0) if reach > 0 else None
+
+
 def reach_offsets(reach: float) -> np.ndarray:
     """Integer pixel offsets (m, 2) (dx, dy) with 0 < |d| <= ``reach``, row by row."""
     r = int(np.floor(reach))
@@ -308,7 +320,7 @@ def moved_point_sources(geom: SplodgeGeometry, centre: tuple[float, float],
     """Unit point-source images (m, ny, nx) at ``centre`` + each integer ``offsets`` (m, 2)
     pixels (|d| <= PAD): the padded basis's point source moved to ``centre`` by a
     band-limited shift (as :func:`shifted_basis`), then cut where each source sits."""
-    big = _point_source(_centred_basis(*_key(geom), int(n_wavelengths)))
+    big = centred_point_source(geom, n_wavelengths=n_wavelengths)
     (ny, nx), (nby, nbx) = geom.shape, big.shape
     # rows/columns from PAD on, once round the periodic grid: the cut of a source moved a
     # further integer d starts d earlier (f_{c+d}(g) = f_c(g - d))
@@ -385,7 +397,6 @@ def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
     p = projection(basis, var) if weighted else uniform
     if reach > 0:
         offsets = reach_offsets(reach)
-        p = p.copy()
         p[:1 + 2 * N_BASELINES] = faithful_projection(
             basis, moved_point_sources(geom, centre, offsets), offsets, geom.freq,
             var if weighted else None)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache, partial
 
 import numpy as np
@@ -38,6 +38,7 @@ from ami3.core.fringes import (
     FringeOperator,
     centred_point_source,
     fringe_operator,
+    smooth_reach,
 )
 from ami3.core.response import ResponseMaps, padded_point_source, response_maps
 from ami3.core.splodges import (
@@ -507,10 +508,12 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, 
 
 def fringe_response(plan: ExtractionPlan, op: FringeOperator) -> ResponseMaps:
     """Response maps of the fringe fit ``op``: its projection rows (E, C, S) on the
-    basis's own point source, the window placed at the basis centre."""
+    basis's own point source, the window placed at the basis centre; with a reach, where
+    they stay smooth (``ami3.core.fringes.smooth_reach``)."""
     kernels = op.operator[:1 + 2 * N_BASELINES].reshape(-1, *plan.geom.shape)
-    return response_maps(centred_point_source(plan.geom), kernels,
+    maps = response_maps(centred_point_source(plan.geom), kernels,
                          _placed_window(plan, op.centre), op.centre, plan.geom.freq)
+    return replace(maps, smooth_px=smooth_reach(plan.options.fringe_reach))
 
 
 def _placed_window(plan: ExtractionPlan, centre: tuple[float, float]) -> np.ndarray:

@@ -51,7 +51,8 @@ class ResponseMaps:
     of the source's position, exp(-2 pi i k_b . d), taken out; gain : (n, n), flux
     coefficient over its value at 0; centring_gain (n, n) and moment (2, n, n) pixels:
     the centring window's flux and first moment about the centre of the same source,
-    over the on-axis windowed flux.
+    over the on-axis windowed flux; smooth_px : radius (pixels) beyond which the maps vary
+    within a pixel, so that interpolating them is unreliable (None: nowhere).
     """
 
     offsets: np.ndarray
@@ -59,6 +60,7 @@ class ResponseMaps:
     gain: np.ndarray
     centring_gain: np.ndarray
     moment: np.ndarray
+    smooth_px: float | None = None
 
 
 def padded_shape(shape: tuple[int, int]) -> tuple[int, int]:

@@ -92,16 +92,10 @@ def _mode(obs: MeanObservables) -> tuple[str, str]:
     return filt, pupil
 
 
-#: Extraction header cards (ami3 extract) a calibrator must share with its target.
-EXTRACTION_KEYS = ("AMI3MTHD", "AMI3WTYP", "AMI3WSIZ", "AMI3WORD", "AMI3FRCH")
-
-
-def _extraction_card(header, key: str):
-    """An extraction card's value; a fringe product from before ``fringe_reach`` is a
-    reach of 0."""
-    if key == "AMI3FRCH" and header.get("AMI3MTHD") == "fringe":
-        return header.get(key, 0.0)
-    return header.get(key)
+#: Extraction header cards (ami3 extract) a calibrator must share with its target, with
+#: the value a product from before the card was written had (None: unknown, not compared).
+EXTRACTION_KEYS = {"AMI3MTHD": None, "AMI3WTYP": None, "AMI3WSIZ": None, "AMI3WORD": None,
+                   "AMI3FRCH": 0.0}
 
 
 def check_compatible(target: MeanObservables, cal: MeanObservables) -> None:
@@ -113,7 +107,7 @@ def check_compatible(target: MeanObservables, cal: MeanObservables) -> None:
                              f"target {_name(target)} ({tf}/{tp or '?'}): filter and pupil "
                              "must be the same")
     for key in EXTRACTION_KEYS:  # the same extraction, or the transfer does not cancel
-        tv, cv = (_extraction_card(o.header, key) for o in (target, cal))
+        tv, cv = (o.header.get(key, EXTRACTION_KEYS[key]) for o in (target, cal))
         if tv is not None and cv is not None and tv != cv:
             raise InputDataError(f"calibrator {_name(cal)} was extracted with {key} = {cv!r}, "
                                  f"target {_name(target)} with {tv!r}: they must match")

@@ -98,10 +98,6 @@ def product_header(exposure: Exposure, opts: ExtractOptions,
     return h
 
 
-#: Pixels inside a fringe fit's reach where its maps stop being reliable: a bilinear cell
-#: needs its four integer corners inside the reach (review: the maps of a reach-6 fit miss
-#: by 0.2-0.8x the check-2 tolerance at <= 360 mas, 1.9-3.4x at 380 mas, 8-15x beyond).
-SMOOTH_MARGIN = 1.0
 
 class ExtractStep(Step):
     """Complex visibilities, V2, closure phases and amplitudes of every integration.
@@ -197,10 +193,8 @@ class ExtractStep(Step):
         if m.response is not None:
             cd = exposure_cd(exposure.meta.cd, exposure.meta.pa_aper, exposure.meta.pixel_scale)
             r = m.response
-            smooth = (max(opts.fringe_reach - SMOOTH_MARGIN, 0.0) if opts.method == "fringe"
-                      and opts.fringe_reach else None)
             response = response_table(r.offsets, r.rho, r.gain, r.centring_gain, r.moment,
-                                      cd * 3.6e6, uv[:, 0], uv[:, 1], smooth_px=smooth)
+                                      cd * 3.6e6, uv[:, 0], uv[:, 1], smooth_px=r.smooth_px)
         raw = RawObservables(
             vis=m.vis, v2=m.v2, v2_bias=m.v2_bias, bispectrum=m.bispectrum, cp=m.cp, ca=m.ca,
             frames=frames_table(m, _mjd(exposure, info.int_time)), u=uv[:, 0], v=uv[:, 1],
