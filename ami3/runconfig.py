@@ -6,6 +6,8 @@ science = ["data/jw*_calints.fits"]      # globs, relative to this file
 calibrators = ["cal/jw*_calints.fits"]
 # association = "asn.json"               # jwst association: products[0].members
 # calibrator_targets = ["HD 37093"]      # these targets are calibrators (besides IS_PSF)
+# roles = "header"                       # IS_PSF = T makes a listed science a calibrator;
+#                                        # "listed": the lists decide (IS_PSF: a warning)
 # [[inputs.groups]]                      # explicit pairing (overrides the automatic one)
 # science = "jw01093012001_*_calints.fits"
 # calibrators = ["jw01093015001_*_calints.fits"]
@@ -29,7 +31,10 @@ from typing import Any
 from ami3.stpipe.config import load_toml, merge, parse_assignment, raise_problems
 
 TOP_LEVEL = ("inputs", "pipeline", "steps", "execution")
-INPUT_KEYS = ("science", "calibrators", "association", "calibrator_targets", "groups")
+INPUT_KEYS = ("science", "calibrators", "association", "calibrator_targets", "groups",
+              "roles")
+#: ``[inputs] roles``: "header" (IS_PSF decides, the default) or "listed" (the lists do).
+ROLE_MODES = ("header", "listed")
 
 
 @dataclass
@@ -44,6 +49,8 @@ class RunConfig:
     source: Path | None = None
     #: ``[[inputs.groups]]`` tables: explicit science/calibrator pairings (ami3.batch.grouping)
     groups: list[dict[str, Any]] = field(default_factory=list)
+    #: ``[inputs] roles``: who decides a listed file's role (see ROLE_MODES)
+    roles: str = "header"
 
 
 def _expand(patterns: Any, base: Path, where: str, problems: list[str]) -> list[Path]:
@@ -95,6 +102,10 @@ def load_run_config(path: str | Path | None, sets: list[str] = (),
     inputs = data.get("inputs", {})
     problems += [f"inputs: unknown key {k!r}; valid: {', '.join(INPUT_KEYS)}" for k in inputs
                  if k not in INPUT_KEYS]
+    roles = inputs.get("roles", "header")
+    if roles not in ROLE_MODES:
+        problems.append(f"inputs.roles: {roles!r} is not one of "
+                        f"{', '.join(repr(m) for m in ROLE_MODES)}")
     science, calibrators = [], []
     if check_files:
         science = _expand(inputs.get("science", []), base, "inputs.science", problems)
@@ -116,4 +127,5 @@ def load_run_config(path: str | Path | None, sets: list[str] = (),
                      execution=data.get("execution", {}),
                      calibrator_targets=list(inputs.get("calibrator_targets", [])),
                      source=Path(path) if path else None,
-                     groups=list(inputs.get("groups", [])))
+                     groups=list(inputs.get("groups", [])),
+                     roles=roles if roles in ROLE_MODES else "header")

@@ -19,7 +19,7 @@ from astropy.io import fits
 from ami3.batch.adapter import GroupSummary
 from ami3.datamodels.calints import read_calints
 from ami3.datamodels.io import atomic_write_hdulist, file_date
-from ami3.errors import ProcessingError
+from ami3.steps.calibrate import calibrate_output_path
 from ami3.stpipe import Param, Pipeline, Step
 
 EXPOSURE_STEPS = ("badpix", "crop", "extract", "clip")
@@ -136,18 +136,27 @@ class ClipStep(Step):
 
 
 class CalibrateStep(Step):
-    """fake calibrate: science CP minus the mean calibrator CP"""
+    """fake calibrate: science CP minus the mean calibrator CP; with no calibrator, as the
+    real step, the science CP flagged CALSTAT = UNCALIBRATED (saved as ``_uncaloi``)"""
 
     class_alias = "calibrate"
     default_suffix = "caloi"
 
+    def output_path(self, product, suffix=None):
+        return calibrate_output_path(self, product, suffix)
+
     def process(self, pair):
         sci, cals = pair
+        header = sci.header.copy()
         if not cals:
-            raise ProcessingError(f"{sci.filename}: no calibrator")
+            header["CALSTAT"] = "UNCALIBRATED"
+            header.setdefault("CALREASN", "no calibrator given")
+            return FakeObs(sci.cp, sci.cp_err, sci.filter, header, sci.filename)
+        header["CALSTAT"] = "CALIBRATED"
+        header.remove("CALREASN", ignore_missing=True)
         mean = np.mean([c.cp for c in cals], axis=0)
         err = np.sqrt(sci.cp_err ** 2 + np.mean([c.cp_err for c in cals], axis=0) ** 2 / len(cals))
-        return FakeObs(sci.cp - mean, err, sci.filter, sci.header.copy(), sci.filename)
+        return FakeObs(sci.cp - mean, err, sci.filter, header, sci.filename)
 
 
 class FitStep(Step):

@@ -171,7 +171,8 @@ def test_no_calibrator_writes_flagged_uncalibrated_product(tmp_path, caplog):
         out = CalibrateStep(save_results=True, output_dir=str(tmp_path)).run_with(target, [])
     assert any(r.levelno == logging.WARNING and "UNCALIBRATED" in r.getMessage()
                for r in caplog.records)
-    oi = read_oifits(tmp_path / "sci_caloi.fits")
+    assert not (tmp_path / "sci_caloi.fits").exists()  # named apart from calibrated ones
+    oi = read_oifits(tmp_path / "sci_uncaloi.fits")
     assert oi.primary["AMI3CAL"] is False and oi.primary["CALSTAT"] == "UNCALIBRATED"
     assert oi.primary["NCALIB"] == 0 and "CALFILE1" not in oi.primary
     np.testing.assert_allclose(oi.t3[0]["T3PHI"][:, 0], target.cp, atol=1e-9)

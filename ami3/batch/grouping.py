@@ -10,7 +10,13 @@ from ``[[inputs.groups]]`` tables of the run configuration::
     calibrators = ["jw01093015001_*_calints.fits"]  # file-name glob(s) of calibrators
 
 An override replaces the automatic choice for the science files it names (the files it
-names must be among the inputs; a named calibrator is used as a calibrator).
+names must be among the inputs; a named calibrator is used as a calibrator). An override
+whose calibrators name one of its own science files is a ConfigError.
+
+A file never calibrates itself: before any choice, automatic or override, the calibrators
+that are the science file or a copy of it are dropped with a warning
+(:func:`ami3.batch.inventory.exclude_copies`); a science exposure left without a
+calibrator is written UNCALIBRATED, with the reason (``ScienceGroup.reason``).
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ami3.batch.inventory import InputRecord
+from ami3.batch.inventory import InputRecord, exclude_copies
 from ami3.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -32,13 +38,16 @@ log = logging.getLogger(__name__)
 class ScienceGroup:
     """One science exposure and its calibrators (``error`` when none could be chosen).
 
-    how : "auto" or "override"
+    how : "auto" or "override"; reason : why it has no calibrator (when it has none);
+    excluded : (file name, why) of the calibrators dropped as copies of the science
     """
 
     science: InputRecord
     calibrators: tuple[InputRecord, ...]
     how: str = "auto"
     error: str | None = None
+    reason: str = ""
+    excluded: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -88,6 +97,10 @@ def apply_overrides(records: list[InputRecord], overrides: list[GroupOverride]
         if not cal:
             problems.append(f"inputs.groups[{i}].calibrators: {list(ov.calibrators)} "
                             "matches no input")
+        both = sorted({r.name for r in sci} & {c.name for c in cal})
+        if both:
+            problems.append(f"inputs.groups[{i}]: {', '.join(both)} would calibrate itself "
+                            "(matched by both science and calibrators)")
         for r in sci:
             chosen[r.name] = tuple(sorted(c.name for c in cal))
     if problems:
@@ -95,15 +108,18 @@ def apply_overrides(records: list[InputRecord], overrides: list[GroupOverride]
     cal_names = {n for names in chosen.values() for n in names}
     roles = {n: "science" for n in chosen}
     roles.update({n: "calibrator" for n in cal_names if n not in chosen})
-    updated = [_with_role(r, roles.get(r.name, r.role)) for r in records]
+    updated = [_with_role(r, roles[r.name], f"[[inputs.groups]] names it as {roles[r.name]}")
+               if r.name in roles else r for r in records]
     by_name = {r.name: r for r in updated}
     return updated, {s: tuple(by_name[c] for c in cals) for s, cals in chosen.items()}
 
 
-def _with_role(record: InputRecord, role: str) -> InputRecord:
+def _with_role(record: InputRecord, role: str, why: str) -> InputRecord:
     from dataclasses import replace
 
-    return record if record.role == role else replace(record, role=role)
+    if record.role == role:
+        return record
+    return replace(record, role=role, role_why=f"{record.role_why}; {why}".lstrip("; "))
 
 
 def _distance(a: float, b: float) -> float:
@@ -136,13 +152,26 @@ def make_groups(records: list[InputRecord], overrides: list[GroupOverride] = ()
     groups = []
     for sci in (r for r in records if r.role == "science" and r.error is None):
         if sci.name in forced:
-            cals = tuple(c for c in forced[sci.name] if c.error is None)
+            cals, excluded = exclude_copies(sci, forced[sci.name])
+            cals = tuple(c for c in cals if c.error is None)
             how = "override"
-        else:
-            cals, how = nearest_calibrators(sci, usable_cals), "auto"
-        if not cals:  # issue 6: an uncalibrated product, said loudly, is not a failure
-            log.warning("%s: no usable calibrator with FILTER=%s PUPIL=%s%s; its product will "
-                        "be UNCALIBRATED", sci.path, sci.filter, sci.pupil,
-                        f" in program {sci.program}" if sci.program else "")
-        groups.append(ScienceGroup(sci, cals, how, None))
+        else:  # copies of the science are no candidates, whatever the chooser
+            candidates, excluded = exclude_copies(sci, usable_cals)
+            cals, how = nearest_calibrators(sci, candidates), "auto"
+        reason = "" if cals else _no_calibrator_reason(sci, how, excluded)
+        if not cals:  # an uncalibrated product, said loudly, is not a failure
+            log.warning("%s: %s; its product will be UNCALIBRATED", sci.path, reason)
+        groups.append(ScienceGroup(sci, cals, how, None, reason, tuple(excluded)))
     return records, groups
+
+
+def _no_calibrator_reason(sci: InputRecord, how: str, excluded: list[tuple[str, str]]) -> str:
+    """Why ``sci`` has no calibrator, in one line."""
+    if how == "override":
+        why = "no usable calibrator among those [[inputs.groups]] names"
+    else:
+        why = (f"no usable calibrator with FILTER={sci.filter} PUPIL={sci.pupil}"
+               + (f" in program {sci.program}" if sci.program else ""))
+    if excluded:
+        why += f" (copies of itself not used: {', '.join(n for n, _ in excluded)})"
+    return why

@@ -5,7 +5,9 @@ product's path and compares the provenance it would get with what is on disk:
 up-to-date products are skipped (unless ``force``). An exposure is up to date when every
 product its steps save is; a group when its calibrated product is (products a step adds
 with ``save_extra``, and the fit's, are rewritten whenever their task runs). ``format_plan`` is what
-``ami3 run --dry-run`` prints.
+``ami3 run --dry-run`` prints. A science exposure without a calibrator gets a group task
+all the same: it writes the uncalibrated product (``_uncaloi``, CALSTAT = UNCALIBRATED)
+with the reason (``GroupTask.reason``).
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ class BatchPlan:
     unusable: list[InputRecord] = field(default_factory=list)
     exposure_config: str = ""
     group_config: str = ""
+    #: every input with its final role and why (``InputRecord.role_why``)
+    records: list[InputRecord] = field(default_factory=list)
 
     def exposure_for(self, name: str) -> PlannedExposure:
         return next(e for e in self.exposures if e.record.name == name)
@@ -78,8 +82,15 @@ def key_steps(pipeline, exposure_steps: tuple[str, ...]) -> tuple[str, str]:
     return last, "calibrate"
 
 
-def product_path(pipeline, alias: str, input_name: str) -> Path:
-    return Path(pipeline.steps[alias].output_path(_Named(input_name))).resolve()
+def product_path(pipeline, alias: str, input_name: str, uncalibrated: bool = False) -> Path:
+    """Where step ``alias`` saves the product of ``input_name`` (``uncalibrated``: a
+    product that says CALSTAT = UNCALIBRATED, which calibrate names apart)."""
+    header = None
+    if uncalibrated:
+        from astropy.io import fits
+
+        header = fits.Header({"CALSTAT": "UNCALIBRATED"})
+    return Path(pipeline.steps[alias].output_path(_Named(input_name, header))).resolve()
 
 
 def _step_params(pipeline, aliases) -> dict[str, dict]:
@@ -102,13 +113,31 @@ def _unique_names(records: list[InputRecord]) -> list[InputRecord]:
     return out
 
 
-def make_plan(cfg, pipeline, adapter, *, force: bool = False) -> BatchPlan:
-    """The plan for a :class:`ami3.runconfig.RunConfig` with a pipeline built from it."""
-    exp_alias, grp_alias = key_steps(pipeline, adapter.EXPOSURE_STEPS)
-    records = _unique_names(scan_inputs(cfg.science, cfg.calibrators, cfg.calibrator_targets))
+def plan_inputs(cfg) -> tuple[list[InputRecord], list[ScienceGroup]]:
+    """(inputs with their final roles, science groups) of a RunConfig, read before
+    anything is written; ConfigError when no listed science file is left science."""
+    roles = getattr(cfg, "roles", "header")
+    records = _unique_names(scan_inputs(cfg.science, cfg.calibrators, cfg.calibrator_targets,
+                                        roles))
     records, groups = make_groups(records, parse_overrides(getattr(cfg, "groups", [])))
+    if records and not any(r.role == "science" for r in records):
+        turned = [r.name for r in records if r.listed_role == "science"]
+        hint = (f"; every listed science file is a calibrator by its header "
+                f"({', '.join(turned)}): set [inputs] roles = \"listed\" to take the lists "
+                "as they are" if turned and roles == "header" else "")
+        raise ConfigError("no science exposures among the inputs (all are calibrators: "
+                          f"IS_PSF, a calibrator list or calibrator_targets){hint}")
+    return records, groups
+
+
+def make_plan(cfg, pipeline, adapter, *, force: bool = False,
+              inputs: tuple[list[InputRecord], list[ScienceGroup]] | None = None) -> BatchPlan:
+    """The plan for a :class:`ami3.runconfig.RunConfig` with a pipeline built from it
+    (``inputs``: what :func:`plan_inputs` gave, when already read)."""
+    exp_alias, grp_alias = key_steps(pipeline, adapter.EXPOSURE_STEPS)
+    records, groups = inputs if inputs is not None else plan_inputs(cfg)
     plan = BatchPlan(output_dir=Path(pipeline.resolved_output_dir).resolve(),
-                     unusable=[r for r in records if r.error])
+                     unusable=[r for r in records if r.error], records=list(records))
     plan.exposure_config = config_hash(_step_params(pipeline, adapter.EXPOSURE_STEPS),
                                        __version__)
     plan.group_config = config_hash(
@@ -134,14 +163,17 @@ def make_plan(cfg, pipeline, adapter, *, force: bool = False) -> BatchPlan:
 
 
 def group_task(plan: BatchPlan, group: ScienceGroup, pipeline, alias: str,
-               drop: tuple[str, ...] = ()) -> GroupTask:
-    """The task calibrating ``group`` (without the calibrators named in ``drop``)."""
+               drop: tuple[str, ...] = (), reason: str = "") -> GroupTask:
+    """The task calibrating ``group`` (without the calibrators named in ``drop``); with
+    no calibrator left it writes the uncalibrated product, with ``reason`` (else the
+    group's) as CALREASN."""
     members = [group.science] + [c for c in group.calibrators if c.name not in drop]
+    reason = "" if len(members) > 1 else (reason or group.reason or "no calibrator")
     prov = Provenance(tuple((m.name, m.checksum) for m in members), plan.group_config,
                       __version__)
     inputs = tuple((str(m.path), plan.exposure_for(m.name).task.product) for m in members)
-    return GroupTask(inputs, str(product_path(pipeline, alias, group.science.name)), prov,
-                     dropped=tuple(drop))
+    product = product_path(pipeline, alias, group.science.name, uncalibrated=bool(reason))
+    return GroupTask(inputs, str(product), prov, dropped=tuple(drop), reason=reason)
 
 
 def _decide(products: tuple[str, ...], provenance: Provenance, force: bool
@@ -160,9 +192,11 @@ def format_plan(plan: BatchPlan) -> str:
     """A readable plan: exposures, groups, unusable inputs, and the totals."""
     n_run = sum(e.action == "run" for e in plan.exposures)
     g_run = sum(g.action == "run" for g in plan.groups)
-    lines = [f"output folder: {plan.output_dir}",
-             f"exposures: {len(plan.exposures)} ({n_run} to run, "
-             f"{len(plan.exposures) - n_run} up to date)"]
+    lines = [f"output folder: {plan.output_dir}", f"roles: {len(plan.records)} inputs"]
+    lines += [f"  {r.role or '-':<10} {r.name}  ({r.role_why or r.listed_role})"
+              for r in plan.records]
+    lines.append(f"exposures: {len(plan.exposures)} ({n_run} to run, "
+                 f"{len(plan.exposures) - n_run} up to date)")
     for e in plan.exposures:
         r = e.record
         lines.append(f"  {e.action:<4}  {r.name}  {r.role:<10} {r.filter} {r.pupil} "
@@ -174,6 +208,9 @@ def format_plan(plan: BatchPlan) -> str:
         target = Path(g.task.product).name if g.task else "-"
         lines.append(f"  {g.action:<4}  {g.group.science.name}  {g.group.science.filter}  "
                      f"calibrators ({g.group.how}): {cals}  -> {target}  ({g.reason})")
+        lines += [f"        not used: {name}: {why}" for name, why in g.group.excluded]
+        if g.task is not None and g.task.reason:
+            lines.append(f"        UNCALIBRATED: {g.task.reason}")
     if plan.unusable:
         lines.append(f"unusable inputs: {len(plan.unusable)}")
         lines += [f"  fail  {r.error}" for r in plan.unusable]

@@ -9,7 +9,11 @@
  "skipped": [{"kind": "group", "name": "a_calints.fits", "reason": "up to date", ...}],
  "failed": [{"kind": "input", "name": "bad_calints.fits", "reason": "...", ...}]}
 ```
-``kind`` is "input" (unusable before processing), "exposure" or "group".
+``kind`` is "input" (unusable before processing), "exposure" or "group". A group whose
+product is UNCALIBRATED has ``"uncalibrated": "<reason>"``; the top-level
+``"uncalibrated"`` lists them. ``"roles"`` has every input's role decision:
+``{"file", "listed", "is_psf", "role", "why"}``, and a group's ``notes`` name the
+calibrators not used because they are copies of the science file.
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ class ReportItem:
     calibrators: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     summary: dict[str, Any] = field(default_factory=dict)
+    #: why a group's product is UNCALIBRATED ("" when calibrated)
+    uncalibrated: str = ""
 
     @classmethod
     def unusable(cls, record) -> "ReportItem":
@@ -48,20 +54,21 @@ class ReportItem:
     def skipped(cls, task, reason: str) -> "ReportItem":
         cals = [Path(raw).name for raw, _ in task.inputs[1:]] if task.kind == "group" else []
         return cls(task.kind, task.name, "skipped", reason=reason, products=[task.product],
-                   role=getattr(task, "role", "science"), calibrators=cals)
+                   role=getattr(task, "role", "science"), calibrators=cals,
+                   uncalibrated=getattr(task, "reason", ""))
 
     @classmethod
     def group_failed(cls, name: str, reason: str) -> "ReportItem":
         return cls("group", name, "failed", reason=reason, role="science")
 
     @classmethod
-    def from_result(cls, result, *, role: str = "science",
-                    calibrators: list[str] = ()) -> "ReportItem":
+    def from_result(cls, result, *, role: str = "science", calibrators: list[str] = (),
+                    uncalibrated: str = "") -> "ReportItem":
         summary = asdict(result.summary) if result.summary is not None else {}
         return cls(result.kind, result.name, "failed" if result.error else "processed",
                    reason=result.error or "", seconds=round(result.seconds, 3),
                    products=list(result.products), role=role, calibrators=list(calibrators),
-                   notes=list(result.notes), summary=summary)
+                   notes=list(result.notes), summary=summary, uncalibrated=uncalibrated)
 
     def line(self) -> str:
         return f"{self.kind} {self.name}: {self.reason}"
@@ -82,7 +89,22 @@ def report_dict(result, cfg=None) -> dict[str, Any]:
     }
     for status in ("processed", "skipped", "failed"):
         out[status] = [_item_dict(i) for i in result.items if i.status == status]
+    out["uncalibrated"] = [{"name": i.name, "reason": i.uncalibrated} for i in result.items
+                           if i.uncalibrated and i.status != "failed"]
+    out["roles"] = [role_entry(r) for r in getattr(result.plan, "records", [])]
+    groups = {g.group.science.name: g.group for g in getattr(result.plan, "groups", [])}
+    for entry in out["processed"] + out["skipped"] + out["failed"]:
+        group = groups.get(entry["name"]) if entry["kind"] == "group" else None
+        if group is not None and group.excluded:
+            entry.setdefault("notes", []).extend(
+                f"calibrator {n} not used: {why}" for n, why in group.excluded)
     return out
+
+
+def role_entry(record) -> dict[str, Any]:
+    """One input's role decision, as the report lists it."""
+    return {"file": record.name, "listed": record.listed_role, "is_psf": record.is_psf,
+            "role": record.role, "why": record.role_why}
 
 
 def _item_dict(item: ReportItem) -> dict[str, Any]:

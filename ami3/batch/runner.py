@@ -3,6 +3,9 @@
 Phase 1 runs one task per exposure that is not up to date; phase 2 one task per science
 group, once the exposures it needs are there. A failing input is reported and the rest
 go on; ``BatchResult.failed`` is non-empty when anything failed (``ami3 run`` exits 1).
+A science exposure left without a calibrator (none chosen, or every one failed) gets its
+uncalibrated product; ``BatchResult.uncalibrated`` lists them (``ami3 run`` exits 4
+unless ``allow_uncalibrated``). The inputs' roles are read before anything is written.
 """
 
 from __future__ import annotations
@@ -17,7 +20,14 @@ from typing import Any
 
 from ami3.batch.engines import BACKENDS, EngineSpec, open_engine, prestart
 from ami3.batch.lock import RunLock, remove_stale_temporaries
-from ami3.batch.plan import BatchPlan, PlannedGroup, group_task, key_steps, make_plan
+from ami3.batch.plan import (
+    BatchPlan,
+    PlannedGroup,
+    group_task,
+    key_steps,
+    make_plan,
+    plan_inputs,
+)
 from ami3.batch.report import ReportItem, write_report
 from ami3.batch.tasks import DEFAULT_ADAPTER, TaskResult, WorkerContext, load_adapter
 from ami3.stpipe.config import merge, raise_problems, validate_params
@@ -36,6 +46,8 @@ EXECUTION_SPEC = (
     Param("scheduler", str, "", "Dask scheduler address, e.g. tcp://host:8786 (implies dask)"),
     Param("threads_per_worker", int, 1, "torch threads per task (same on every engine)",
           bounds=(1, 256)),
+    Param("allow_uncalibrated", bool, False, "exit 0 even when some science products are "
+          "UNCALIBRATED (no usable calibrator); else ami3 run exits 4"),
 )
 
 
@@ -50,6 +62,7 @@ class BatchOptions:
     dry_run: bool = False
     adapter: str = DEFAULT_ADAPTER
     progress: Callable[[TaskResult], None] | None = None
+    allow_uncalibrated: bool | None = None
 
 
 @dataclass
@@ -59,6 +72,8 @@ class BatchResult:
     engine: str = ""
     seconds: float = 0.0
     report_path: Path | None = None
+    #: uncalibrated products are accepted (``[execution] allow_uncalibrated``)
+    allow_uncalibrated: bool = False
 
     def _of(self, status: str) -> list[ReportItem]:
         return [i for i in self.items if i.status == status]
@@ -75,11 +90,22 @@ class BatchResult:
     def failed(self) -> list[ReportItem]:
         return self._of("failed")
 
+    @property
+    def uncalibrated(self) -> list[ReportItem]:
+        """Science groups whose product (made now or up to date) is UNCALIBRATED."""
+        return [i for i in self.items if i.uncalibrated and i.status != "failed"]
+
+
+def execution_values(execution: Mapping[str, Any]) -> dict[str, Any]:
+    """``[execution]`` checked against EXECUTION_SPEC, defaults filled; ConfigError."""
+    values, problems = validate_params(dict(execution), EXECUTION_SPEC, "execution")
+    raise_problems(problems)
+    return values
+
 
 def engine_spec(execution: Mapping[str, Any], options: BatchOptions) -> EngineSpec:
     """``[execution]`` merged with the command line; ConfigError for bad values."""
-    values, problems = validate_params(dict(execution), EXECUTION_SPEC, "execution")
-    raise_problems(problems)
+    values = execution_values(execution)
     scheduler = options.scheduler or values["scheduler"] or None
     backend = "dask" if options.scheduler else (options.backend or values["backend"])
     if scheduler and backend != "dask":
@@ -109,9 +135,13 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
     if not options.dry_run:
         prestart(spec, options.adapter)  # the workers' server imports while this process does
     config, pipeline = batch_pipeline_config(cfg, adapter)
+    allow = options.allow_uncalibrated
+    if allow is None:
+        allow = execution_values(cfg.execution)["allow_uncalibrated"]
+    inputs = plan_inputs(cfg)  # roles decided (or refused) before anything is written
     if options.dry_run:
-        plan = make_plan(cfg, pipeline, adapter, force=options.force)
-        return BatchResult(plan, engine=spec.label)
+        plan = make_plan(cfg, pipeline, adapter, force=options.force, inputs=inputs)
+        return BatchResult(plan, engine=spec.label, allow_uncalibrated=allow)
     out = Path(config["output_dir"])
     out.mkdir(parents=True, exist_ok=True)
     with RunLock(out):
@@ -120,8 +150,8 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
         with open_engine(spec, ctx) as engine:
             if options.force:
                 engine.start()  # everything will run: workers start while the plan is made
-            plan = make_plan(cfg, pipeline, adapter, force=options.force)
-            result = BatchResult(plan=plan, engine=spec.label)
+            plan = make_plan(cfg, pipeline, adapter, force=options.force, inputs=inputs)
+            result = BatchResult(plan=plan, engine=spec.label, allow_uncalibrated=allow)
             result.items = _run_phases(plan, pipeline, engine, options.progress)
         result.seconds = time.perf_counter() - t0
         result.report_path = write_report(plan.output_dir / REPORT_NAME, result, cfg)
@@ -152,7 +182,8 @@ def _run_phases(plan: BatchPlan, pipeline, engine, progress) -> list[ReportItem]
                 p is not None for p in loaded) else task)
     for task, r in zip(tasks, engine.run(tasks, progress), strict=True):
         items.append(ReportItem.from_result(
-            r, calibrators=[Path(raw).name for raw, _ in task.inputs[1:]]))
+            r, calibrators=[Path(raw).name for raw, _ in task.inputs[1:]],
+            uncalibrated=task.reason))
     return items
 
 
@@ -166,8 +197,7 @@ def _group_step(plan: BatchPlan, g: PlannedGroup, pipeline, failed: set[str]):
     if name in failed:
         return None, None  # reported once, as the exposure's failure
     drop = tuple(c.name for c in g.group.calibrators if c.name in failed)
-    if drop and len(drop) == len(g.group.calibrators):
-        return ReportItem.group_failed(
-            name, f"{name}: not calibrated: every calibrator failed ({', '.join(drop)})"), None
-    task = g.task if not drop else group_task(plan, g.group, pipeline, "calibrate", drop)
-    return None, task
+    if not drop:
+        return None, g.task
+    reason = f"every calibrator failed ({', '.join(drop)})"  # used when none is left
+    return None, group_task(plan, g.group, pipeline, "calibrate", drop, reason)

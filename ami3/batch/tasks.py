@@ -78,6 +78,9 @@ class GroupTask:
     product: str
     provenance: Provenance
     dropped: tuple[str, ...] = ()
+    #: why the science is not calibrated, when ``inputs`` holds no calibrator (the
+    #: product is then the uncalibrated one, with this as its CALREASN)
+    reason: str = ""
     #: the exposure products of ``inputs`` as read back from disk, where this run made
     #: them (None where not: the task reads that one itself); see TaskResult.product
     loaded: tuple[Any, ...] = field(default=(), compare=False, repr=False)
@@ -237,6 +240,11 @@ def _run_group(task: GroupTask, ctx: WorkerContext, adapter) -> TaskResult:
     loaded = [(Path(raw), load_product(adapter, Path(prod)) if product is None
                else copy.deepcopy(product))  # an in-process engine shares the object
               for (raw, prod), product in zip(task.inputs, shipped, strict=True)]
+    header = _header_of(loaded[0][1])
+    if task.reason and header is not None:  # the calibrate step keeps it as the reason
+        from ami3.steps.calibrate import REASON_KEY
+
+        header[REASON_KEY] = task.reason
     with stamping(pipe, task.provenance) as written:
         summary = adapter.calibrate(pipe, loaded[0], loaded[1:])
     result = TaskResult(task.kind, task.name, products=list(written), summary=summary,

@@ -1,4 +1,8 @@
-"""``ami3 info FILE``: summarise a calints, image product or OIFITS file."""
+"""``ami3 info FILE``: summarise a calints, image product or OIFITS file.
+
+Besides layout and tables it shows what made the file: the calibration status (CALSTAT,
+its reason, the calibrators given and used), the steps run (``S_<STEP>``) and versions.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +16,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help="summarise a calints or OIFITS file",
                        description="Summarise a calints/image product (layout, target, filter, "
                        "pupil, NINTS, roll, pixel scale, simulation truth) or an OIFITS file "
-                       "(tables and row counts).")
+                       "(tables and row counts), with its calibration status (CALSTAT, "
+                       "calibrators used), the ami3 steps run and the software versions.")
     p.add_argument("files", nargs="+", help="FITS or OIFITS files")
 
 
@@ -54,6 +59,58 @@ def _oifits_lines(path: Path) -> list[str]:
     return [f"{path}:"] + ["  " + line for line in summary_lines(read_oifits(path))]
 
 
+#: Version cards: (label, keyword) of ami3 and of the stage-1/2 software before it.
+VERSION_CARDS = (("ami3", "AMI3VER"), ("jwst", "CAL_VER"), ("CRDS", "CRDS_VER"),
+                 ("CRDS context", "CRDS_CTX"))
+
+
+def provenance_lines(header) -> list[str]:
+    """Calibration status, calibrators used, steps run and versions from a primary header."""
+    from ami3.stpipe.provenance import status_key
+
+    lines = []
+    if "CALSTAT" in header:
+        text = str(header["CALSTAT"])
+        if header.get("CALREASN"):
+            text += f" ({header['CALREASN']})"
+        lines.append(f"  calibration   {text}")
+        n_given, n_used = int(header.get("NCALIB", 0)), int(header.get("NCALUSED", 0))
+        if n_given:
+            lines.append(f"  calibrators   {n_used} of {n_given} used (NCALUSED/NCALIB)")
+        for n in range(1, n_given + 1):
+            name, used = _cal_card(header, "CALFILE", n), _cal_card(header, "CALUSED", n)
+            if name is not None:
+                lines.append(f"    {n}: {name} ({_cal_card(header, 'CALNAME', n) or '?'})"
+                             f"{'' if used is not False else '  NOT USED'}")
+    steps = [(_step_name(header, k), v) for k, v in header.items()
+             if k.startswith("S_") and k == status_key(k[2:])]
+    if steps:
+        lines.append("  steps         " + ", ".join(f"{a} {v}" for a, v in steps))
+    versions = [f"{label} {header[key]}" for label, key in VERSION_CARDS if key in header]
+    if versions:
+        lines.append("  versions      " + ", ".join(versions))
+    return lines
+
+
+def _step_name(header, key: str) -> str:
+    """The step's alias: from the card's comment ("ami3 step calibrate"), else the key."""
+    comment = str(header.comments[key])
+    return comment[len("ami3 step "):] if comment.startswith("ami3 step ") else key[2:].lower()
+
+
+def _cal_card(header, stem: str, n: int):
+    from ami3.steps.calibrate import calibrator_key
+
+    return header.get(calibrator_key(stem, n))
+
+
+def _primary_header(path: Path):
+    from astropy.io import fits
+
+    with fits.open(path) as hdul:
+        return hdul[0].header.copy()
+
+
 def run(args: argparse.Namespace) -> int:
     status = 0
     for name in args.files:
@@ -61,5 +118,5 @@ def run(args: argparse.Namespace) -> int:
         if not path.is_file():
             raise InputDataError(f"{path}: no such file")
         lines = _oifits_lines(path) if _is_oifits(path) else _exposure_lines(path)
-        print("\n".join(lines))
+        print("\n".join(lines + provenance_lines(_primary_header(path))))
     return status

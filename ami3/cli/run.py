@@ -3,6 +3,11 @@
 The run goes through the batch runner (``ami3.batch``): science exposures are grouped
 with their calibrators from the headers, products that are up to date are skipped, the
 output folder is locked, and ``run-report.json`` records what happened.
+
+Exit status: 0 every science exposure calibrated; 1 something failed; 2 usage or
+configuration error (nothing written); 3 another run holds the output folder; 4 finished,
+but some science products are UNCALIBRATED (``--allow-uncalibrated`` or ``[execution]
+allow_uncalibrated = true``: 0 then).
 """
 
 from __future__ import annotations
@@ -13,6 +18,9 @@ import sys
 from ami3.cli import add_verbose
 from ami3.errors import ConfigError
 
+#: ``ami3 run``'s exit status when it finished but some science products are UNCALIBRATED.
+EXIT_UNCALIBRATED = 4
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the pipeline on the inputs of a configuration",
@@ -20,8 +28,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "on the [inputs] of CONFIG.toml and print a summary table. Products "
                        "that are up to date (same inputs, configuration and ami3 version) "
                        "are skipped; run-report.json in the output folder lists what was "
-                       "processed, skipped and failed. Exit status 1 when anything failed, "
-                       "3 when another run holds the output folder.")
+                       "processed, skipped and failed, and every input's role. Exit status: "
+                       "0 all science calibrated; 1 anything failed; 2 usage or configuration "
+                       "error; 3 another run holds the output folder; 4 finished, but some "
+                       "science products are UNCALIBRATED (no usable calibrator; written as "
+                       "_uncaloi.fits), unless --allow-uncalibrated.")
     p.add_argument("config", help="run configuration (see `ami3 config show`)")
     p.add_argument("--output-dir", help="folder for all products (overrides [pipeline])")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
@@ -34,6 +45,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="redo every product, even those that are up to date")
     p.add_argument("--jobs", "-j", type=int, default=None, metavar="N",
                    help="local worker processes (default: [execution] jobs, else 1)")
+    p.add_argument("--allow-uncalibrated", action="store_true", default=None,
+                   help="exit 0 even when some science products are UNCALIBRATED (same as "
+                   "[execution] allow_uncalibrated = true)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the tasks on the Dask distributed scheduler at ADDRESS "
                    "(e.g. tcp://10.0.0.1:8786); same as [execution] backend = \"dask\"")
@@ -55,15 +69,36 @@ def _table(rows: list[tuple[str, ...]]) -> str:
     return "\n".join(line.rstrip() for line in lines)
 
 
+def outcome(item) -> str:
+    """What came of one input, in a word or two (the summary table's "status")."""
+    if item.status == "failed":
+        return "FAILED"
+    word = ("UNCALIBRATED" if item.uncalibrated else "calibrated") if item.kind == "group" \
+        else "done"
+    return f"{word} (up to date)" if item.status == "skipped" else word
+
+
 def batch_table(result) -> str:
-    """One row per science group of a batch run: status, filter, CP rms, product."""
-    rows = [("file", "status", "filter", "frames", "CP rms (deg)", "calibrators", "product")]
-    for item in (i for i in result.items if i.kind == "group"):
+    """One row per input of a batch run (its science group's where it has one): role,
+    outcome, filter, CP rms, calibrators, product (or why there is none)."""
+    rows = [("file", "role", "status", "filter", "frames", "CP rms (deg)", "calibrators",
+             "product")]
+    by_name: dict[str, object] = {}
+    for item in result.items:  # a group's row wins over its exposure's
+        if item.kind == "group" or item.name not in by_name:
+            by_name[item.name] = item
+    records = {r.name: r for r in getattr(result.plan, "records", [])}
+    for name in sorted(by_name, key=lambda n: (records[n].role != "science", n)
+                       if n in records else (True, n)):
+        item = by_name[name]
         rms = item.summary.get("cp_rms_deg")
-        rows.append((item.name, item.status, str(item.summary.get("filter", "-")),
+        role = records[name].role if name in records else item.role
+        rows.append((name, role or "-", outcome(item), str(item.summary.get("filter", "-")),
                      str(item.summary.get("frames", "-")),
-                     "-" if rms is None else f"{rms:.3f}", str(len(item.calibrators)),
-                     item.products[0] if item.products else item.reason))
+                     "-" if rms is None else f"{rms:.3f}",
+                     str(len(item.calibrators)) if item.kind == "group" else "-",
+                     item.reason if item.status == "failed" or not item.products
+                     else item.products[0]))
     return _table(rows)
 
 
@@ -89,18 +124,21 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--jobs {args.jobs}: must be 1 or more")
     options = BatchOptions(jobs=args.jobs, scheduler=args.scheduler, force=args.force,
                            dry_run=args.dry_run, adapter=default_adapter(),
-                           progress=_progress(not args.no_progress and sys.stderr.isatty()))
+                           progress=_progress(not args.no_progress and sys.stderr.isatty()),
+                           allow_uncalibrated=args.allow_uncalibrated)
     result = run_batch(cfg, options)
     if args.dry_run:
         print(format_plan(result.plan))
         return 0
-    if not result.plan.groups and not result.failed:
-        raise ConfigError(f"{args.config}: no science exposures among the inputs (all are "
-                          "calibrators: IS_PSF or [inputs] calibrator_targets)")
     print(batch_table(result))
+    uncal = result.uncalibrated
     print(f"{len(result.processed)} processed, {len(result.skipped)} up to date, "
-          f"{len(result.failed)} failed in {result.seconds:.1f} s on {result.engine}; "
-          f"report: {result.report_path}")
+          f"{len(result.failed)} failed, {len(uncal)} UNCALIBRATED in {result.seconds:.1f} s "
+          f"on {result.engine}; report: {result.report_path}")
     for item in result.failed:
         print(f"FAILED {item.line()}", file=sys.stderr)
-    return 1 if result.failed else 0
+    for item in uncal:
+        print(f"UNCALIBRATED {item.name}: {item.uncalibrated}", file=sys.stderr)
+    if result.failed:
+        return 1
+    return EXIT_UNCALIBRATED if uncal and not result.allow_uncalibrated else 0

@@ -351,6 +351,9 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
     corr = _corr_matrix(oif)
     window = window_from_header(getattr(oif, "primary", None)) if fov is not False else FovWindow()
     header = getattr(oif, "primary", None)
+    problem = calibration_problem(header, name)
+    if problem:
+        log.warning("%s", problem)
     filt = str(header.get("FILTER", "")).strip() if header is not None else ""
     smeared = bool(header.get(SMEAR_KEY, True)) if header is not None else True
     nframes = header.get(NFRAMES_KEY) if header is not None else None
@@ -376,6 +379,25 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
         corr=corr, window=window, filter_name=filt, band_smeared=smeared,
         nframes=int(nframes) if nframes else None, response=response, **ca,
     )
+
+
+def calibration_problem(header, name: str) -> str | None:
+    """Why a file's observables are not calibrated: CALSTAT other than CALIBRATED, or an
+    ami3 product (AMI3VER) without CALSTAT; None otherwise (other software's files)."""
+    if header is None:
+        return None
+    calstat = str(header.get("CALSTAT", "")).strip()
+    if calstat == "CALIBRATED":
+        return None
+    if calstat:
+        reason = str(header.get("CALREASN", "")).strip()
+        return (f"{name}: CALSTAT = {calstat}{f' ({reason})' if reason else ''}: fitting "
+                "observables that are not calibrated; the instrument's own closure phases "
+                "and visibilities bias the fit")
+    if "AMI3VER" in header:
+        return (f"{name}: an ami3 product without CALSTAT (not calibrated): fitting raw "
+                "observables; the instrument's own closure phases and visibilities bias the fit")
+    return None
 
 
 def load_fitdata(path: str | os.PathLike, *, fov: bool | None = None) -> FitData:

@@ -12,8 +12,11 @@ Targets and calibrators are ``MeanObservables``, ``RawObservables`` (averaged fi
 the extraction's :func:`ami3.core.averaging.mean_observables`, usable frames only) or
 paths of ``*_oi.fits`` / ``*_rawoi.fits`` files. Calibrators given to ``run_with`` (or in
 the tuple) win over the ``calibrators`` parameter; with none at all the product is the
-*uncalibrated* target, flagged ``AMI3CAL = F``, ``CALSTAT = 'UNCALIBRATED'`` and a
-WARNING is logged. The arithmetic is in :mod:`ami3.core.calibration`.
+*uncalibrated* target, flagged ``AMI3CAL = F``, ``CALSTAT = 'UNCALIBRATED'``, the reason
+in ``CALREASN`` (a CALREASN card the target already carries, as the batch runner sets it,
+is kept; else "no calibrator given"), saved as ``<stem>_un<suffix>.fits``
+(``_uncaloi.fits``) so that it cannot be taken for a calibrated product, and a WARNING is
+logged. The arithmetic is in :mod:`ami3.core.calibration`.
 """
 
 from __future__ import annotations
@@ -40,6 +43,24 @@ from ami3.stpipe import Param, Step
 from ami3.stpipe.provenance import file_checksum
 
 _CAL_CARD = re.compile(r"^(CALNAME|CALFILE|CALUSED|CALSUM|CALZ|CALNA|CALFI|CALUS|CALSU)\d+$")
+#: Header card with the reason a product is UNCALIBRATED.
+REASON_KEY = "CALREASN"
+#: An uncalibrated product's suffix is this prefix + the step's suffix (``_uncaloi``).
+UNCALIBRATED_PREFIX = "un"
+
+
+def is_uncalibrated(product: Any) -> bool:
+    """Whether a product (or anything with a ``header``) says CALSTAT = UNCALIBRATED."""
+    header = getattr(product, "header", None)
+    return header is not None and str(header.get("CALSTAT", "")).strip() == "UNCALIBRATED"
+
+
+def calibrate_output_path(step: Step, product: Any, suffix: str | None = None) -> Path:
+    """Where a calibrate step saves ``product``: an uncalibrated one under its own suffix,
+    ``UNCALIBRATED_PREFIX`` + the step's suffix."""
+    if suffix is None and is_uncalibrated(product):
+        suffix = UNCALIBRATED_PREFIX + (step.suffix or step.default_suffix)
+    return Step.output_path(step, product, suffix)
 
 
 @dataclass(frozen=True)
@@ -142,7 +163,7 @@ def calibrated_product(target: MeanObservables, cal: ObservableSet) -> MeanObser
         info=replace(target.info, is_psf=False), header=target.header.copy())
 
 
-def _card(stem: str, n: int) -> str:
+def calibrator_key(stem: str, n: int) -> str:
     """``CALNAME1`` .. ``CALNAME9``, then ``CALNA010`` (8-character FITS keywords)."""
     return f"{stem}{n}" if len(stem) + len(str(n)) <= 8 else f"{stem[:5]}{n:03d}"
 
@@ -163,7 +184,8 @@ def record_calibration(header: fits.Header, target: MeanObservables,
     """Write AMI3CAL, CALSTAT, NCALIB, NCALUSED and, per calibrator n, CALNAMEn (target),
     CALFILEn (file), CALUSEDn (kept), CALSUMn (SHA-256 prefix, when read from a file) and
     CALZn (leave-one-out z-score, when clipping tested it)."""
-    for key in [k for k in header if _CAL_CARD.match(k)]:
+    reason = str(header.get(REASON_KEY, "")).strip() or "no calibrator given"
+    for key in [k for k in header if _CAL_CARD.match(k) or k == REASON_KEY]:
         header.remove(key, remove_all=True)
     ok = result is not None
     header["AMI3CAL"] = (ok, "calibrated by point-source calibrators")
@@ -172,6 +194,7 @@ def record_calibration(header: fits.Header, target: MeanObservables,
     header["NCALIB"] = (len(cals), "calibrator exposures given")
     header["NCALUSED"] = (len(result.decision.kept) if ok else 0, "calibrators used")
     if not ok:
+        header[REASON_KEY] = (reason, _fitting_comment(reason, "why not calibrated"))
         return
     header["CALSCAT"] = (scatter, "calibrator-to-calibrator scatter term")
     header["CALCLIP"] = (clip, "discrepant calibrators clipped")
@@ -179,16 +202,17 @@ def record_calibration(header: fits.Header, target: MeanObservables,
         tau = np.sqrt(np.nanmedian(result.combined["cp"].tau2))
         header["CALCPSYS"] = (round(float(np.rad2deg(tau)), 6),
                               "[deg] CP excess scatter of calibrators")
+    key = calibrator_key
     for n, cal in enumerate(cals, start=1):
-        header[_card("CALNAME", n)] = (cal.info.target or "UNKNOWN", f"calibrator {n} target")
-        header[_card("CALFILE", n)] = (_name(cal), _fitting_comment(_name(cal),
-                                                                    f"calibrator {n} file"))
-        header[_card("CALUSED", n)] = (n - 1 in result.decision.kept, f"calibrator {n} used")
+        header[key("CALNAME", n)] = (cal.info.target or "UNKNOWN", f"calibrator {n} target")
+        header[key("CALFILE", n)] = (_name(cal), _fitting_comment(_name(cal),
+                                                                 f"calibrator {n} file"))
+        header[key("CALUSED", n)] = (n - 1 in result.decision.kept, f"calibrator {n} used")
         if checksums[n - 1]:
-            header[_card("CALSUM", n)] = (checksums[n - 1], f"calibrator {n} file SHA-256[:16]")
+            header[key("CALSUM", n)] = (checksums[n - 1], f"calibrator {n} file SHA-256[:16]")
         z = result.decision.z[n - 1] if result.decision.z.size else np.nan
         if np.isfinite(z):
-            header[_card("CALZ", n)] = (round(float(z), 3), f"calibrator {n} leave-one-out z")
+            header[key("CALZ", n)] = (round(float(z), 3), f"calibrator {n} leave-one-out z")
 
 
 class CalibrateStep(Step):
@@ -215,6 +239,9 @@ class CalibrateStep(Step):
               choices=tuple(sorted(SCATTER_MODES))),
     )
 
+    def output_path(self, product: Any, suffix: str | None = None) -> Path:
+        return calibrate_output_path(self, product, suffix)
+
     def run_with(self, target: Any, calibrators: Any) -> MeanObservables:
         """Run on ``target`` with these ``calibrators`` (a sequence; may be empty)."""
         return self.run(CalibrationInput(target, tuple(calibrators)))
@@ -237,8 +264,9 @@ class CalibrateStep(Step):
         for cal in cals:
             check_compatible(target, cal)
         if not cals:
-            self.log.warning("%s: NO CALIBRATOR given: the product holds the UNCALIBRATED "
-                             "observables (AMI3CAL = F, CALSTAT = 'UNCALIBRATED')", _name(target))
+            self.log.warning("%s: NO CALIBRATOR given (%s): the product holds the UNCALIBRATED "
+                             "observables (AMI3CAL = F, CALSTAT = 'UNCALIBRATED')", _name(target),
+                             target.header.get(REASON_KEY, "no calibrator given"))
             product = replace(target, info=replace(target.info, is_psf=False),
                               header=target.header.copy())
             record_calibration(product.header, target, cals, None, scatter=self.scatter,

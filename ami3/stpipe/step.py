@@ -24,7 +24,7 @@ from ami3.stpipe.config import load_toml, raise_problems, validate_params
 from ami3.stpipe.params import COMMON_PARAMS, Param
 from ami3.stpipe.provenance import inherit, param_hash, stamp
 
-_STEM_SUFFIXES = ("calints", "badpix", "crop", "rawoi", "oi", "caloi", "rateints", "cal")
+_STEM_SUFFIXES = ("calints", "badpix", "crop", "rawoi", "oi", "caloi", "uncaloi", "rateints", "cal")
 
 
 def product_stem(name: str | os.PathLike) -> str:
