@@ -76,8 +76,8 @@ def pipeline(folder: Path):
     return build_pipeline({"output_dir": str(folder), "steps": quiet})
 
 
-def caloi(folder: Path, science: Path):
-    return read_oifits(folder / science.name.replace("_calints.fits", "_caloi.fits"))
+def caloi(folder: Path, science: Path, suffix: str = "caloi"):
+    return read_oifits(folder / science.name.replace("_calints.fits", f"_{suffix}.fits"))
 
 
 def cp_block(oi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -327,12 +327,15 @@ def test_ami3_run_prints_the_summary_and_matches_each_science_to_its_filter(cli_
 
 
 @pytest.mark.slow
-def test_ami3_run_without_calibrator_of_the_filter_exits_0_with_uncalibrated_product(cli_run):
+def test_ami3_run_without_calibrator_of_the_filter_exits_4_with_uncalibrated_product(cli_run):
+    """Finished, but a science product is UNCALIBRATED: exit 4, saved as _uncaloi."""
     paths, out, rc, text = cli_run
-    assert rc == 0, text
-    oi430 = caloi(out, paths["sci430"])
+    assert rc == 4, text
+    assert not (out / paths["sci430"].name.replace("_calints", "_caloi")).exists()
+    oi430 = caloi(out, paths["sci430"], "uncaloi")
     assert oi430.primary["AMI3CAL"] is False
     assert oi430.primary["CALSTAT"] == "UNCALIBRATED"
+    assert "FILTER=F430M" in oi430.primary["CALREASN"]
 
 
 def test_pipeline_without_calibrator_of_the_filter_writes_uncalibrated_product(visit):
@@ -341,7 +344,7 @@ def test_pipeline_without_calibrator_of_the_filter_writes_uncalibrated_product(v
     folder, paths, result = visit
     (sci,) = [s for s in result.science if s.path == paths["f430"]]
     assert sci.filter == "F430M" and sci.calibrators == [] and sci.error is None
-    oi = caloi(folder, paths["f430"])
+    oi = caloi(folder, paths["f430"], "uncaloi")
     assert oi.primary["AMI3CAL"] is False and oi.primary["CALSTAT"] == "UNCALIBRATED"
     assert not [k for k in oi.primary if k.startswith("CALFILE")]
     assert any("NO CALIBRATOR" in r.getMessage() for r in result.log_records), [
