@@ -4,7 +4,7 @@
 [inputs]
 science = ["data/jw*_calints.fits"]      # globs, relative to this file
 calibrators = ["cal/jw*_calints.fits"]
-# association = "asn.json"               # jwst association: products[0].members
+# association = "x_asn.json"             # jwst association (relative to this file)
 # calibrator_targets = ["HD 37093"]      # these targets are calibrators (besides IS_PSF)
 # [[inputs.groups]]                      # explicit pairing (overrides the automatic one)
 # science = "jw01093012001_*_calints.fits"
@@ -16,6 +16,12 @@ output_dir = "ami3-output"
 [steps.extract]
 method = "fft"
 ```
+
+A jwst association (``*.json``) may also stand in for the whole TOML (``ami3 run
+x_asn.json``): its "science" members are the science exposures, its "psf" members the
+calibrators (member names relative to the association's folder), every setting is the
+default and relative paths given on the command line resolve against the current folder
+(products go there unless ``--output-dir`` says otherwise).
 """
 
 from __future__ import annotations
@@ -64,30 +70,72 @@ def _expand(patterns: Any, base: Path, where: str, problems: list[str]) -> list[
     return list(dict.fromkeys(files))
 
 
-def _association(path: Path, problems: list[str]) -> tuple[list[Path], list[Path]]:
+#: ``exptype`` of a jwst association member -> its role here (other members are ignored)
+ASN_ROLES = {"science": "science", "psf": "calibrator"}
+
+
+def is_association(path: str | Path) -> bool:
+    """True for a jwst association file (``*.json``, e.g. ``jw01093-o012_..._asn.json``)."""
+    return str(path).lower().endswith(".json")
+
+
+def read_association(path: Path) -> tuple[list[Path], list[Path], list[str]]:
+    """(science, calibrators, problems) of a jwst association.
+
+    Every product's members count: ``exptype`` "science" members are science exposures,
+    "psf" members calibrators (others, e.g. "background", are ignored); ``expname`` is
+    relative to the association file's folder. Each problem names the file.
+    """
     try:
-        members = json.loads(path.read_text())["products"][0]["members"]
+        data = json.loads(path.read_text())
     except FileNotFoundError:
-        problems.append(f"inputs.association: {path} does not exist")
-        return [], []
-    except (ValueError, KeyError, IndexError, TypeError) as exc:
-        problems.append(f"inputs.association: {path} is not a jwst association ({exc})")
-        return [], []
-    sci, cal = [], []
-    for m in members:
-        kind = str(m.get("exptype", "")).lower()
-        target = sci if kind == "science" else cal if kind == "psf" else None
-        if target is not None:
-            target.append(path.parent / m["expname"])
-    return sci, cal
+        return [], [], [f"{path}: no such association file"]
+    except OSError as exc:
+        return [], [], [f"{path}: cannot read the association ({exc.strerror or exc})"]
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        return [], [], [f"{path}: not a jwst association: not valid JSON ({exc})"]
+    products = data.get("products") if isinstance(data, dict) else None
+    if not isinstance(products, list) or not products:
+        return [], [], [f"{path}: not a jwst association: no \"products\" list"]
+    found: dict[str, list[Path]] = {"science": [], "calibrator": []}
+    problems = []
+    for i, product in enumerate(products):
+        members = product.get("members") if isinstance(product, dict) else None
+        if not isinstance(members, list):
+            problems.append(f"{path}: not a jwst association: products[{i}] has no "
+                            "\"members\" list")
+            continue
+        for j, m in enumerate(members):
+            name = m.get("expname") if isinstance(m, dict) else None
+            kind = m.get("exptype") if isinstance(m, dict) else None
+            if not isinstance(name, str) or not name or not isinstance(kind, str):
+                problems.append(f"{path}: products[{i}].members[{j}] needs string "
+                                "\"expname\" and \"exptype\"")
+                continue
+            role = ASN_ROLES.get(kind.strip().lower())
+            if role is None:
+                continue
+            member = Path(name) if Path(name).is_absolute() else path.parent / name
+            if not member.is_file():
+                problems.append(f"{path}: member {name!r} ({kind}) not found: {member}")
+            else:
+                found[role].append(member)
+    science = list(dict.fromkeys(found["science"]))
+    calibrators = [c for c in dict.fromkeys(found["calibrator"]) if c not in science]
+    return science, calibrators, problems
 
 
 def load_run_config(path: str | Path | None, sets: list[str] = (),
                     output_dir: str | None = None, *, check_files: bool = True,
                     problems_out: list[str] | None = None) -> RunConfig:
     """Read, merge (file < ``--set`` < ``--output-dir``) and check a run configuration."""
-    data: dict[str, Any] = load_toml(path) if path else {}
-    base = Path(path).resolve().parent if path else Path.cwd()
+    direct = bool(path) and is_association(path)
+    if direct:  # ``ami3 run x_asn.json``: the association and every default
+        data: dict[str, Any] = {"inputs": {"association": str(Path(path).resolve())}}
+        base = Path.cwd()
+    else:
+        data = load_toml(path) if path else {}
+        base = Path(path).resolve().parent if path else Path.cwd()
     for text in sets:
         data = merge(data, parse_assignment(text))
     problems = [f"unknown section [{k}]; valid: {', '.join(TOP_LEVEL)}" for k in data
@@ -100,8 +148,10 @@ def load_run_config(path: str | Path | None, sets: list[str] = (),
         science = _expand(inputs.get("science", []), base, "inputs.science", problems)
         calibrators = _expand(inputs.get("calibrators", []), base, "inputs.calibrators", problems)
         if inputs.get("association"):
-            s, c = _association(base / inputs["association"], problems)
+            s, c, asn_problems = read_association(base / inputs["association"])
             science, calibrators = science + s, calibrators + c
+            problems += asn_problems if direct else [f"inputs.association: {p}"
+                                                     for p in asn_problems]
     out_dir = data.get("pipeline", {}).get("output_dir")
     if out_dir and not Path(out_dir).is_absolute():
         data = merge(data, {"pipeline": {"output_dir": str(base / out_dir)}})
@@ -110,7 +160,7 @@ def load_run_config(path: str | Path | None, sets: list[str] = (),
     if problems_out is not None:
         problems_out += problems
     else:
-        raise_problems(problems, str(path) if path else None)
+        raise_problems(problems, str(path) if path and not direct else None)
     return RunConfig(science=science, calibrators=calibrators,
                      pipeline={**data.get("pipeline", {}), "steps": data.get("steps", {})},
                      execution=data.get("execution", {}),

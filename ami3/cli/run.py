@@ -22,7 +22,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "are skipped; run-report.json in the output folder lists what was "
                        "processed, skipped and failed. Exit status 1 when anything failed, "
                        "3 when another run holds the output folder.")
-    p.add_argument("config", help="run configuration (see `ami3 config show`)")
+    p.add_argument("config", help="run configuration TOML (see `ami3 config show`), or a "
+                   "jwst association *_asn.json: its science and psf members with the "
+                   "default settings, products in the current folder unless --output-dir")
     p.add_argument("--output-dir", help="folder for all products (overrides [pipeline])")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a setting, e.g. --set steps.extract.window_radius=30 "
@@ -79,12 +81,13 @@ def _progress(enabled: bool):
 def run(args: argparse.Namespace) -> int:
     from ami3.batch import BatchOptions, format_plan, run_batch
     from ami3.batch.tasks import default_adapter
-    from ami3.runconfig import load_run_config
+    from ami3.runconfig import is_association, load_run_config
 
     cfg = load_run_config(args.config, args.sets, args.output_dir)
     if not cfg.science and not cfg.calibrators:
-        raise ConfigError(f"{args.config}: no science exposures; set [inputs] science "
-                          "(files or globs) or association")
+        raise ConfigError(f"{args.config}: no science exposures; " + (
+            'no member has exptype "science" or "psf"' if is_association(args.config)
+            else "set [inputs] science (files or globs) or association"))
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: must be 1 or more")
     options = BatchOptions(jobs=args.jobs, scheduler=args.scheduler, force=args.force,
