@@ -84,3 +84,31 @@ def test_bad_association_is_one_line_naming_the_file(tmp_path, capsys, text, why
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(asn) in err[0] and why in err[0], err
     assert not out.exists()
+
+
+# -- Dask workers get the run's SOURCE_DATE_EPOCH ----------------------------------------
+@pytest.mark.slow
+def test_dask_workers_get_source_date_epoch_products_byte_identical(tmp_path, fakes,
+                                                                     monkeypatch):
+    distributed = pytest.importorskip("distributed")
+    from ami3.batch import BatchOptions, run_batch
+    from ami3.runconfig import load_run_config
+
+    _visit(tmp_path / "in")
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('[inputs]\nscience = ["in"]\n')
+    monkeypatch.delenv("SOURCE_DATE_EPOCH", raising=False)
+    # worker processes started without it, as on a cluster started beforehand
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")  # 2023-11-14T22:13:20
+        local = run_batch(load_run_config(cfg, output_dir=str(tmp_path / "local")),
+                          BatchOptions(jobs=1, adapter=fakes))
+        dask = run_batch(load_run_config(cfg, output_dir=str(tmp_path / "dask")),
+                         BatchOptions(scheduler=cluster.scheduler_address, adapter=fakes))
+    assert not local.failed and not dask.failed and dask.engine.startswith("dask")
+    names = sorted(p.name for p in (tmp_path / "local").glob("*.fits"))
+    assert len(names) == 3  # the oi of each exposure and the caloi
+    for name in names:
+        assert fits.getheader(tmp_path / "dask" / name)["DATE"] == "2023-11-14T22:13:20"
+        assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "local" / name).read_bytes()

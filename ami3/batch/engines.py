@@ -18,6 +18,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 from ami3.batch.tasks import (
+    THREAD_VARS,
     TaskResult,
     WorkerContext,
     clear_product_cache,
@@ -59,9 +60,6 @@ def _torch_threads() -> int | None:
 
     torch = sys.modules.get("torch")
     return None if torch is None else torch.get_num_threads()
-
-
-THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 def _set_thread_env(threads: int) -> dict[str, str | None]:

@@ -37,14 +37,27 @@ log = logging.getLogger(__name__)
 
 DEFAULT_ADAPTER = "ami3.batch.adapter"
 
+#: Environment variables the products depend on (SOURCE_DATE_EPOCH: their DATE cards).
+DETERMINISM_VARS = ("SOURCE_DATE_EPOCH",)
+#: Thread settings of BLAS/OpenMP libraries a task may load (set to the task's threads).
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def determinism_env() -> tuple[tuple[str, str | None], ...]:
+    """This process's values of DETERMINISM_VARS (None: unset), for the tasks it sends."""
+    return tuple((var, os.environ.get(var)) for var in DETERMINISM_VARS)
+
 
 @dataclass(frozen=True)
 class WorkerContext:
-    """What a worker needs to build the pipeline: adapter module, configuration, threads."""
+    """What a worker needs to build the pipeline: adapter module, configuration, threads,
+    and the environment of the run's own process that products depend on (captured where
+    the context is made, applied around every task on whichever worker runs it)."""
 
     adapter: str
     pipeline_config: dict[str, Any]
     threads: int = 1
+    env: tuple[tuple[str, str | None], ...] = field(default_factory=determinism_env)
 
     @property
     def key(self) -> str:
@@ -258,9 +271,42 @@ def _thread_limits(n: int):
         yield
 
 
+_env_lock = threading.Lock()
+_env_active = 0
+_env_saved: dict[str, str | None] = {}
+
+
+def _set_env(values: dict[str, str | None]) -> None:
+    for var, value in values.items():
+        if value is None:
+            os.environ.pop(var, None)
+        else:
+            os.environ[var] = value
+
+
+@contextmanager
+def task_env(ctx: WorkerContext):
+    """The run's environment (``ctx.env``, THREAD_VARS = ``ctx.threads``) while tasks run;
+    the worker's own comes back when the last running task is done."""
+    global _env_active, _env_saved
+    values = {**dict(ctx.env), **{var: str(ctx.threads) for var in THREAD_VARS}}
+    with _env_lock:
+        if _env_active == 0:
+            _env_saved = {var: os.environ.get(var) for var in values}
+        _env_active += 1
+        _set_env(values)
+    try:
+        yield
+    finally:
+        with _env_lock:
+            _env_active -= 1
+            if _env_active == 0:
+                _set_env(_env_saved)
+
+
 def execute(task: ExposureTask | GroupTask, ctx: WorkerContext) -> TaskResult:
     """Run one task; never raises for a bad input (the error goes in the result)."""
-    with _thread_limits(ctx.threads):
+    with task_env(ctx), _thread_limits(ctx.threads):
         return _execute(task, ctx)
 
 
