@@ -61,6 +61,8 @@ def _primary(product, mjd_end: float) -> fits.Header:
     for card in product.header.cards:
         if not _SKIP.match(card.keyword) and card.keyword not in h:
             h.append(card)
+    if info.filter:  # AMICAL's OIFITS loader reads the filter from FILT
+        h["FILT"] = (str(info.filter), "filter (as FILTER), for OIFITS readers")
     h["AMI3PAAP"] = (float(info.pa_aper), "[deg] aperture PA used for u, v")
     h["AMI3PSCX"] = (float(info.pixel_scale[0]), "[mas/pix] x pixel scale")
     h["AMI3PSCY"] = (float(info.pixel_scale[1]), "[mas/pix] y pixel scale")
