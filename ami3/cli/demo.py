@@ -2,7 +2,9 @@
 
 With the program-1093 commissioning data at hand (``../shared/data/jwst-1093`` or
 ``$AMI3_DEMO_DATA``) it calibrates AB Dor by HD 37093 in F480M, F430M and F380M; otherwise
-it first simulates a binary and a calibrator of one visit and runs on those.
+it first simulates a binary and a calibrator of one visit and runs on those. The demo
+writes the run configuration ``ami3-demo.toml`` into its output folder and runs it as
+``ami3 run`` would: same runner, products, report and exit status.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from ami3.cli import add_verbose
 
 REAL_SCIENCE = "corr_jw01093012001_0310[234]_00001_nis_calints.fits"
 REAL_CALIBRATORS = "corr_jw01093015001_0310[234]_00001_nis_calints.fits"
+#: The run configuration the demo writes into its output folder and runs.
+DEMO_CONFIG = "ami3-demo.toml"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -53,9 +57,25 @@ def simulate_inputs(folder: Path) -> tuple[list[Path], list[Path]]:
     return [sci], [cal]
 
 
+def write_run_config(path: Path, science: list[Path], calibrators: list[Path],
+                     output_dir: Path) -> Path:
+    """The demo's run configuration (absolute paths): rerun it with ``ami3 run``."""
+    from ami3.stpipe.config import toml_value
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        "# written by `ami3 demo`; the same run: ami3 run " + path.name + "\n"
+        "[inputs]\n"
+        f"science = {toml_value([str(p) for p in science])}\n"
+        f"calibrators = {toml_value([str(p) for p in calibrators])}\n\n"
+        "[pipeline]\n"
+        f"output_dir = {toml_value(str(output_dir))}\n")
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
-    from ami3.cli.run import summary_table
-    from ami3.pipeline import build_pipeline
+    from ami3.cli import build_parser
+    from ami3.cli import run as run_command
 
     out = Path(args.output_dir).resolve()
     real = None if args.simulated else find_real_data()
@@ -67,8 +87,9 @@ def run(args: argparse.Namespace) -> int:
         science, calibrators = simulate_inputs(out / "simulated-inputs")
         why = "--simulated" if args.simulated else "no commissioning data found"
         print(f"ami3 demo: {why}; simulated a binary and a calibrator in {out}")
-    pipe = build_pipeline({"output_dir": str(out)})
-    result = pipe.run_inputs(science, calibrators, progress=False)
-    print(summary_table(result))
+    config = write_run_config(out / DEMO_CONFIG, science, calibrators, out)
+    print(f"ami3 demo: ami3 run {config}")
+    # exactly what `ami3 run CONFIG` does: the same parser defaults, runner and exit status
+    status = run_command.run(build_parser().parse_args(["run", str(config)]))
     print(f"ami3 demo: products are in {out}")
-    return 1 if result.failed else 0
+    return status
