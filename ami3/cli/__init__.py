@@ -16,7 +16,8 @@ import traceback
 from ami3 import __version__
 from ami3.errors import Ami3Error
 
-COMMANDS: tuple[str, ...] = ("run", "config", "info", "demo", "fit", "simulate", "plan", "compare")
+COMMANDS: tuple[str, ...] = ("run", "step", "config", "info", "demo", "fit", "simulate", "plan",
+                             "compare")
 
 log = logging.getLogger("ami3")
 

@@ -40,16 +40,22 @@ def merge(base: Mapping[str, Any], *overrides: Mapping[str, Any]) -> dict[str, A
     return out
 
 
+def parse_value(raw: str) -> Any:
+    """A command-line value as a TOML literal (``30``, ``true``, ``[1, 2]``); a bare word
+    is taken as a string."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
 def parse_assignment(text: str) -> dict[str, Any]:
     """``steps.extract.window_radius=30`` -> {"steps": {"extract": {"window": 30}}} (TOML value)."""
     if "=" not in text:
         raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. "
                           "steps.extract.window_radius=30")
     key, raw = (s.strip() for s in text.split("=", 1))
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw  # a bare word is taken as a string
+    value = parse_value(raw)
     out: dict[str, Any] = {}
     node = out
     parts = key.split(".")
