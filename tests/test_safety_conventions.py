@@ -99,8 +99,9 @@ def test_dask_workers_get_source_date_epoch_products_byte_identical(tmp_path, fa
     cfg.write_text('[inputs]\nscience = ["in"]\n')
     monkeypatch.delenv("SOURCE_DATE_EPOCH", raising=False)
     # worker processes started without it, as on a cluster started beforehand
+    # dashboard_address ":0": a free port (None still serves on 8787, which may be taken)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
+                                  dashboard_address=":0") as cluster:
         monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")  # 2023-11-14T22:13:20
         local = run_batch(load_run_config(cfg, output_dir=str(tmp_path / "local")),
                           BatchOptions(jobs=1, adapter=fakes))
