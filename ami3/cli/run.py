@@ -33,7 +33,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "error; 3 another run holds the output folder; 4 finished, but some "
                        "science products are UNCALIBRATED (no usable calibrator; written as "
                        "_uncaloi.fits), unless --allow-uncalibrated.")
-    p.add_argument("config", help="run configuration (see `ami3 config show`)")
+    p.add_argument("config", help="run configuration TOML (see `ami3 config show`), or a "
+                   "jwst association *_asn.json: its science and psf members with the "
+                   "default settings, products in the current folder unless --output-dir")
     p.add_argument("--output-dir", help="folder for all products (overrides [pipeline])")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a setting, e.g. --set steps.extract.window_radius=30 "
@@ -52,15 +54,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="run the tasks on the Dask distributed scheduler at ADDRESS "
                    "(e.g. tcp://10.0.0.1:8786); same as [execution] backend = \"dask\"")
     add_verbose(p)
-
-
-def summary_table(result) -> str:
-    rows = [("file", "filter", "frames", "CP rms (deg)", "calibrators", "product")]
-    for s in result.science:
-        rows.append((s.path.name, s.filter, s.frames,
-                     "-" if s.error else f"{s.cp_rms_deg:.3f}",
-                     str(len(s.calibrators)), str(s.product_path or s.error or "(not saved)")))
-    return _table(rows)
 
 
 def _table(rows: list[tuple[str, ...]]) -> str:
@@ -114,12 +107,13 @@ def _progress(enabled: bool):
 def run(args: argparse.Namespace) -> int:
     from ami3.batch import BatchOptions, format_plan, run_batch
     from ami3.batch.tasks import default_adapter
-    from ami3.runconfig import load_run_config
+    from ami3.runconfig import is_association, load_run_config
 
     cfg = load_run_config(args.config, args.sets, args.output_dir)
     if not cfg.science and not cfg.calibrators:
-        raise ConfigError(f"{args.config}: no science exposures; set [inputs] science "
-                          "(files or globs) or association")
+        raise ConfigError(f"{args.config}: no science exposures; " + (
+            'no member has exptype "science" or "psf"' if is_association(args.config)
+            else "set [inputs] science (files or globs) or association"))
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: must be 1 or more")
     options = BatchOptions(jobs=args.jobs, scheduler=args.scheduler, force=args.force,
