@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -18,15 +19,24 @@ from typing import Any
 import numpy as np
 
 from ami3.datamodels.calints import Exposure, open_calints
-from ami3.errors import Ami3Error
-from ami3.runconfig import load_run_config
+from ami3.errors import Ami3Error, ConfigError
+from ami3.runconfig import (
+    EXECUTION_SPEC,
+    GROUP_SPEC,
+    INPUTS_SPEC,
+    RunConfig,
+    as_lists,
+    load_run_config,
+    merged_config,
+)
 from ami3.steps.badpix import BadPixStep
 from ami3.steps.calibrate import CalibrateStep
 from ami3.steps.clip import ClipStep
 from ami3.steps.crop import CropStep
 from ami3.steps.extract import ExtractStep
 from ami3.steps.fit import FitStep
-from ami3.stpipe import Pipeline
+from ami3.stpipe import Pipeline, merge
+from ami3.stpipe.config import problems_of, raise_problems, render_section, validate_params
 
 log = logging.getLogger(__name__)
 
@@ -185,37 +195,72 @@ def default_config_text(name: str = "ami3") -> str:
     try:
         return resources.files("ami3.configs").joinpath(f"{name}.toml").read_text()
     except FileNotFoundError:
-        from ami3.errors import ConfigError
-
         known = sorted(p.name[:-5] for p in resources.files("ami3.configs").iterdir()
                        if p.name.endswith(".toml"))
         raise ConfigError(f"no default configuration {name!r}; known: {', '.join(known)}") \
             from None
 
 
+_HEADER = ("# Run with: ami3 run THIS.toml   (relative paths resolve against this file)\n"
+           "# Every key is shown with its help and rule; delete what you keep as default.\n\n")
+
+
+def _render_inputs(inputs: Mapping[str, Any], groups: list[Mapping[str, Any]],
+                   execution: Mapping[str, Any]) -> str:
+    """``[inputs]``, its ``[[inputs.groups]]`` (a commented example when none) and
+    ``[execution]``, as TOML with help comments."""
+    parts = [render_section("inputs", INPUTS_SPEC, inputs, doc="the exposures of the run")]
+    doc = ("explicit pairings that override the automatic grouping (same filter, pupil and "
+           "program, nearest calibrator visit), one table each")
+    if groups:
+        parts += [render_section("inputs.groups", GROUP_SPEC, g, doc=doc, array=True)
+                  for g in groups]
+    else:
+        example = render_section("inputs.groups", GROUP_SPEC, {
+            "science": ["jw01093012001_*_calints.fits"],
+            "calibrators": ["jw01093015001_*_calints.fits"]}, array=True)
+        parts.append(f"# {doc}, e.g.\n" + "".join(
+            f"# {line}\n" for line in example.splitlines()))
+    parts.append(render_section("execution", EXECUTION_SPEC, execution,
+                                doc="how ami3 run runs its tasks (its --jobs and --scheduler "
+                                "override these)"))
+    return "\n".join(parts)
+
+
 def render_default_config() -> str:
-    """The default configuration generated from the step specs (what configs/ami3.toml holds)."""
-    header = (
-        "# ami3 default configuration: badpix -> crop -> extract -> clip -> calibrate (-> fit)\n"
-        "# Run with: ami3 run THIS.toml   (relative paths resolve against this file)\n\n"
-        "[inputs]\n"
-        "# science calints files or globs (or a folder of *_calints.fits)\n"
-        "science = []\n"
-        "# point-source calibrator calints files or globs\n"
-        "calibrators = []\n"
-        "# a jwst association JSON instead of the lists above (\"\" for none)\n"
-        "association = \"\"\n"
-    )
+    """The default configuration generated from the specs (what configs/ami3.toml holds)."""
+    header = ("# ami3 default configuration: badpix -> crop -> extract -> clip -> calibrate "
+              "(-> fit)\n" + _HEADER + _render_inputs({}, [], {}))
     saved = {alias: {"save_results": True} for alias in Ami3Pipeline.step_defs}
     saved["extract"]["save_oi"] = False  # the clip step writes the final _oi.fits
     return Ami3Pipeline.render_defaults(header, saved)
 
 
+def render_effective_config(path: str | Path | None, sets: list[str] = ()) -> str:
+    """The configuration a run of ``path`` (with ``--set`` assignments) uses, every key in
+    effect: the file's values and the defaults of the rest (ConfigError if it is invalid).
+
+    Paths are shown as written (relative ones resolve against the configuration file).
+    """
+    validate_config(path, sets, check_files=False)
+    data = merged_config(path, sets)
+    inputs = validate_params(as_lists(data.get("inputs", {}), INPUTS_SPEC), INPUTS_SPEC,
+                             "inputs")[0]
+    groups = [validate_params(as_lists(g, GROUP_SPEC), GROUP_SPEC, "inputs.groups")[0]
+              for g in data.get("inputs", {}).get("groups", [])]
+    execution = validate_params(data.get("execution", {}), EXECUTION_SPEC, "execution")[0]
+    pipeline = build_pipeline({**data.get("pipeline", {}), "steps": data.get("steps", {})})
+    sets_text = "".join(f" --set {s}" for s in sets)
+    header = (f"# ami3 configuration in effect for {path or '(no file)'}{sets_text}\n"
+              + _HEADER + _render_inputs(inputs, groups, execution))
+    return pipeline.render(header)
+
+
 def shipped_defaults() -> dict[str, Any]:
     """``[pipeline]`` + ``steps`` of the shipped ``configs/ami3.toml``."""
-    import tomllib
+    from ami3._toml import loads
 
-    data = tomllib.loads(default_config_text("ami3"))
+    data = loads(default_config_text("ami3"))
     return {**data.get("pipeline", {}), "steps": data.get("steps", {})}
 
 
@@ -224,20 +269,25 @@ def build_pipeline(pipeline_config: dict[str, Any]) -> Ami3Pipeline:
 
     Raises ConfigError listing every bad, unknown or mistyped key.
     """
-    from ami3.stpipe import merge
-
     return Ami3Pipeline(merge(shipped_defaults(), pipeline_config))
 
 
-def validate_config(path: str | Path) -> None:
-    """Raise ConfigError listing every problem of a run configuration (inputs and steps)."""
-    from ami3.errors import ConfigError
-    from ami3.stpipe.config import raise_problems
+def validate_config(path: str | Path | None, sets: list[str] = (),
+                    output_dir: str | None = None, *, build: Callable[[dict], Any] | None = None,
+                    check_files: bool = True) -> RunConfig:
+    """The one validation of a run configuration, used by ``config validate`` and ``run``.
 
+    Checks every section against its schema (types, ranges, choices, devices, DQ flags,
+    unknown keys) and that the inputs exist; ``build`` (default: this pipeline's
+    ``build_pipeline``) checks ``[pipeline]`` and ``[steps.*]``. Returns the RunConfig, or
+    raises one ConfigError listing every problem, before anything is written.
+    """
     problems: list[str] = []
-    cfg = load_run_config(path, problems_out=problems)
+    cfg = load_run_config(path, sets, output_dir, check_files=check_files,
+                          problems_out=problems)
     try:
-        build_pipeline(cfg.pipeline)
+        (build or build_pipeline)(merge(cfg.pipeline))
     except ConfigError as exc:
-        problems.append(str(exc))
-    raise_problems(problems, str(path))
+        problems += problems_of(exc)
+    raise_problems(problems, str(path) if path else None)
+    return cfg

@@ -4,9 +4,9 @@ import subprocess
 import sys
 
 import pytest
-import tomllib
 
 from ami3 import __version__
+from ami3._toml import tomllib
 from ami3.cli import main
 from ami3.pipeline import render_default_config
 

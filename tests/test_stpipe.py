@@ -125,7 +125,7 @@ def test_pipeline_chains_saves_intermediates_and_skips(tmp_path):
 
 
 def test_render_defaults_parses_and_validates():
-    import tomllib
+    from ami3._toml import tomllib
 
     data = tomllib.loads(Chain.render_defaults())
     assert data["steps"]["add"]["amount"] == 1.0

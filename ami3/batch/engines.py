@@ -26,11 +26,11 @@ from ami3.batch.tasks import (
     warm_up,
 )
 from ami3.errors import ConfigError
+from ami3.runconfig import BACKENDS
 
 log = logging.getLogger(__name__)
 
 Progress = Callable[[TaskResult], None]
-BACKENDS = ("local", "dask")
 
 
 @dataclass(frozen=True)

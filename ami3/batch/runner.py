@@ -15,28 +15,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ami3.batch.engines import BACKENDS, EngineSpec, open_engine, prestart
+from ami3.batch.engines import EngineSpec, open_engine, prestart
 from ami3.batch.lock import RunLock, remove_stale_temporaries
 from ami3.batch.plan import BatchPlan, PlannedGroup, group_task, key_steps, make_plan
 from ami3.batch.report import ReportItem, write_report
 from ami3.batch.tasks import DEFAULT_ADAPTER, TaskResult, WorkerContext, load_adapter
+from ami3.runconfig import EXECUTION_SPEC
 from ami3.stpipe.config import merge, raise_problems, validate_params
-from ami3.stpipe.params import Param
 
 log = logging.getLogger(__name__)
 
 REPORT_NAME = "run-report.json"
-
-#: The ``[execution]`` section of a run configuration.
-EXECUTION_SPEC = (
-    Param("backend", str, "local", "engine: local worker processes or a Dask cluster",
-          choices=BACKENDS),
-    Param("jobs", int, 1, "local worker processes (or LocalCluster workers for dask)",
-          bounds=(1, 512)),
-    Param("scheduler", str, "", "Dask scheduler address, e.g. tcp://host:8786 (implies dask)"),
-    Param("threads_per_worker", int, 1, "torch threads per task (same on every engine)",
-          bounds=(1, 256)),
-)
 
 
 @dataclass

@@ -7,8 +7,6 @@ from pathlib import Path
 
 from ami3.errors import ConfigError
 
-OBS_CHOICES = ("cp", "v2", "ca")
-
 
 #: Competing minima closer than this in chi2 (scaled by max(1, chi2_red), as the
 #: significances are) make the answer ambiguous: a likelihood ratio under ~90. E.g. a
@@ -49,10 +47,12 @@ def add_parser(subparsers) -> None:
 
 
 def _observables(text: str) -> frozenset[str]:
-    obs = frozenset(o.strip().lower() for o in text.split(",") if o.strip())
-    if not obs or not obs <= set(OBS_CHOICES):
-        raise ConfigError(f"--observables {text!r}: use a comma-separated subset of cp,v2,ca")
-    return obs
+    from ami3.steps.fit import observables_problem, parse_observables
+
+    problem = observables_problem(text)
+    if problem:
+        raise ConfigError(f"--observables: {problem}")
+    return parse_observables(text)
 
 
 def run(args: argparse.Namespace) -> int:

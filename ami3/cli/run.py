@@ -78,17 +78,19 @@ def _progress(enabled: bool):
 
 def run(args: argparse.Namespace) -> int:
     from ami3.batch import BatchOptions, format_plan, run_batch
-    from ami3.batch.tasks import default_adapter
-    from ami3.runconfig import load_run_config
+    from ami3.batch.tasks import default_adapter, load_adapter
+    from ami3.pipeline import validate_config
 
-    cfg = load_run_config(args.config, args.sets, args.output_dir)
+    adapter = default_adapter()
+    cfg = validate_config(args.config, args.sets, args.output_dir,
+                          build=load_adapter(adapter).build_pipeline)
     if not cfg.science and not cfg.calibrators:
         raise ConfigError(f"{args.config}: no science exposures; set [inputs] science "
                           "(files or globs) or association")
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: must be 1 or more")
     options = BatchOptions(jobs=args.jobs, scheduler=args.scheduler, force=args.force,
-                           dry_run=args.dry_run, adapter=default_adapter(),
+                           dry_run=args.dry_run, adapter=adapter,
                            progress=_progress(not args.no_progress and sys.stderr.isatty()))
     result = run_batch(cfg, options)
     if args.dry_run:

@@ -41,8 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-import tomllib
-
+from ami3 import _toml as tomllib
 from ami3.errors import ConfigError
 from ami3.simulate.params import SimParams
 

@@ -27,10 +27,10 @@ from ami3.core.cubes import chunks, nanmedian_frame
 from ami3.core.robust import nanmedian0
 from ami3.datamodels.calints import Exposure, read_calints
 from ami3.datamodels.streaming import SpillCube, is_lazy
-from ami3.errors import ConfigError, InputDataError
+from ami3.errors import InputDataError
 from ami3.instrument import DQ, GAIN, READ_NOISE_E, SUB80_REFERENCE_ROWS
 from ami3.instrument.detector import AMI_BAD_BITS
-from ami3.stpipe import Param, Step
+from ami3.stpipe import Param, Step, torch_device, unknown_value
 
 _DQ_NAMES = tuple(m.name for m in DQ)
 
@@ -182,24 +182,19 @@ class _Sink:
 
 
 def _dq_bits(names: list[str]) -> int:
+    """The DQ mask of flag names (any case; the spec has checked them)."""
     bits = 0
     for name in names:
-        key = str(name).strip().upper()
-        if key not in _DQ_NAMES:
-            raise ConfigError(f"steps.badpix.dq_bits: unknown DQ flag {name!r}; known: "
-                              f"{', '.join(_DQ_NAMES)}")
-        bits |= int(DQ[key])
+        bits |= int(DQ[str(name).strip().upper()])
     return bits
 
 
-def _device(name: str) -> torch.device:
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise ConfigError(f"steps.badpix.device: {name!r} is not a torch device") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"steps.badpix.device: {name!r} asked for but CUDA is not available")
-    return device
+def _dq_problem(names: list[str]) -> str | None:
+    """The parameter check of ``dq_bits``: every name a JWST DQ flag (any case)."""
+    for name in names:
+        if str(name).strip().upper() not in _DQ_NAMES:
+            return unknown_value(name, _DQ_NAMES, "DQ flag")
+    return None
 
 
 class BadPixStep(Step):
@@ -210,7 +205,7 @@ class BadPixStep(Step):
     input_loader = staticmethod(read_calints)
     spec = (
         Param("dq_bits", list, [m.name for m in DQ if m & AMI_BAD_BITS], "DQ flags that "
-              "mark a pixel bad (NaN pixels are always bad)", item=str),
+              "mark a pixel bad (NaN pixels are always bad)", item=str, validator=_dq_problem),
         Param("threshold", float, 1e-3, "MTF level below which Fourier pixels are the null "
               "region", bounds=(1e-8, 0.5)),
         Param("dilate", int, 0, "grow the MTF support by this many Fourier pixels",
@@ -221,7 +216,8 @@ class BadPixStep(Step):
               bounds=(0, 100)),
         Param("window", int, 69, "side of the working window around the star, pixels",
               bounds=(16, 80)),
-        Param("device", str, "cpu", "torch device (cpu, cuda, cuda:1, ...)"),
+        Param("device", str, "cpu", "torch device (cpu, cuda, cuda:1, ...)",
+              validator=torch_device("cpu", "cuda")),
         Param("chunk", int, 256, "integrations corrected together: memory grows with it, "
               "not with NINTS (the outlier threshold is set on the first chunk)",
               bounds=(1, 100000)),
@@ -241,7 +237,7 @@ class BadPixStep(Step):
                                 detect=self.max_iter > 0, chunk=self.chunk)
         bits = _dq_bits(self.dq_bits)
         sigma = expected_noise(exposure, win)
-        corrector = BadPixCorrector(region, sigma, options, device=_device(self.device))
+        corrector = BadPixCorrector(region, sigma, options, device=torch.device(self.device))
         folder = self.resolved_output_dir
         if exposure.is_lazy:
             folder.mkdir(parents=True, exist_ok=True)

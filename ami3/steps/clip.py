@@ -120,7 +120,8 @@ class ClipStep(Step):
               "bad pixels", bounds=(0.0, 1.0)),
         Param("clip_sigma", float, 4.5, "clip each observable across integrations at this "
               "many sigmas (the whole frame goes)", bounds=(1.0, None)),
-        Param("observables", list, ["cp", "v2"], "observables to clip", item=str),
+        Param("observables", list, ["cp", "v2"], "observables to clip", item=str,
+              choices=OBSERVABLES),
         Param("max_iter", int, 10, "rounds of the iterated selection", bounds=(1, 100)),
         Param("keep_fraction", float, None, 'keep at most this fraction of the '
               'integrations, best fringe power first ("" = no limit)', bounds=(0.01, 1.0),

@@ -30,7 +30,7 @@ from ami3.datamodels.observables import (
 from ami3.errors import ConfigError, InputDataError
 from ami3.instrument import get_filter
 from ami3.instrument.orientation import exposure_cd
-from ami3.stpipe import Param, Step
+from ami3.stpipe import Param, Step, torch_device
 
 _STRUCTURAL = re.compile(r"^(SIMPLE|BITPIX|NAXIS\d*|EXTEND|PCOUNT|GCOUNT|XTENSION|CHECKSUM"
                          r"|DATASUM|EXTNAME|BSCALE|BZERO|BUNIT|COMMENT|HISTORY|)$")
@@ -128,7 +128,8 @@ class ExtractStep(Step):
         Param("window_radius", float, 24.0, "window radius, pixels (1/e radius of the "
               "super-Gaussian, half width of the Hanning)", bounds=(2.0, 500.0)),
         Param("window_order", float, 4.0, "super-Gaussian exponent", bounds=(1.0, 20.0)),
-        Param("device", str, "cpu", "torch device", choices=("cpu", "cuda")),
+        Param("device", str, "cpu", "torch device (cpu, cuda, cuda:1, ...)",
+              validator=torch_device("cpu", "cuda")),
         Param("chunk", int, 256, "integrations per batch (memory stays flat)",
               bounds=(1, 100000)),
         Param("threads", int, 1, "CPU threads (torch and BLAS) while extracting (0: as set); "
@@ -170,11 +171,6 @@ class ExtractStep(Step):
             filt = get_filter(exposure.meta.filter)
         except ValueError as exc:
             raise InputDataError(f"{name}: {exc}") from None
-        if self.device == "cuda":
-            import torch
-
-            if not torch.cuda.is_available():
-                raise ConfigError("steps.extract.device = 'cuda' but no CUDA device is available")
         if not filt.nyquist:
             self.log.warning("%s: %s is undersampled; long-baseline splodges alias and "
                              "overlap, so its observables are unreliable (and its products "

@@ -12,11 +12,28 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ami3.datamodels.oifits import read_oifits
-from ami3.errors import ConfigError
-from ami3.stpipe import Param, Step, product_stem
+from ami3.stpipe import Param, Step, product_stem, unknown_value
 
 if TYPE_CHECKING:  # the modelling stack (emcee, matplotlib) loads only when a fit runs
     from ami3.modelling import FitOptions, FitResult
+
+
+#: Observables the fit can use.
+FIT_OBSERVABLES = ("cp", "v2", "ca")
+
+
+def parse_observables(text: str) -> frozenset[str]:
+    """``"cp, V2"`` -> {"cp", "v2"}."""
+    return frozenset(o.strip().lower() for o in text.split(",") if o.strip())
+
+
+def observables_problem(text: str) -> str | None:
+    """The parameter check of ``observables``: a non-empty subset of FIT_OBSERVABLES."""
+    obs = parse_observables(text)
+    if not obs:
+        return f"{text!r} names no observable; use a subset of {', '.join(FIT_OBSERVABLES)}"
+    unknown = sorted(obs - set(FIT_OBSERVABLES))
+    return unknown_value(unknown[0], FIT_OBSERVABLES, "observable") if unknown else None
 
 
 class FitStep(Step):
@@ -27,13 +44,14 @@ class FitStep(Step):
     common_defaults = {"skip": True, "save_results": True}
     input_loader = staticmethod(read_oifits)
     spec = (
-        Param("observables", str, "cp,v2", "comma-separated subset of cp,v2"),
+        Param("observables", str, "cp,v2", "comma-separated subset of cp,v2,ca",
+              validator=observables_problem),
         Param("sep_range", list, [], "search annulus [min, max] in mas; [] = automatic",
-              item=float),
+              item=float, sizes=(0, 2)),
         Param("step", float, 0.0, "grid step in mas; 0 = lambda_min / (4 B_max)",
               bounds=(0.0, None)),
         Param("search_box", list, [], "search box [dra1, dra2, ddec1, ddec2] mas; [] = none",
-              item=float),
+              item=float, sizes=(0, 4)),
         Param("mcmc", bool, False, "emcee posteriors and a corner plot"),
         Param("limits", bool, False, "3-sigma detection limits (Absil, injection-recovery)"),
         Param("v2_scale", str, "auto", "free V2 calibration factor per file: auto (on where "
@@ -42,18 +60,10 @@ class FitStep(Step):
 
     def options(self) -> FitOptions:
         from ami3.modelling import FitOptions
-
-        obs = frozenset(o.strip().lower() for o in self.observables.split(",") if o.strip())
-        if not obs or not obs <= {"cp", "v2", "ca"}:
-            raise ConfigError(f"steps.fit.observables {self.observables!r}: use a subset of "
-                              "cp, v2, ca")
-        if self.sep_range and len(self.sep_range) != 2:
-            raise ConfigError(f"steps.fit.sep_range {self.sep_range}: give [min, max] in mas")
-        if self.search_box and len(self.search_box) != 4:
-            raise ConfigError(f"steps.fit.search_box {self.search_box}: give 4 numbers in mas")
         from ami3.modelling.fit import V2_SCALE_CHOICES
 
-        return FitOptions(observables=obs, v2_scale=V2_SCALE_CHOICES[self.v2_scale],
+        return FitOptions(observables=parse_observables(self.observables),
+                          v2_scale=V2_SCALE_CHOICES[self.v2_scale],
                           sep_range=tuple(self.sep_range) if self.sep_range else None,
                           step=self.step or None,
                           box=tuple(self.search_box) if self.search_box else None,

@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from ami3 import _toml as tomllib
 from ami3.errors import ConfigError
-from ami3.stpipe.params import Param
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from ami3.stpipe.params import Param, unknown_value
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
@@ -63,11 +58,13 @@ def validate_params(values: Mapping[str, Any], spec: Iterable[Param], where: str
                     ) -> tuple[dict[str, Any], list[str]]:
     """Coerce ``values`` against ``spec``: (values with defaults filled, problems)."""
     spec = {p.name: p for p in spec}
-    problems = []
     out = {name: p.default for name, p in spec.items()}
+    if not isinstance(values, Mapping):
+        return out, [f"{where}: expected a table of settings, got {values!r}"]
+    problems = []
     for key, value in values.items():
         if key not in spec:
-            problems.append(f"{where}: unknown parameter {key!r}; valid: {', '.join(spec)}")
+            problems.append(unknown_key(where, key, spec, "parameter"))
             continue
         coerced, problem = spec[key].check(value)
         if problem:
@@ -77,13 +74,29 @@ def validate_params(values: Mapping[str, Any], spec: Iterable[Param], where: str
     return out, problems
 
 
+def unknown_key(where: str, key: str, valid: Iterable[str], what: str = "key") -> str:
+    """``where: unknown key 'sizee', did you mean 'size'?`` (or the valid keys, if none is near)."""
+    return f"{where}: {unknown_value(key, valid, what)}"
+
+
 def raise_problems(problems: list[str], source: str | None = None) -> None:
-    """Raise one ConfigError listing every problem (no-op when there are none)."""
+    """Raise one ConfigError listing every problem (no-op when there are none).
+
+    The error's ``problems`` attribute holds the list, so that a caller gathering the
+    problems of several parts can list them all at once.
+    """
     if problems:
         head = f"{source}: " if source else ""
-        if len(problems) == 1:
-            raise ConfigError(head + problems[0])
-        raise ConfigError(head + f"{len(problems)} problems: " + "; ".join(problems))
+        text = problems[0] if len(problems) == 1 else (
+            f"{len(problems)} problems: " + "; ".join(problems))
+        error = ConfigError(head + text)
+        error.problems = list(problems)
+        raise error
+
+
+def problems_of(error: ConfigError) -> list[str]:
+    """The problems a ConfigError lists (its message, when it lists none)."""
+    return list(getattr(error, "problems", None) or [str(error)])
 
 
 def toml_value(value: Any) -> str:
@@ -102,9 +115,12 @@ def toml_value(value: Any) -> str:
 
 
 def render_section(title: str, spec: Iterable[Param], values: Mapping[str, Any] | None = None,
-                   doc: str = "") -> str:
-    """A TOML section with each parameter's help and rule as comments."""
-    lines = [f"[{title}]"]
+                   doc: str = "", *, array: bool = False) -> str:
+    """A TOML section with each parameter's help and rule as comments.
+
+    ``array`` writes ``[[title]]``, one table of an array of tables.
+    """
+    lines = [f"[[{title}]]" if array else f"[{title}]"]
     if doc:
         lines.insert(0, f"# {doc}")
     for p in spec:

@@ -5,11 +5,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
-from ami3.stpipe.config import raise_problems, render_section, validate_params
+from ami3.stpipe.config import raise_problems, render_section, unknown_key, validate_params
 from ami3.stpipe.params import Param
 from ami3.stpipe.step import Step
 
-#: Common parameters that mean nothing for a whole pipeline (not shown in its section).
+#: Common parameters that mean nothing for a whole pipeline (its products are per step):
+#: not shown in its section, refused in its configuration.
 PIPELINE_HIDDEN = ("skip", "save_results", "suffix", "output_file")
 
 
@@ -21,13 +22,15 @@ class Pipeline(Step):
     def __init__(self, config: Mapping[str, Any] | None = None, **overrides: Any) -> None:
         config = dict(config or {})
         steps_cfg = config.pop("steps", {}) or {}
-        problems = []
-        unknown = sorted(set(steps_cfg) - set(self.step_defs))
-        if unknown:
-            problems.append(f"steps: unknown step(s) {', '.join(map(repr, unknown))}; valid: "
-                            f"{', '.join(self.step_defs)}")
-        own, own_problems = validate_params({**config, **overrides}, self.full_spec(),
-                                            self.class_alias)
+        problems = [unknown_key("steps", alias, self.step_defs, "step")
+                    for alias in steps_cfg if alias not in self.step_defs]
+        own_values = {**config, **overrides}
+        problems += [f"{self.class_alias}.{key}: not a pipeline setting, products are per "
+                     f"step (set steps.<step>.{key})" for key in PIPELINE_HIDDEN
+                     if key in own_values]
+        own, own_problems = validate_params(
+            {k: v for k, v in own_values.items() if k not in PIPELINE_HIDDEN},
+            self.own_spec(), self.class_alias)
         problems += own_problems
         for alias, cls in self.step_defs.items():
             _, p = validate_params(steps_cfg.get(alias, {}), cls.full_spec(), f"steps.{alias}")
@@ -39,6 +42,11 @@ class Pipeline(Step):
             for alias, cls in self.step_defs.items()
         }
 
+    @classmethod
+    def own_spec(cls) -> tuple[Param, ...]:
+        """The parameters a pipeline's own section takes (those of a whole pipeline)."""
+        return tuple(p for p in cls.full_spec() if p.name not in PIPELINE_HIDDEN)
+
     def process(self, input: Any) -> Any:
         product = input
         for step in self.steps.values():
@@ -47,20 +55,27 @@ class Pipeline(Step):
 
     @classmethod
     def render_defaults(cls, header: str = "",
-                        values: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+                        values: Mapping[str, Mapping[str, Any]] | None = None,
+                        own: Mapping[str, Any] | None = None) -> str:
         """The complete default configuration as TOML, every parameter with its help.
 
-        ``values`` maps a step alias to defaults that differ from the step class's own.
+        ``values`` maps a step alias to values that differ from the step class's defaults,
+        ``own`` the pipeline's own parameters likewise.
         """
         values = values or {}
         parts = [header] if header else []
-        own = [p for p in cls.full_spec() if p.name not in PIPELINE_HIDDEN]
-        parts.append(render_section(cls.class_alias, own, doc="pipeline-wide settings"))
+        parts.append(render_section(cls.class_alias, cls.own_spec(), own,
+                                    doc="pipeline-wide settings"))
         for alias, step_cls in cls.step_defs.items():
             doc = (step_cls.__doc__ or alias).strip().splitlines()[0]
             parts.append(render_section(f"steps.{alias}", step_cls.full_spec(),
                                         values.get(alias), doc=doc))
         return "\n".join(parts)
+
+    def render(self, header: str = "") -> str:
+        """This pipeline's configuration as TOML (every value in effect), as render_defaults."""
+        return self.render_defaults(header, {a: s.params for a, s in self.steps.items()},
+                                    self.params)
 
 
 __all__ = ["Pipeline", "Param"]
