@@ -175,7 +175,7 @@ def load_run_config(path: str | Path | None, sets: list[str] = (),
             s, c = _association(base / inputs["association"], problems)
             science, calibrators = science + s, calibrators + c
     out_dir = data.get("pipeline", {}).get("output_dir")
-    if out_dir and not Path(out_dir).is_absolute():
+    if isinstance(out_dir, str) and out_dir and not Path(out_dir).is_absolute():
         data = merge(data, {"pipeline": {"output_dir": str(base / out_dir)}})
     if output_dir:  # the command line's, relative to the current folder
         data = merge(data, {"pipeline": {"output_dir": str(Path(output_dir).resolve())}})

@@ -204,8 +204,8 @@ class BadPixStep(Step):
     default_suffix = "badpix"
     input_loader = staticmethod(read_calints)
     spec = (
-        Param("dq_bits", list, [m.name for m in DQ if m & AMI_BAD_BITS], "DQ flags that "
-              "mark a pixel bad (NaN pixels are always bad)", item=str, validator=_dq_problem),
+        Param("dq_bits", list, [m.name for m in DQ if m & AMI_BAD_BITS], "JWST DQ flag "
+              "names that mark a pixel bad (NaN pixels are always bad)", item=str, validator=_dq_problem),
         Param("threshold", float, 1e-3, "MTF level below which Fourier pixels are the null "
               "region", bounds=(1e-8, 0.5)),
         Param("dilate", int, 0, "grow the MTF support by this many Fourier pixels",
