@@ -152,8 +152,11 @@ def check_sections(data: dict[str, Any]) -> list[str]:
     problems += validate_params(as_lists(inputs, spec), spec, "inputs")[1]
     groups = inputs.get("groups", []) if isinstance(inputs, dict) else []
     for i, table in enumerate(groups if isinstance(groups, list) else []):
-        problems += validate_params(as_lists(table, GROUP_SPEC), GROUP_SPEC,
-                                    f"inputs.groups[{i}]")[1]
+        where = f"inputs.groups[{i}]"
+        problems += validate_params(as_lists(table, GROUP_SPEC), GROUP_SPEC, where)[1]
+        if isinstance(table, dict):  # both are required
+            problems += [f"{where}.{p.name}: missing or empty ({p.help})" for p in GROUP_SPEC
+                         if not table.get(p.name)]
     problems += validate_params(data.get("execution", {}), EXECUTION_SPEC, "execution")[1]
     return problems
 

@@ -64,6 +64,8 @@ BAD_VALUES = {
                            "not a valid list"),
     "group-unknown-key": ("", '[[inputs.groups]]\nscience = "jw1*"\ncalibrator = "jw2*"',
                           "inputs.groups[0]", "did you mean 'calibrators'"),
+    "group-without-calibrators": ("", '[[inputs.groups]]\nscience = "jw1*"',
+                                  "inputs.groups[0].calibrators", "missing"),
     "section-misspelt": ("", "[exectuion]\njobs = 2", "exectuion", "did you mean 'execution'"),
     "step-misspelt": ("", "[steps.extarct]\nmethod = 'fft'", "extarct",
                       "did you mean 'extract'"),
