@@ -56,6 +56,9 @@ class ScienceOutcome:
     product_path: Path | None
     error: str | None = None
     fit: Any = None
+    #: calibrators the product's header says were used (NCALUSED) and CALPOINT
+    used: int = 0
+    pointing: str = ""
 
 
 @dataclass
@@ -137,7 +140,9 @@ class Ami3Pipeline(Pipeline):
                     cp_rms_deg=float(np.sqrt(np.nanmean(np.asarray(caloi.cp) ** 2))),
                     calibrators=[c.path.name for c in matching],
                     product_path=self.steps["calibrate"].output_path(caloi)
-                    if self.steps["calibrate"].save_results else None, fit=fit))
+                    if self.steps["calibrate"].save_results else None, fit=fit,
+                    used=int(caloi.header.get("NCALUSED", 0)),
+                    pointing=str(caloi.header.get("CALPOINT", ""))))
             except Ami3Error as exc:
                 log.error("%s", exc)
                 results.append(ScienceOutcome(sci.path, f, _frames(sci.product), float("nan"),

@@ -28,11 +28,14 @@ PRELOAD = ("ami3.pipeline", "scipy.special")
 
 @dataclass(frozen=True)
 class GroupSummary:
-    """What a group task reports: filter, frames used ("n/total"), closure-phase rms."""
+    """What a group task reports: filter, frames used ("n/total"), closure-phase rms, and
+    from the product header the calibrators used (NCALUSED, None: unknown) and CALPOINT."""
 
     filter: str
     frames: str
     cp_rms_deg: float
+    used: int | None = None
+    pointing: str = ""
 
 
 def build_pipeline(pipeline_config: dict[str, Any]):
@@ -67,4 +70,5 @@ def calibrate(pipeline, science: tuple[Path, Any],
     result = results[0]
     if result.error:
         raise ProcessingError(result.error)
-    return GroupSummary(result.filter, result.frames, float(result.cp_rms_deg))
+    return GroupSummary(result.filter, result.frames, float(result.cp_rms_deg), result.used,
+                        result.pointing)

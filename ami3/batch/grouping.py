@@ -1,9 +1,21 @@
 """Science groups: each science exposure with the calibrators it is calibrated by.
 
-Automatic rule (from the headers): the calibrators of a science exposure have the same
-FILTER and PUPIL and the same PROGRAM; of those, the calibrator *visit* (target and
-observation) nearest in time is taken, with all its exposures. Explicit overrides come
-from ``[[inputs.groups]]`` tables of the run configuration::
+Automatic rule (from the headers, :func:`match_calibrators`): the calibrators of a science
+exposure have the same FILTER, PUPIL and PROGRAM and the same *pointing*: XOFFSET and
+YOFFSET within ``POINTING_TOL_ARCSEC`` (0.05") of the science exposure's. Every such
+calibrator exposure is used (all stars, all visits), weighted as usual by
+:mod:`ami3.core.calibration`. They are listed best first: the same dither position
+(PATT_NUM), then similar peak counts (within a factor ``COUNTS_FACTOR``), then the nearest
+NGROUPS, then the nearest in time.
+
+- No calibrator at the science pointing: those at the nearest pointing are used, a
+  WARNING names the science file and the pointings there are, and the group (so the
+  product header, ``CALPOINT = 'MISMATCHED'``, and the run summary) says so.
+- No XOFFSET/YOFFSET in the science header, or in none of its calibrators': the old rule,
+  the calibrator *visit* (target and observation) nearest in time with all its
+  exposures, and the group says the pointing was not checked.
+
+Explicit overrides come from ``[[inputs.groups]]`` tables of the run configuration::
 
     [[inputs.groups]]
     science = "jw01093012001_*_calints.fits"      # file-name glob(s) of science inputs
@@ -23,6 +35,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ami3.batch.inventory import InputRecord
+from ami3.datamodels.calints import POINTING_TOL_ARCSEC
 from ami3.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -32,13 +45,17 @@ log = logging.getLogger(__name__)
 class ScienceGroup:
     """One science exposure and its calibrators (``error`` when none could be chosen).
 
-    how : "auto" or "override"
+    how : "auto" or "override"; reason : why these calibrators (one line);
+    pointing : "matched", "mismatched", "unknown" (not checked) or "" (no calibrator, or
+    an override)
     """
 
     science: InputRecord
     calibrators: tuple[InputRecord, ...]
     how: str = "auto"
     error: str | None = None
+    reason: str = ""
+    pointing: str = ""
 
 
 @dataclass(frozen=True)
@@ -111,21 +128,113 @@ def _distance(a: float, b: float) -> float:
     return math.inf if math.isnan(d) else d
 
 
-def nearest_calibrators(science: InputRecord, calibrators: list[InputRecord]
-                        ) -> tuple[InputRecord, ...]:
-    """The exposures of the calibrator visit nearest in time with the same filter/pupil/program.
+#: Peak counts within this factor of the science exposure's count as similar.
+COUNTS_FACTOR = 1.5
 
-    Ties are broken by target name then file name, so the choice is deterministic.
-    """
-    same = [c for c in calibrators if (c.filter, c.pupil, c.program)
-            == (science.filter, science.pupil, science.program)]
-    if not same:
-        return ()
+
+@dataclass(frozen=True)
+class CalibratorChoice:
+    """What :func:`match_calibrators` chose: the calibrators (best first), why, and the
+    pointing status ("matched", "mismatched", "unknown" or "" when there is none)."""
+
+    calibrators: tuple[InputRecord, ...]
+    reason: str
+    pointing: str = ""
+
+
+def _offset(a: InputRecord, b: InputRecord) -> float:
+    """Distance between two exposures' pointings, arcsec (inf where one is unknown)."""
+    return _distance(0.0, math.hypot(a.xoffset - b.xoffset, a.yoffset - b.yoffset))
+
+
+def _where(r: InputRecord) -> str:
+    return f'({round(r.xoffset, 3) + 0.0:+.3f}", {round(r.yoffset, 3) + 0.0:+.3f}")'
+
+
+def _preference(science: InputRecord, cal: InputRecord) -> tuple:
+    """Sort key, best first: same dither position, similar peak counts, nearest NGROUPS,
+    nearest in time, then the file name (deterministic ties)."""
+    ratio = cal.peak / science.peak
+    similar = math.isfinite(ratio) and ratio > 0 and abs(math.log(ratio)) <= math.log(
+        COUNTS_FACTOR)
+    ngroups = abs(cal.ngroups - science.ngroups) if cal.ngroups and science.ngroups else math.inf
+    return (cal.patt_num != science.patt_num, not similar, ngroups,
+            _distance(cal.mjd, science.mjd), cal.name)
+
+
+def _nearest_visit(science: InputRecord, same: list[InputRecord]) -> tuple[InputRecord, ...]:
+    """The exposures of the calibrator visit nearest in time (ties: target, observation)."""
     visits: dict[tuple[str, str], list[InputRecord]] = {}
     for c in same:
         visits.setdefault((c.target, c.observation), []).append(c)
     best = min(visits, key=lambda k: (min(_distance(c.mjd, science.mjd) for c in visits[k]), k))
     return tuple(sorted(visits[best], key=lambda c: c.name))
+
+
+def _pointings(records: list[InputRecord], tol: float) -> list[InputRecord]:
+    """One representative (the first by name) per distinct pointing among ``records``."""
+    reps: list[InputRecord] = []
+    for r in sorted(records, key=lambda r: r.name):
+        if all(_offset(r, p) > tol for p in reps):
+            reps.append(r)
+    return reps
+
+
+def _describe(science: InputRecord, cals: tuple[InputRecord, ...]) -> str:
+    """Which stars and visits, and how their counts and NGROUPS compare with the science."""
+    visits: dict[str, list[str]] = {}
+    for c in cals:
+        obs = visits.setdefault(c.target or "?", [])
+        if c.observation not in obs:
+            obs.append(c.observation)
+    stars = "; ".join(f"{t} obs {', '.join(sorted(o))}" for t, o in sorted(visits.items()))
+    text = f"{len(cals)} exposure(s) of {len(visits)} star(s) ({stars})"
+    ratios = [c.peak / science.peak for c in cals if math.isfinite(c.peak / science.peak)]
+    if ratios:
+        span = f"{min(ratios):.2f}" + (f"-{max(ratios):.2f}" if len(ratios) > 1 else "")
+        text += f"; peak counts {span}x the science's"
+    groups = sorted({c.ngroups for c in cals if c.ngroups})
+    if groups and science.ngroups:
+        text += f"; NGROUPS {', '.join(map(str, groups))} (science {science.ngroups})"
+    return text
+
+
+def match_calibrators(science: InputRecord, candidates: list[InputRecord], *,
+                      tol: float = POINTING_TOL_ARCSEC) -> CalibratorChoice:
+    """The calibrators of ``science`` among ``candidates`` by the rule of this module.
+
+    Only candidates with the same FILTER, PUPIL and PROGRAM (and not the science file
+    itself) are considered; every one at the science pointing is used, best first.
+    """
+    same = [c for c in candidates if c.path != science.path and (c.filter, c.pupil, c.program)
+            == (science.filter, science.pupil, science.program)]
+    if not same:
+        return CalibratorChoice((), f"no calibrator with FILTER={science.filter} "
+                                f"PUPIL={science.pupil}"
+                                + (f" in program {science.program}" if science.program else ""))
+    known = [c for c in same if c.has_pointing]
+    if not science.has_pointing or not known:
+        cals = _nearest_visit(science, same)
+        whose = (f"{science.name}'s header" if not science.has_pointing
+                 else "the calibrators' headers")
+        return CalibratorChoice(cals, f"no XOFFSET/YOFFSET in {whose}: pointing NOT checked; "
+                                f"the calibrator visit nearest in time, "
+                                f"{_describe(science, cals)}", "unknown")
+    left_out = len(same) - len(known)
+    note = f"; {left_out} without XOFFSET/YOFFSET left out" if left_out else ""
+    at = [c for c in known if _offset(science, c) <= tol]
+    if at:
+        cals = tuple(sorted(at, key=lambda c: _preference(science, c)))
+        return CalibratorChoice(cals, f'same pointing {_where(science)} within {tol:g}": '
+                                f"{_describe(science, cals)}{note}", "matched")
+    reps = _pointings(known, tol)
+    near = min(reps, key=lambda p: (_offset(science, p), p.name))
+    cals = tuple(sorted((c for c in known if _offset(near, c) <= tol),
+                        key=lambda c: _preference(science, c)))
+    return CalibratorChoice(cals, f"NO calibrator at the science pointing {_where(science)}; "
+                            f"pointings available: {', '.join(_where(p) for p in reps)}; used "
+                            f'the nearest, {_where(near)} ({_offset(science, near):.3f}" away): '
+                            f"{_describe(science, cals)}{note}", "mismatched")
 
 
 def make_groups(records: list[InputRecord], overrides: list[GroupOverride] = ()
@@ -137,12 +246,16 @@ def make_groups(records: list[InputRecord], overrides: list[GroupOverride] = ()
     for sci in (r for r in records if r.role == "science" and r.error is None):
         if sci.name in forced:
             cals = tuple(c for c in forced[sci.name] if c.error is None)
+            choice = CalibratorChoice(cals, "[[inputs.groups]] override")
             how = "override"
         else:
-            cals, how = nearest_calibrators(sci, usable_cals), "auto"
+            choice, how = match_calibrators(sci, usable_cals), "auto"
+            cals = choice.calibrators
         if not cals:  # issue 6: an uncalibrated product, said loudly, is not a failure
             log.warning("%s: no usable calibrator with FILTER=%s PUPIL=%s%s; its product will "
                         "be UNCALIBRATED", sci.path, sci.filter, sci.pupil,
                         f" in program {sci.program}" if sci.program else "")
-        groups.append(ScienceGroup(sci, cals, how, None))
+        elif choice.pointing in ("mismatched", "unknown"):
+            log.warning("%s: %s", sci.path, choice.reason)
+        groups.append(ScienceGroup(sci, cals, how, None, choice.reason, choice.pointing))
     return records, groups

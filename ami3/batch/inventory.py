@@ -1,12 +1,15 @@
 """The inputs of a batch run: what their headers say, their checksums, and their roles.
 
-Headers only are read here (the data are read by the exposure task), so a file whose
-data are truncated passes the inventory and fails, with its reason, when processed.
+Headers are read here, and of the data one cheap statistic, the peak counts
+(:func:`ami3.datamodels.calints.peak_counts`, NaN when the data cannot be read); the data
+proper are read by the exposure task, so a file whose data are truncated passes the
+inventory and fails, with its reason, when processed.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -15,7 +18,7 @@ from pathlib import Path
 from astropy.io import fits
 
 from ami3.batch.provenance import input_entry
-from ami3.datamodels.calints import exposure_mjd, mode_problem
+from ami3.datamodels.calints import exposure_mjd, exposure_pointing, mode_problem, peak_counts
 
 log = logging.getLogger(__name__)
 
@@ -25,7 +28,10 @@ class InputRecord:
     """One input file as the batch sees it.
 
     role : "science" or "calibrator"; mjd : exposure mid (or start) time, MJD (NaN if
-    absent); error : why the file cannot be used (None when usable)
+    absent); error : why the file cannot be used (None when usable); xoffset, yoffset :
+    pointing offsets XOFFSET/YOFFSET, arcsec (NaN if absent); patt_num : dither position
+    PATT_NUM (0 if absent); ngroups : NGROUPS (0 if absent); peak : peak counts, DN per
+    integration (NaN if unknown)
     """
 
     path: Path
@@ -39,10 +45,27 @@ class InputRecord:
     mjd: float = float("nan")
     checksum: str = ""
     error: str | None = None
+    xoffset: float = float("nan")
+    yoffset: float = float("nan")
+    patt_num: int = 0
+    ngroups: int = 0
+    peak: float = float("nan")
 
     @property
     def name(self) -> str:
         return self.path.name
+
+    @property
+    def has_pointing(self) -> bool:
+        """Whether the header gave both XOFFSET and YOFFSET."""
+        return math.isfinite(self.xoffset) and math.isfinite(self.yoffset)
+
+
+def _int_card(header: fits.Header, key: str) -> int:
+    try:
+        return int(header.get(key, 0))
+    except (TypeError, ValueError):
+        return 0
 
 
 def _merged_header(path: Path) -> fits.Header:
@@ -76,12 +99,16 @@ def read_record(path: Path, listed_role: str,
     role = listed_role
     if role == "science" and (is_psf or target.upper() in targets):
         role = "calibrator"
+    error = mode_problem(path, header)
+    xoff, yoff = exposure_pointing(header)
     return InputRecord(
         path=path, role=role, filter=str(header.get("FILTER", "")).strip(),
         pupil=str(header.get("PUPIL", "")).strip(), target=target, is_psf=is_psf,
         program=str(header.get("PROGRAM", "")).strip(),
         observation=str(header.get("OBSERVTN", "")).strip(), mjd=exposure_mjd(header),
-        checksum=checksum, error=mode_problem(path, header))
+        checksum=checksum, error=error, xoffset=xoff, yoffset=yoff,
+        patt_num=_int_card(header, "PATT_NUM"), ngroups=_int_card(header, "NGROUPS"),
+        peak=float("nan") if error else peak_counts(path))
 
 
 def scan_inputs(science: Iterable[Path], calibrators: Iterable[Path],

@@ -174,6 +174,8 @@ def format_plan(plan: BatchPlan) -> str:
         target = Path(g.task.product).name if g.task else "-"
         lines.append(f"  {g.action:<4}  {g.group.science.name}  {g.group.science.filter}  "
                      f"calibrators ({g.group.how}): {cals}  -> {target}  ({g.reason})")
+        if g.group.reason:
+            lines.append(f"        why: {g.group.reason}")
     if plan.unusable:
         lines.append(f"unusable inputs: {len(plan.unusable)}")
         lines += [f"  fail  {r.error}" for r in plan.unusable]

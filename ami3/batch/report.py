@@ -5,11 +5,18 @@
  "started": "...", "finished": "...", "seconds": 12.3,
  "counts": {"processed": 10, "skipped": 2, "failed": 2},
  "processed": [{"kind": "exposure", "name": "a_calints.fits", "role": "science",
-                "products": ["/out/a_oi.fits"], "seconds": 1.2}, ...],
+                "products": ["/out/a_oi.fits"], "seconds": 1.2},
+               {"kind": "group", "name": "a_calints.fits", "calibrators": ["c_calints.fits"],
+                "choice": "same pointing (+0.000\", +0.000\") within 0.05\": ...",
+                "pointing": "matched", "summary": {"used": 1, "pointing": "MATCHED", ...}},
+               ...],
  "skipped": [{"kind": "group", "name": "a_calints.fits", "reason": "up to date", ...}],
  "failed": [{"kind": "input", "name": "bad_calints.fits", "reason": "...", ...}]}
 ```
-``kind`` is "input" (unusable before processing), "exposure" or "group".
+``kind`` is "input" (unusable before processing), "exposure" or "group". A group's
+``choice`` says why its calibrators were chosen and ``pointing`` how they match the science
+pointing ("matched", "mismatched", "unknown"; see :mod:`ami3.batch.grouping`); its
+``summary`` has what the product header says (``used``: NCALUSED, ``pointing``: CALPOINT).
 """
 
 from __future__ import annotations
@@ -39,6 +46,8 @@ class ReportItem:
     calibrators: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     summary: dict[str, Any] = field(default_factory=dict)
+    choice: str = ""
+    pointing: str = ""
 
     @classmethod
     def unusable(cls, record) -> "ReportItem":
@@ -62,6 +71,11 @@ class ReportItem:
                    reason=result.error or "", seconds=round(result.seconds, 3),
                    products=list(result.products), role=role, calibrators=list(calibrators),
                    notes=list(result.notes), summary=summary)
+
+    def describe_choice(self, group) -> "ReportItem":
+        """Record why the grouping chose this group's calibrators (a ScienceGroup)."""
+        self.choice, self.pointing = group.reason, group.pointing
+        return self
 
     def line(self) -> str:
         return f"{self.kind} {self.name}: {self.reason}"

@@ -153,6 +153,9 @@ def _run_phases(plan: BatchPlan, pipeline, engine, progress) -> list[ReportItem]
     for task, r in zip(tasks, engine.run(tasks, progress), strict=True):
         items.append(ReportItem.from_result(
             r, calibrators=[Path(raw).name for raw, _ in task.inputs[1:]]))
+    chosen = {g.group.science.name: g.group for g in plan.groups}
+    for item in (i for i in items if i.kind == "group" and i.name in chosen):
+        item.describe_choice(chosen[item.name])
     return items
 
 

@@ -41,12 +41,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def summary_table(result) -> str:
-    rows = [("file", "filter", "frames", "CP rms (deg)", "calibrators", "product")]
+    rows = [("file", "filter", "frames", "CP rms (deg)", "calibrators", "pointing", "product")]
     for s in result.science:
         rows.append((s.path.name, s.filter, s.frames,
                      "-" if s.error else f"{s.cp_rms_deg:.3f}",
-                     str(len(s.calibrators)), str(s.product_path or s.error or "(not saved)")))
+                     _calibrators(s.used if not s.error else None, len(s.calibrators)),
+                     s.pointing or "-", str(s.product_path or s.error or "(not saved)")))
     return _table(rows)
+
+
+def _calibrators(used: int | None, given: int) -> str:
+    """"used/given" (NCALUSED of the product header over those given), or "given"."""
+    return str(given) if used is None or used == given else f"{used}/{given}"
 
 
 def _table(rows: list[tuple[str, ...]]) -> str:
@@ -56,13 +62,18 @@ def _table(rows: list[tuple[str, ...]]) -> str:
 
 
 def batch_table(result) -> str:
-    """One row per science group of a batch run: status, filter, CP rms, product."""
-    rows = [("file", "status", "filter", "frames", "CP rms (deg)", "calibrators", "product")]
+    """One row per science group of a batch run: status, filter, CP rms, the calibrators
+    the product's header says were used (NCALUSED, "/given" when fewer) and its pointing
+    status (CALPOINT), product."""
+    rows = [("file", "status", "filter", "frames", "CP rms (deg)", "calibrators", "pointing",
+             "product")]
     for item in (i for i in result.items if i.kind == "group"):
         rms = item.summary.get("cp_rms_deg")
         rows.append((item.name, item.status, str(item.summary.get("filter", "-")),
                      str(item.summary.get("frames", "-")),
-                     "-" if rms is None else f"{rms:.3f}", str(len(item.calibrators)),
+                     "-" if rms is None else f"{rms:.3f}",
+                     _calibrators(item.summary.get("used"), len(item.calibrators)),
+                     item.summary.get("pointing") or item.pointing.upper() or "-",
                      item.products[0] if item.products else item.reason))
     return _table(rows)
 

@@ -213,6 +213,50 @@ def exposure_mjd(header: fits.Header) -> float:
     return float("nan")
 
 
+#: Exposures whose XOFFSET/YOFFSET differ by at most this (arcsec) share a pointing: the
+#: sub-pixel dither steps of program 1093 are ~0.02", its two pointings ~1.3" apart.
+POINTING_TOL_ARCSEC = 0.05
+
+
+def exposure_pointing(header: Mapping) -> tuple[float, float]:
+    """(XOFFSET, YOFFSET) of an exposure, arcsec; NaN where a keyword is absent or no number."""
+    out = []
+    for key in ("XOFFSET", "YOFFSET"):
+        try:
+            out.append(float(header.get(key, np.nan)))
+        except (TypeError, ValueError):
+            out.append(float("nan"))
+    return out[0], out[1]
+
+
+def peak_counts(path: Path, *, max_ints: int = 32) -> float:
+    """Peak counts of an exposure, DN per integration: the brightest pixel of the median of
+    up to ``max_ints`` evenly spaced integrations of SCI (DN/s) times EFFINTTM. NaN when
+    the data cannot be read (the exposure's own processing then says why).
+
+    A cheap statistic (memory-mapped, ~10-30 ms for a SUB80 cube): pixels that DQ marks
+    DO_NOT_USE are left out; the median drops cosmic rays.
+    """
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with fits.open(path, memmap=True) as hdul:
+                _, primary, sci_h, sci = _cube_hdu(hdul, path)
+                cube = sci if sci.ndim == 3 else sci[None]
+                n = len(cube)
+                pick = np.unique(np.linspace(0, n - 1, min(max_ints, n)).astype(int))
+                frames = np.array(cube[pick], dtype=np.float64)
+                if "DQ" in hdul and hdul["DQ"].data is not None:
+                    dq = np.asarray(hdul["DQ"].data)
+                    dq = dq[pick] if dq.ndim == 3 else np.broadcast_to(dq, frames.shape)
+                    frames[(dq & int(DQ.DO_NOT_USE)) != 0] = np.nan
+                tint = float(sci_h.get("EFFINTTM", primary.get("EFFINTTM", np.nan)))
+                peak = float(np.nanmax(np.nanmedian(frames, axis=0)))
+    except (OSError, ValueError, TypeError, IndexError, KeyError, InputDataError):
+        return float("nan")
+    return peak * tint if np.isfinite(peak) and peak > 0 else float("nan")
+
+
 def mode_problem(path: Path, header: fits.Header) -> str | None:
     """One line saying why a (merged primary + SCI) header is no NIRISS AMI exposure, or None."""
     instrument = str(header.get("INSTRUME", "")).strip()

@@ -34,12 +34,14 @@ from ami3.core.calibration import (
     ObservableSet,
     calibrate,
 )
+from ami3.datamodels.calints import POINTING_TOL_ARCSEC, exposure_pointing
 from ami3.datamodels.observables import MeanObservables, RawObservables
 from ami3.errors import InputDataError
 from ami3.stpipe import Param, Step
 from ami3.stpipe.provenance import file_checksum
 
-_CAL_CARD = re.compile(r"^(CALNAME|CALFILE|CALUSED|CALSUM|CALZ|CALNA|CALFI|CALUS|CALSU)\d+$")
+_CAL_CARD = re.compile(r"^(CALNAME|CALFILE|CALUSED|CALSUM|CALZ|CALDPT|CALNA|CALFI|CALUS|CALSU|"
+                       r"CALDP)\d+$")
 
 
 @dataclass(frozen=True)
@@ -157,13 +159,32 @@ def _checksum(source: Any) -> str | None:
     return file_checksum(source)[:16] if isinstance(source, (str, os.PathLike)) else None
 
 
+def pointing_offsets(target: MeanObservables, cals: list[MeanObservables]) -> np.ndarray:
+    """Distance of each calibrator's pointing (XOFFSET/YOFFSET) from the target's, arcsec;
+    NaN where a header lacks them."""
+    tx, ty = exposure_pointing(target.header)
+    return np.array([np.hypot(cx - tx, cy - ty)
+                     for cx, cy in (exposure_pointing(c.header) for c in cals)], dtype=float)
+
+
+def pointing_status(offsets: np.ndarray, used: list[int]) -> str:
+    """MATCHED (every used calibrator within POINTING_TOL_ARCSEC of the target), MISMATCHED
+    (one or more beyond it) or UNKNOWN (a pointing missing from a header)."""
+    d = offsets[used]
+    if np.any(d > POINTING_TOL_ARCSEC):
+        return "MISMATCHED"
+    return "MATCHED" if np.all(np.isfinite(d)) else "UNKNOWN"
+
+
 def record_calibration(header: fits.Header, target: MeanObservables,
                        cals: list[MeanObservables], result: CalibrationResult | None,
                        *, scatter: str, clip: bool, checksums: list[str | None]) -> None:
-    """Write AMI3CAL, CALSTAT, NCALIB, NCALUSED and, per calibrator n, CALNAMEn (target),
-    CALFILEn (file), CALUSEDn (kept), CALSUMn (SHA-256 prefix, when read from a file) and
-    CALZn (leave-one-out z-score, when clipping tested it)."""
-    for key in [k for k in header if _CAL_CARD.match(k)]:
+    """Write AMI3CAL, CALSTAT, NCALIB, NCALUSED, CALPOINT (:func:`pointing_status` of the
+    used calibrators) and, per calibrator n, CALNAMEn (target), CALFILEn (file), CALUSEDn
+    (kept), CALDPTn (pointing offset from the target, arcsec, where both headers say),
+    CALSUMn (SHA-256 prefix, when read from a file) and CALZn (leave-one-out z-score,
+    when clipping tested it)."""
+    for key in [k for k in header if _CAL_CARD.match(k) or k == "CALPOINT"]:
         header.remove(key, remove_all=True)
     ok = result is not None
     header["AMI3CAL"] = (ok, "calibrated by point-source calibrators")
@@ -173,6 +194,9 @@ def record_calibration(header: fits.Header, target: MeanObservables,
     header["NCALUSED"] = (len(result.decision.kept) if ok else 0, "calibrators used")
     if not ok:
         return
+    offsets = pointing_offsets(target, cals)
+    header["CALPOINT"] = (pointing_status(offsets, list(result.decision.kept)),
+                          "used calibrators at target XOFFSET/YOFFSET")
     header["CALSCAT"] = (scatter, "calibrator-to-calibrator scatter term")
     header["CALCLIP"] = (clip, "discrepant calibrators clipped")
     if len(result.decision.kept) > 1 and "cp" in result.combined:
@@ -184,6 +208,9 @@ def record_calibration(header: fits.Header, target: MeanObservables,
         header[_card("CALFILE", n)] = (_name(cal), _fitting_comment(_name(cal),
                                                                     f"calibrator {n} file"))
         header[_card("CALUSED", n)] = (n - 1 in result.decision.kept, f"calibrator {n} used")
+        if np.isfinite(offsets[n - 1]):
+            header[_card("CALDPT", n)] = (round(float(offsets[n - 1]), 4),
+                                          f"[arcsec] calibrator {n} pointing offset")
         if checksums[n - 1]:
             header[_card("CALSUM", n)] = (checksums[n - 1], f"calibrator {n} file SHA-256[:16]")
         z = result.decision.z[n - 1] if result.decision.z.size else np.nan
@@ -252,6 +279,12 @@ class CalibrateStep(Step):
             self.log.warning("calibrator %s rejected as discrepant (z = %.1f)",
                              _name(cals[j]), result.decision.z[j])
         product = calibrated_product(target, result.observables)
+        offsets = pointing_offsets(target, cals)
+        if pointing_status(offsets, list(result.decision.kept)) == "MISMATCHED":
+            far = [f'{_name(cals[j])} ({offsets[j]:.3f}")' for j in result.decision.kept
+                   if offsets[j] > POINTING_TOL_ARCSEC]
+            self.log.warning("%s calibrated ACROSS POINTINGS (CALPOINT = 'MISMATCHED'): %s "
+                             "not at its XOFFSET/YOFFSET", _name(target), ", ".join(far))
         record_calibration(product.header, target, cals, result, scatter=self.scatter,
                            clip=self.clip_calibrators,
                            checksums=[_checksum(c) for c in bundle.calibrators])
