@@ -54,9 +54,10 @@ def test_pointing_tolerance():
     assert names(match_calibrators(sci, [inside, outside])) == ["inside"]
 
 
-def test_order_dither_then_counts_then_ngroups_then_time_then_name():
+def test_order_offset_dither_counts_ngroups_time_then_name():
     sci = rec("sci", "science", patt=3, ngroups=5, peak=1e4, mjd=100.0)
-    cals = [rec("t_far", mjd=90.0, patt=1, ngroups=5, peak=1e4),
+    cals = [rec("offset", x=0.02, mjd=100.0, patt=3, ngroups=5, peak=1e4),  # nearest first
+            rec("t_far", mjd=90.0, patt=1, ngroups=5, peak=1e4),
             rec("t_near", mjd=99.0, patt=1, ngroups=5, peak=1e4),
             rec("ng_far", mjd=100.0, patt=1, ngroups=12, peak=1e4),
             rec("bright", mjd=100.0, patt=1, ngroups=5, peak=3e4),   # 3x: not similar
@@ -64,7 +65,7 @@ def test_order_dither_then_counts_then_ngroups_then_time_then_name():
             rec("tie_b", mjd=95.0, patt=1, ngroups=5, peak=1.2e4),
             rec("tie_a", mjd=105.0, patt=1, ngroups=5, peak=0.8e4)]  # |dt| = 5 both
     assert names(match_calibrators(sci, cals)) == [
-        "dither", "t_near", "tie_a", "tie_b", "t_far", "ng_far", "bright"]
+        "dither", "t_near", "tie_a", "tie_b", "t_far", "ng_far", "bright", "offset"]
 
 
 def test_no_calibrator_at_the_pointing_warns_and_marks_the_group(caplog):

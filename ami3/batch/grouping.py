@@ -4,9 +4,13 @@ Automatic rule (from the headers, :func:`match_calibrators`): the calibrators of
 exposure have the same FILTER, PUPIL and PROGRAM and the same *pointing*: XOFFSET and
 YOFFSET within ``POINTING_TOL_ARCSEC`` (0.05") of the science exposure's. Every such
 calibrator exposure is used (all stars, all visits), weighted as usual by
-:mod:`ami3.core.calibration`. They are listed best first: the same dither position
-(PATT_NUM), then similar peak counts (within a factor ``COUNTS_FACTOR``), then the nearest
-NGROUPS, then the nearest in time.
+:mod:`ami3.core.calibration`. They are listed best first: the nearest offset (to
+``OFFSET_STEP_ARCSEC``; on program 1093 the calibrator-to-calibrator closure phases grow
+from ~1.4x the photon floor at the same offset to 2-3x at 0.02-0.04" and ~5x across
+pointings, ``benchmarks/real_null.py``), then the same dither position (PATT_NUM, a
+preference only: it numbers positions within one pattern, so 1 also means "not
+dithered"), then similar peak counts (within a factor ``COUNTS_FACTOR``), then the
+nearest NGROUPS, then the nearest in time.
 
 - No calibrator at the science pointing: those at the nearest pointing are used, a
   WARNING names the science file and the pointings there are, and the group (so the
@@ -130,6 +134,8 @@ def _distance(a: float, b: float) -> float:
 
 #: Peak counts within this factor of the science exposure's count as similar.
 COUNTS_FACTOR = 1.5
+#: Offsets from the science pointing are compared in steps of this (arcsec) when ranking.
+OFFSET_STEP_ARCSEC = 0.005
 
 
 @dataclass(frozen=True)
@@ -152,13 +158,14 @@ def _where(r: InputRecord) -> str:
 
 
 def _preference(science: InputRecord, cal: InputRecord) -> tuple:
-    """Sort key, best first: same dither position, similar peak counts, nearest NGROUPS,
-    nearest in time, then the file name (deterministic ties)."""
+    """Sort key, best first: nearest offset, same dither position, similar peak counts,
+    nearest NGROUPS, nearest in time, then the file name (deterministic ties)."""
     ratio = cal.peak / science.peak
     similar = math.isfinite(ratio) and ratio > 0 and abs(math.log(ratio)) <= math.log(
         COUNTS_FACTOR)
     ngroups = abs(cal.ngroups - science.ngroups) if cal.ngroups and science.ngroups else math.inf
-    return (cal.patt_num != science.patt_num, not similar, ngroups,
+    return (round(_offset(science, cal) / OFFSET_STEP_ARCSEC), cal.patt_num != science.patt_num,
+            not similar, ngroups,
             _distance(cal.mjd, science.mjd), cal.name)
 
 

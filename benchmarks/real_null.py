@@ -1,0 +1,253 @@
+"""Real-data null test: every calibrator against every other calibrator of program 1093.
+
+Usage: ``PYTHONPATH=. .venv/bin/python benchmarks/real_null.py [--data DIR] [--jobs N]
+[--no-limits] [--no-abdor] [--amical]``.
+
+Both sides are point sources (HD 37093 obs 015/016, HD 36805 obs 018/020), so the
+calibrated closure phases should be zero within their errors. For each pair of the same
+filter (the earlier file calibrated by the later one, each through ami3's default
+pipeline: badpix -> crop -> extract -> clip -> calibrate) the table has: the pointing
+(XOFFSET/YOFFSET) of each side; CP rms (deg); CP chi2_red with the product's covariance
+(OI_CORR; pseudo-inverse on its range, dof = its rank); V2 chi2_red against 1; the
+photon floor sigma_CP = 7 sqrt(1.5 / N_p) rad per integration over sqrt(frames used),
+of both sides in quadrature (N_p: the median frame's sum of SCI x EFFINTTM x GAIN, see
+``ami3.modelling.floor.sigma_cp_photon``); and the 3-sigma contrast limits of
+``ami3 fit --limits`` (Absil, median over PA; observables cp+v2) at a few separations
+beside those photon noise alone would give (``photon_noise_limit``, both sides' photons,
+cp+v2 with the V2 level free, as fitted).
+
+Unless ``--no-abdor``, a second table: AB Dor (obs 012) F480M exposure 03102 calibrated
+by the calibrators the automatic grouping chooses (all at its pointing), by those at
+exactly its offset, by HD 37093 at its pointing only (015, what the nearest-in-time rule
+took) and across pointings (016), with the calibrator scatter term CALCPSYS and the
+chi2_red of ``ami3 fit`` (binary fit, cp+v2).
+
+AMICAL column: ``--amical`` runs AMICAL on the same pairs in its own venv
+``benchmarks/.venv-amical`` (``benchmarks/real_vs_amical.py`` shows how; it is made on
+first use, which needs the network); without it the column is left out.
+
+Products go under ``benchmarks/_work/real_null/``. About 3-4 minutes with --jobs 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import logging
+import re
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+WORK = HERE / "_work" / "real_null"
+SEPS_MAS = (150.0, 400.0, 800.0, 1400.0)
+CAL_OBS = ("015", "016", "018", "020")
+ABDOR = "corr_jw01093012001_03102_00001_nis_calints.fits"
+
+
+def _quiet() -> None:
+    logging.basicConfig(level=logging.ERROR)
+    logging.getLogger("ami3").setLevel(logging.ERROR)
+
+
+def exposure_info(path: Path) -> dict:
+    """Filter, pointing, frames and photons per integration (e-) of one calints file."""
+    from astropy.io import fits
+
+    from ami3.datamodels.calints import exposure_pointing
+    from ami3.instrument.detector import GAIN
+
+    with fits.open(path, memmap=True) as hdul:
+        h = hdul[0].header
+        median = np.median(np.asarray(hdul[0].data, dtype=np.float64), axis=0)
+    x, y = exposure_pointing(h)
+    return {"path": path, "filter": str(h["FILTER"]).strip(), "xy": (x, y),
+            "obs": str(h["OBSERVTN"]).strip(), "patt": int(h.get("PATT_NUM", 0)),
+            "photons": float(median.sum() * float(h["EFFINTTM"]) * GAIN)}
+
+
+def label(path: Path) -> str:
+    """'015 F480M', '020/3 F480M' (observation, dither position of obs 020)."""
+    m = re.search(r"jw01093(\d{3})001_031(\d{2})_(\d{5})", path.name)
+    obs, _, dither = m.groups() if m else ("?", "", "1")
+    return obs + (f"/{int(dither)}" if obs == "020" else "")
+
+
+def run_exposure(path: Path) -> Path:
+    """The exposure product (``*_oi.fits``) of one calints file (made once, then reused)."""
+    from ami3.pipeline import build_pipeline
+
+    _quiet()
+    out = WORK / "exposures"
+    product = out / path.name.replace("_calints.fits", "_oi.fits")
+    if not product.exists():
+        build_pipeline({"output_dir": str(out)}).process_exposure(path)
+    return product
+
+
+def calibrate_pair(sci: Path, cals: list[Path], folder: Path, limits: bool) -> dict:
+    """Calibrate ``sci`` by ``cals`` (exposure products), measure, and fit (optionally limits)."""
+    from astropy.io import fits
+
+    from ami3.batch.adapter import load_exposure_product
+    from ami3.modelling import FitOptions, fit_companion, load_fitdata
+    from ami3.pipeline import ExposureOutcome, build_pipeline
+
+    _quiet()
+    pipe = build_pipeline({"output_dir": str(folder)})
+    outcomes = [ExposureOutcome(sci, "science", load_exposure_product(run_exposure(sci)))]
+    outcomes += [ExposureOutcome(c, "calibrator", load_exposure_product(run_exposure(c)))
+                 for c in cals]
+    (res,) = pipe.calibrate_all(outcomes)
+    if res.error:
+        raise RuntimeError(res.error)
+    prod = load_exposure_product(res.product_path)
+    cp, cov = np.asarray(prod.cp, float), np.asarray(prod.cp_cov, float)
+    rank = np.linalg.matrix_rank(cov, tol=1e-10 * np.abs(cov).max())
+    chi2_cp = float(cp @ np.linalg.pinv(cov, rcond=1e-10, hermitian=True) @ cp) / rank
+    v2, e2 = np.asarray(prod.v2, float), np.asarray(prod.v2_err, float)
+    frames = int(str(res.frames).split("/")[0])
+    fit = fit_companion([load_fitdata(res.product_path)], FitOptions(limits=limits))
+    out = {"cp_rms": float(np.sqrt(np.mean(cp**2))), "chi2_cp": chi2_cp,
+           "chi2_v2": float(np.mean(((v2 - 1.0) / e2) ** 2)), "frames": frames,
+           "fit_chi2": float(fit.chi2_red), "used": res.used, "pointing": res.pointing,
+           "cal_frames": [int(o.product.n_frames) for o in outcomes[1:]],
+           "tau": fits.getheader(res.product_path).get("CALCPSYS")}
+    if limits and fit.limits is not None:
+        lim = fit.limits
+        out["limits"] = np.interp(SEPS_MAS, lim.sep_mas, lim.dmag(lim.absil_curve[0])).tolist()
+    return out
+
+
+def floor_deg(a: dict, na: int, b: dict, nb: int) -> float:
+    """Photon-noise CP error of the calibrated pair, deg (both sides in quadrature)."""
+    from ami3.modelling.floor import sigma_cp_photon
+
+    return float(np.rad2deg(np.hypot(sigma_cp_photon(a["photons"] * na),
+                                     sigma_cp_photon(b["photons"] * nb))))
+
+
+def floor_limits(a: dict, na: int, b: dict, nb: int) -> list[float]:
+    from ami3.instrument.filters import FILTERS
+    from ami3.modelling.floor import photon_noise_limit
+
+    f = FILTERS[a["filter"]]
+    return [photon_noise_limit(s, photons=a["photons"] * na, calibrator_photons=b["photons"]
+                               * nb, wave=f.pivot, rel_band=f.fractional_width,
+                               observables=("cp", "v2"), v2_scale=True, npa=90).dmag_median
+            for s in SEPS_MAS]
+
+
+def _where(xy: tuple[float, float]) -> str:
+    return f"({round(xy[0], 2) + 0.0:+.2f}, {round(xy[1], 2) + 0.0:+.2f})"
+
+
+def _task(args):
+    return calibrate_pair(*args)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(HERE.parent.parent / "shared/data/jwst-1093"))
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--no-limits", action="store_true", help="skip ami3 fit --limits")
+    ap.add_argument("--no-abdor", action="store_true", help="skip the AB Dor table")
+    ap.add_argument("--no-null", action="store_true", help="skip the calibrator pairs")
+    ap.add_argument("--amical", action="store_true",
+                    help="AMICAL CP rms too (benchmarks/.venv-amical, made on first use)")
+    args = ap.parse_args()
+    _quiet()
+    root = Path(args.data)
+    files = sorted(p for p in root.glob("corr_jw01093*_calints.fits")
+                   if p.name[12:15] in CAL_OBS)
+    if not files:
+        sys.exit(f"{root}: no program-1093 calibrator files (see ../shared/data/README.md)")
+    info = {p: exposure_info(p) for p in files}
+    pairs = [] if args.no_null else [(a, b) for a, b in itertools.combinations(files, 2)
+                                     if info[a]["filter"] == info[b]["filter"]]
+    abdor = [] if args.no_abdor or not (root / ABDOR).exists() else abdor_cases(root, files)
+    with ProcessPoolExecutor(max(args.jobs, 1)) as pool:
+        list(pool.map(run_exposure, files + [root / ABDOR] * bool(abdor)))
+        jobs = [(a, [b], WORK / "pairs" / f"{label(a)}-{label(b)}".replace("/", "d")
+                 / info[a]["filter"], not args.no_limits) for a, b in pairs]
+        jobs += [(root / ABDOR, cals, WORK / "abdor" / name, False) for name, cals in abdor]
+        results = list(pool.map(_task, jobs))
+    amical = run_amical(pairs, info) if args.amical else None
+    if pairs:
+        print_null(pairs, info, results[:len(pairs)], amical, not args.no_limits)
+    if abdor:
+        print_abdor(abdor, results[len(pairs):])
+
+
+def abdor_cases(root: Path, files: list[Path]) -> list[tuple[str, list[Path]]]:
+    """(name, calibrators): the automatic choice, HD 37093 at the pointing, across it."""
+    from ami3.batch.grouping import match_calibrators
+    from ami3.batch.inventory import scan_inputs
+
+    records = scan_inputs([root / ABDOR], files)
+    sci = next(r for r in records if r.name == ABDOR)
+    auto = match_calibrators(sci, [r for r in records if r.role == "calibrator"])
+    f480 = [p for p in files if "_03102_" in p.name]
+    return [("automatic: " + ", ".join(label(c.path) for c in auto.calibrators),
+             [c.path for c in auto.calibrators]),
+            ("same offset only: 015, 018, 020/1", [p for p in f480 if "93015" in p.name
+                                                   or "93018" in p.name or "_00001_" in p.name
+                                                   and "93020" in p.name]),
+            ("015 only (nearest in time, same pointing)", [p for p in f480 if "93015" in p.name]),
+            ("016 only (across pointings)", [p for p in f480 if "93016" in p.name])]
+
+
+def run_amical(pairs, info) -> list[float]:
+    sys.path.insert(0, str(HERE))
+    import real_vs_amical as rva
+
+    got = rva.run_amical([(f"{label(a)}-{label(b)}", info[a]["filter"], a, b) for a, b in pairs])
+    return [float(np.sqrt(np.mean(np.asarray(g["cp"]) ** 2))) for g in got]
+
+
+def print_null(pairs, info, results, amical, limits: bool) -> None:
+    seps = "/".join(f"{s:.0f}" for s in SEPS_MAS)
+    head = ["filter", "pair", "pointing A", "pointing B", "same", "CP rms (deg)",
+            "floor (deg)", "rms/floor", "CP chi2_red", "V2 chi2_red"]
+    if amical is not None:
+        head.append("AMICAL CP rms")
+    if limits:
+        head += [f"3σ Δmag fit @{seps} mas", "3σ Δmag photon floor"]
+    print("Calibrator against calibrator, program 1093 (A calibrated by B; ami3 defaults)\n")
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    order = sorted(range(len(pairs)), key=lambda k: (info[pairs[k][0]]["filter"], k))
+    for k in order:
+        (a, b), r = pairs[k], results[k]
+        ia, ib = info[a], info[b]
+        fl = floor_deg(ia, r["frames"], ib, r["cal_frames"][0])
+        same = np.hypot(*np.subtract(ia["xy"], ib["xy"])) <= 0.05
+        row = [ia["filter"], f"{label(a)} / {label(b)}", _where(ia["xy"]), _where(ib["xy"]),
+               "yes" if same else "NO", f"{r['cp_rms']:.3f}", f"{fl:.3f}",
+               f"{r['cp_rms'] / fl:.2f}", f"{r['chi2_cp']:.2f}", f"{r['chi2_v2']:.2f}"]
+        if amical is not None:
+            row.append(f"{amical[k]:.3f}")
+        if limits:
+            row.append("/".join(f"{v:.1f}" for v in r.get("limits", [np.nan] * 4)))
+            row.append("/".join(f"{v:.1f}" for v in floor_limits(ia, r["frames"], ib,
+                                                                 r["cal_frames"][0])))
+        print("| " + " | ".join(row) + " |")
+    if amical is None:
+        print("\nAMICAL column: run with --amical (AMICAL in benchmarks/.venv-amical, made on "
+              "first use as in benchmarks/real_vs_amical.py; needs the network once).")
+
+
+def print_abdor(cases, results) -> None:
+    print("\nAB Dor (obs 012) F480M 03102 by four calibrator sets; ami3 fit (binary, cp+v2)\n")
+    print("| calibrators | NCALUSED | CALPOINT | CALCPSYS (deg) | fit chi2_red |")
+    print("|---|---|---|---|---|")
+    for (name, _), r in zip(cases, results, strict=True):
+        tau = "-" if r["tau"] is None else f"{r['tau']:.3f}"
+        print(f"| {name} | {r['used']} | {r['pointing']} | {tau} | {r['fit_chi2']:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
