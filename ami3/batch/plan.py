@@ -208,6 +208,8 @@ def format_plan(plan: BatchPlan) -> str:
         target = Path(g.task.product).name if g.task else "-"
         lines.append(f"  {g.action:<4}  {g.group.science.name}  {g.group.science.filter}  "
                      f"calibrators ({g.group.how}): {cals}  -> {target}  ({g.reason})")
+        if g.group.choice:
+            lines.append(f"        why: {g.group.choice}")
         lines += [f"        not used: {name}: {why}" for name, why in g.group.excluded]
         if g.task is not None and g.task.reason:
             lines.append(f"        UNCALIBRATED: {g.task.reason}")

@@ -5,7 +5,11 @@
  "started": "...", "finished": "...", "seconds": 12.3,
  "counts": {"processed": 10, "skipped": 2, "failed": 2},
  "processed": [{"kind": "exposure", "name": "a_calints.fits", "role": "science",
-                "products": ["/out/a_oi.fits"], "seconds": 1.2}, ...],
+                "products": ["/out/a_oi.fits"], "seconds": 1.2},
+               {"kind": "group", "name": "a_calints.fits", "calibrators": ["c_calints.fits"],
+                "choice": "same pointing (+0.000\", +0.000\") within 0.05\": ...",
+                "pointing": "matched", "summary": {"used": 1, "pointing": "MATCHED", ...}},
+               ...],
  "skipped": [{"kind": "group", "name": "a_calints.fits", "reason": "up to date", ...}],
  "failed": [{"kind": "input", "name": "bad_calints.fits", "reason": "...", ...}]}
 ```
@@ -13,7 +17,10 @@
 product is UNCALIBRATED has ``"uncalibrated": "<reason>"``; the top-level
 ``"uncalibrated"`` lists them. ``"roles"`` has every input's role decision:
 ``{"file", "listed", "is_psf", "role", "why"}``, and a group's ``notes`` name the
-calibrators not used because they are copies of the science file.
+calibrators not used because they are copies of the science file. A group's
+``choice`` says why its calibrators were chosen and ``pointing`` how they match the science
+pointing ("matched", "mismatched", "unknown"; see :mod:`ami3.batch.grouping`); its
+``summary`` has what the product header says (``used``: NCALUSED, ``pointing``: CALPOINT).
 """
 
 from __future__ import annotations
@@ -45,6 +52,8 @@ class ReportItem:
     summary: dict[str, Any] = field(default_factory=dict)
     #: why a group's product is UNCALIBRATED ("" when calibrated)
     uncalibrated: str = ""
+    choice: str = ""
+    pointing: str = ""
 
     @classmethod
     def unusable(cls, record) -> "ReportItem":
@@ -69,6 +78,11 @@ class ReportItem:
                    reason=result.error or "", seconds=round(result.seconds, 3),
                    products=list(result.products), role=role, calibrators=list(calibrators),
                    notes=list(result.notes), summary=summary, uncalibrated=uncalibrated)
+
+    def describe_choice(self, group) -> "ReportItem":
+        """Record why the grouping chose this group's calibrators (a ScienceGroup)."""
+        self.choice, self.pointing = group.choice, group.pointing
+        return self
 
     def line(self) -> str:
         return f"{self.kind} {self.name}: {self.reason}"

@@ -56,6 +56,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_verbose(p)
 
 
+def _calibrators(used: int | None, given: int) -> str:
+    """"used/given" (NCALUSED of the product header over those given), or "given"."""
+    return str(given) if used is None or used == given else f"{used}/{given}"
+
+
 def _table(rows: list[tuple[str, ...]]) -> str:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows)
@@ -73,9 +78,10 @@ def outcome(item) -> str:
 
 def batch_table(result) -> str:
     """One row per input of a batch run (its science group's where it has one): role,
-    outcome, filter, CP rms, calibrators, product (or why there is none)."""
+    outcome, filter, CP rms, the calibrators the product's header says were used (NCALUSED,
+    "/given" when fewer), its pointing status (CALPOINT), product (or why there is none)."""
     rows = [("file", "role", "status", "filter", "frames", "CP rms (deg)", "calibrators",
-             "product")]
+             "pointing", "product")]
     by_name: dict[str, object] = {}
     for item in result.items:  # a group's row wins over its exposure's
         if item.kind == "group" or item.name not in by_name:
@@ -89,7 +95,10 @@ def batch_table(result) -> str:
         rows.append((name, role or "-", outcome(item), str(item.summary.get("filter", "-")),
                      str(item.summary.get("frames", "-")),
                      "-" if rms is None else f"{rms:.3f}",
-                     str(len(item.calibrators)) if item.kind == "group" else "-",
+                     _calibrators(item.summary.get("used"), len(item.calibrators))
+                     if item.kind == "group" else "-",
+                     (item.summary.get("pointing") or item.pointing.upper() or "-")
+                     if item.kind == "group" else "-",
                      item.reason if item.status == "failed" or not item.products
                      else item.products[0]))
     return _table(rows)
