@@ -174,9 +174,8 @@ def test_run_table_counts_what_the_header_says_were_used():
                            pointing="mismatched", products=["p.fits"], reason="",
                            role="science", uncalibrated="")
     table = batch_table(SimpleNamespace(items=[item], plan=SimpleNamespace(records=[])))
-    header, row = (line.split() for line in table.splitlines()[:2])
-    assert row[header.index("calibrators")] == "1/2"
-    assert row[header.index("pointing")] == "MISMATCHED"
+    row = table.splitlines()[1].split()
+    assert row[-3:] == ["1/2", "MISMATCHED", "p.fits"]  # calibrators, pointing, product
 
 
 # -- the real program-1093 files --------------------------------------------------------
