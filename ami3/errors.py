@@ -23,3 +23,16 @@ class ProcessingError(Ami3Error):
     """A failure while processing valid inputs; exit status 1."""
 
     exit_code = 1
+
+
+class Interrupted(KeyboardInterrupt):
+    """A stop asked for by a signal (SIGINT, SIGTERM): cleanup runs as the exception
+    unwinds; the CLI prints ``message`` and exits with 128 + the signal's number."""
+
+    def __init__(self, signum: int = 2, message: str = "interrupted") -> None:
+        super().__init__(message)
+        self.signum, self.message = signum, message
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum

@@ -4,6 +4,10 @@ All call the same :func:`ami3.batch.tasks.execute` on the same tasks and return 
 in task order, so products do not depend on the engine or the job count. An engine is a
 context manager; its workers (and the pipelines they built) serve every phase of a run
 and are started only when there is something to run.
+
+Workers never outlive the run: leaving the engine on an exception (a signal's
+KeyboardInterrupt included) kills them instead of waiting for their tasks, and each
+local worker dies with its parent however that dies (:func:`_init_worker`).
 """
 
 from __future__ import annotations
@@ -11,12 +15,16 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import signal
+import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
+from ami3.batch.lock import pid_alive
 from ami3.batch.tasks import (
     TaskResult,
     WorkerContext,
@@ -79,9 +87,49 @@ def _restore_env(saved: dict[str, str | None]) -> None:
             os.environ[var] = value
 
 
-def _init_worker(threads: int) -> None:
+#: Seconds between a worker's checks that its parents are alive.
+WATCH_EVERY = 0.5
+#: Seconds stopped workers get to exit after SIGTERM before SIGKILL.
+STOP_GRACE = 2.0
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> bool:
+    """Linux: the kernel SIGKILLs this process when its parent dies (prctl); True if set."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _watch_parents(parent: int, run: int) -> None:
+    """Exit at once when this process is re-parented or the run's process ``run`` is gone
+    (the portable fallback of :func:`_die_with_parent`)."""
+    while os.getppid() == parent and pid_alive(run):
+        time.sleep(WATCH_EVERY)
+    os._exit(128 + signal.SIGKILL)
+
+
+def _init_worker(threads: int, run: int | None = None) -> None:
+    """Set up a local worker: ``threads`` BLAS/OpenMP threads; Ctrl-C left to the run's
+    process (it stops the workers); death with the run's process ``run`` (the parent,
+    or the fork server that the run's death ends)."""
     for var in THREAD_VARS:
         os.environ[var] = str(threads)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if run is None:
+        return
+    parent = os.getppid()
+    _die_with_parent()
+    if parent == 1 or not pid_alive(run):  # died before prctl took effect
+        os._exit(128 + signal.SIGKILL)
+    threading.Thread(target=_watch_parents, args=(parent, run), name="ami3-watch-parent",
+                     daemon=True).start()
 
 
 def _preload(adapter: str) -> list[str]:
@@ -132,14 +180,16 @@ class Engine:
     def __enter__(self) -> "Engine":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(abort=exc_type is not None)
         set_threads(self._threads_before)  # tasks run here may have pinned torch's threads
 
     def start(self) -> None:
         """Start the workers now, ahead of the first :meth:`run` (this engine has none)."""
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        """Release the workers: once their tasks are done, or with ``abort`` at once
+        (their running tasks are lost)."""
         clear_product_cache()
 
     def _remember_threads(self) -> None:
@@ -194,7 +244,7 @@ class ProcessEngine(Engine):
             self.pool = ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=worker_context(self.ctx.adapter,
                                                                     self.ctx.threads),
-                initializer=_init_worker, initargs=(self.ctx.threads,))
+                initializer=_init_worker, initargs=(self.ctx.threads, os.getpid()))
         return self.pool
 
     def start(self) -> None:
@@ -221,16 +271,35 @@ class ProcessEngine(Engine):
                                          daemon=True)
         self._starter.start()
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         if self._starter is not None:
             self._starter.join()
         if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-            self.pool = None
+            if abort:
+                self._stop_workers()
+            try:
+                self.pool.shutdown(wait=True, cancel_futures=True)
+            except BaseException:  # interrupted while waiting: do not wait for the tasks
+                self._stop_workers()
+                raise
+            finally:
+                self.pool = None
         self._starter = None
         clear_product_cache()
         _restore_env(self._saved_env)
         self._saved_env = {}
+
+    def _stop_workers(self) -> None:
+        """Terminate the worker processes (SIGTERM, then SIGKILL) and wait for them."""
+        processes = list((getattr(self.pool, "_processes", None) or {}).values())
+        for process in processes:
+            process.terminate()
+        deadline = time.monotonic() + STOP_GRACE
+        for process in processes:
+            process.join(max(deadline - time.monotonic(), 0.0))
+            if process.exitcode is None:
+                process.kill()
+                process.join(STOP_GRACE)
 
     def run(self, tasks: Sequence, progress: Progress | None = None) -> list[TaskResult]:
         if not tasks:
@@ -306,7 +375,7 @@ class DaskEngine(Engine):
             self.client = Client(self.cluster, set_as_default=False)
         return self.client
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         if self.client is not None:
             self.client.close()
             self.client = None
@@ -325,14 +394,19 @@ class DaskEngine(Engine):
                                  key=f"ami3-{task.kind}-{i}-{task.name}"): i
                    for i, task in enumerate(tasks)}
         results: dict[int, TaskResult] = {}
-        for future in dask_completed(list(futures), loop=client.loop):
-            i = futures[future]
-            try:
-                results[i] = future.result()
-            except Exception as exc:  # noqa: BLE001
-                results[i] = _failed(tasks[i], f"dask task error {type(exc).__name__}: {exc}")
-            if progress:
-                progress(results[i])
+        try:
+            for future in dask_completed(list(futures), loop=client.loop):
+                i = futures[future]
+                try:
+                    results[i] = future.result()
+                except Exception as exc:  # noqa: BLE001
+                    results[i] = _failed(tasks[i],
+                                         f"dask task error {type(exc).__name__}: {exc}")
+                if progress:
+                    progress(results[i])
+        except BaseException:  # stopped (a signal): the cluster drops what is left
+            client.cancel([f for f in futures if not f.done()])
+            raise
         return [results[i] for i in range(len(tasks))]
 
 

@@ -4,7 +4,11 @@ The lock is a kernel ``flock`` on that file, which also holds JSON (pid, host, s
 A second run finds it taken and stops with :class:`RunLockedError` naming the holder.
 The kernel drops the lock when its process dies however it dies (SIGKILL included), so a
 lock file left by a dead process is stale by construction: the next run takes it over,
-logging which pid left it. The file is removed when a run ends normally.
+logging which pid left it. The file is removed when a run ends, also when it is stopped
+by a signal. Should a lock still be held while the pid it names is dead on this host (a
+process the dead run forked kept the descriptor), it is broken: the file is replaced.
+
+A run's start also sweeps the scratch a killed run left (:data:`SCRATCH_GLOBS`).
 """
 
 from __future__ import annotations
@@ -17,11 +21,20 @@ import socket
 import time
 from pathlib import Path
 
+from ami3.datamodels.streaming import SPILL_GLOB
 from ami3.errors import Ami3Error
 
 log = logging.getLogger(__name__)
 
 LOCK_NAME = ".ami3-run.lock"
+
+#: Scratch names in an output folder: atomic-write temporaries (``.<name>.<random>.tmp``,
+#: plots' ``.tmp.png``) and spill cubes (badpix's ``.ami3_badpix_*.raw``).
+SCRATCH_GLOBS = (".*.tmp", ".*.tmp.png", SPILL_GLOB)
+
+#: Seconds a lock naming a dead pid must stay so before it is broken (a live run writes
+#: its own pid right after taking the lock).
+BREAK_AFTER = 0.5
 
 
 class RunLockedError(Ami3Error):
@@ -38,6 +51,35 @@ def _read_info(fd: int) -> dict:
         return info if isinstance(info, dict) else {}
     except (OSError, ValueError):
         return {}
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this host (a zombie counts as alive)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def pid_namespace() -> str:
+    """This process's pid namespace ("" where there is no /proc): pids of a lock written
+    from another container of the same host name mean nothing here."""
+    try:
+        return os.readlink("/proc/self/ns/pid")
+    except OSError:
+        return ""
+
+
+def _dead_holder(info: dict) -> bool:
+    """Whether ``info`` names a process of this host (and pid namespace) that is gone."""
+    pid = info.get("pid")
+    return (isinstance(pid, int) and info.get("host") == socket.gethostname()
+            and info.get("pidns", "") == pid_namespace() and not pid_alive(pid))
 
 
 class RunLock:
@@ -64,6 +106,8 @@ class RunLock:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 info = _read_info(fd)
+                if _dead_holder(info) and self._break(fd, info):
+                    continue
                 os.close(fd)
                 raise RunLockedError(
                     f"{self.path}: another ami3 run (pid {info.get('pid', '?')} on "
@@ -81,13 +125,29 @@ class RunLock:
             log.warning("%s: taking over a stale lock left by pid %s (started %s UTC), "
                         "which did not finish", self.path, self.previous.get("pid"),
                         self.previous.get("since"))
-        info = {"pid": os.getpid(), "host": socket.gethostname(),
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "pidns": pid_namespace(),
                 "since": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime())}
         os.ftruncate(fd, 0)
         os.lseek(fd, 0, os.SEEK_SET)
         os.write(fd, json.dumps(info).encode())
         os.fsync(fd)
         self.fd = fd
+
+    def _break(self, fd: int, info: dict) -> bool:
+        """Replace a lock file still held for a dead pid (``fd``: it, opened); closes ``fd``
+        and returns True when broken, False (``fd`` open) when it changed meanwhile."""
+        time.sleep(BREAK_AFTER)
+        if _read_info(fd) != info:
+            return False
+        try:
+            if os.fstat(fd).st_ino == os.stat(self.path).st_ino:
+                self.path.unlink()
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+        log.warning("%s: broke a stale lock of pid %s (started %s UTC), which is dead but "
+                    "whose lock was still held", self.path, info.get("pid"), info.get("since", "?"))
+        return True
 
     def release(self) -> None:
         if self.fd is None:
@@ -100,16 +160,19 @@ class RunLock:
         self.fd = None
 
 
-def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
-    """Delete ``.<name>.*.tmp`` files left by atomic writes of a killed run (lock held)."""
+def remove_stale_temporaries(folder: str | os.PathLike, quiet: bool = False) -> list[Path]:
+    """Delete the scratch (:data:`SCRATCH_GLOBS`) a killed or stopped run left in
+    ``folder``; call it holding the folder's lock. ``quiet``: log at debug level only."""
     removed = []
-    for tmp in Path(folder).glob(".*.tmp"):
-        try:
-            tmp.unlink()
-            removed.append(tmp)
-        except OSError:
-            pass
+    for pattern in SCRATCH_GLOBS:
+        for tmp in Path(folder).glob(pattern):
+            try:
+                tmp.unlink()
+                removed.append(tmp)
+            except OSError:
+                pass
     if removed:
-        log.warning("%s: removed %d temporary file(s) left by an interrupted run",
-                    folder, len(removed))
+        log.log(logging.DEBUG if quiet else logging.WARNING,
+                "%s: removed %d scratch file(s) left by an interrupted run", folder,
+                len(removed))
     return removed

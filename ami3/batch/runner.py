@@ -3,12 +3,17 @@
 Phase 1 runs one task per exposure that is not up to date; phase 2 one task per science
 group, once the exposures it needs are there. A failing input is reported and the rest
 go on; ``BatchResult.failed`` is non-empty when anything failed (``ami3 run`` exits 1).
+
+A KeyboardInterrupt (SIGINT, or any signal the CLI turns into one) stops the workers,
+removes the scratch they left and releases the lock; it leaves as :class:`Interrupted`
+saying how far the run got.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import signal
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -20,6 +25,7 @@ from ami3.batch.lock import RunLock, remove_stale_temporaries
 from ami3.batch.plan import BatchPlan, PlannedGroup, group_task, key_steps, make_plan
 from ami3.batch.report import ReportItem, write_report
 from ami3.batch.tasks import DEFAULT_ADAPTER, TaskResult, WorkerContext, load_adapter
+from ami3.errors import Interrupted
 from ami3.stpipe.config import merge, raise_problems, validate_params
 from ami3.stpipe.params import Param
 
@@ -100,6 +106,45 @@ def batch_pipeline_config(cfg, adapter) -> tuple[dict[str, Any], Any]:
     return config, adapter.build_pipeline(merge(config))
 
 
+@dataclass
+class _Tally:
+    """How far a run got: exposures and science groups finished (or up to date) of all."""
+
+    exposures: int = 0
+    exposures_done: int = 0
+    groups: int = 0
+    groups_done: int = -1  # -1: the groups' phase has not started
+
+    def start(self, plan: BatchPlan) -> None:
+        self.exposures = len(plan.exposures)
+        self.exposures_done = sum(e.action == "skip" for e in plan.exposures)
+        self.groups = len(plan.groups)
+
+    def count(self, result: TaskResult) -> None:
+        if result.kind == "exposure":
+            self.exposures_done += 1
+        else:
+            self.groups_done += 1
+
+    def counting(self, progress):
+        """``progress`` that also counts each result."""
+        def show(result: TaskResult) -> None:
+            self.count(result)
+            if progress:
+                progress(result)
+        return show
+
+    def interrupted(self, exc: BaseException) -> Interrupted:
+        signum = getattr(exc, "signum", signal.SIGINT)
+        if not self.exposures:
+            return Interrupted(signum, "interrupted before any exposure was run; rerun to "
+                               "resume")
+        done = f"{self.exposures_done} of {self.exposures} exposures"
+        if self.groups_done >= 0:
+            done += f" and {self.groups_done} of {self.groups} science groups"
+        return Interrupted(signum, f"interrupted after {done}; rerun to resume")
+
+
 def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
     """Run (or with ``dry_run`` only plan) the batch a RunConfig describes."""
     options = options or BatchOptions()
@@ -117,18 +162,26 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
     with RunLock(out):
         remove_stale_temporaries(out)
         ctx = WorkerContext(options.adapter, config, spec.threads)
-        with open_engine(spec, ctx) as engine:
-            if options.force:
-                engine.start()  # everything will run: workers start while the plan is made
-            plan = make_plan(cfg, pipeline, adapter, force=options.force)
-            result = BatchResult(plan=plan, engine=spec.label)
-            result.items = _run_phases(plan, pipeline, engine, options.progress)
+        tally = _Tally()
+        try:
+            with open_engine(spec, ctx) as engine:
+                if options.force:
+                    engine.start()  # everything will run: workers start while planning
+                plan = make_plan(cfg, pipeline, adapter, force=options.force)
+                tally.start(plan)
+                result = BatchResult(plan=plan, engine=spec.label)
+                result.items = _run_phases(plan, pipeline, engine,
+                                           tally.counting(options.progress), tally)
+        except KeyboardInterrupt as exc:  # the engine has stopped its workers
+            remove_stale_temporaries(out, quiet=True)
+            raise tally.interrupted(exc) from None
         result.seconds = time.perf_counter() - t0
         result.report_path = write_report(plan.output_dir / REPORT_NAME, result, cfg)
     return result
 
 
-def _run_phases(plan: BatchPlan, pipeline, engine, progress) -> list[ReportItem]:
+def _run_phases(plan: BatchPlan, pipeline, engine, progress,
+                tally: _Tally | None = None) -> list[ReportItem]:
     items = [ReportItem.unusable(r) for r in plan.unusable]
     todo = [e for e in plan.exposures if e.action == "run"]
     items += [ReportItem.skipped(e.task, e.reason) for e in plan.exposures if e.action == "skip"]
@@ -150,6 +203,8 @@ def _run_phases(plan: BatchPlan, pipeline, engine, progress) -> list[ReportItem]
             loaded = tuple(made.get(prod) for _, prod in task.inputs)
             tasks.append(dataclasses.replace(task, loaded=loaded) if any(
                 p is not None for p in loaded) else task)
+    if tally is not None:
+        tally.groups_done = len(plan.groups) - len(tasks)  # skipped or failed already
     for task, r in zip(tasks, engine.run(tasks, progress), strict=True):
         items.append(ReportItem.from_result(
             r, calibrators=[Path(raw).name for raw, _ in task.inputs[1:]]))

@@ -3,6 +3,7 @@
 Each module named in ``COMMANDS`` provides ``add_parser(subparsers)`` and
 ``run(args) -> int``. Errors derived from :class:`ami3.Ami3Error` become one-line messages
 with their exit code (2 usage/config, 1 data/processing); ``-v`` adds the traceback.
+SIGINT and SIGTERM stop a command cleanly: one line, exit status 130 or 143.
 """
 
 from __future__ import annotations
@@ -10,13 +11,18 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
+import threading
 import traceback
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from ami3 import __version__
-from ami3.errors import Ami3Error
+from ami3.errors import Ami3Error, Interrupted
 
 COMMANDS: tuple[str, ...] = ("run", "config", "info", "demo", "fit", "simulate", "plan", "compare")
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 log = logging.getLogger("ami3")
 
@@ -42,6 +48,28 @@ def _setup_logging(verbosity: int) -> None:
     logging.getLogger("matplotlib").setLevel(logging.WARNING)
 
 
+@contextmanager
+def stopping_on_signals() -> Iterator[None]:
+    """Within the block SIGINT and SIGTERM raise :class:`Interrupted` in the main thread,
+    so that every ``with``/``finally`` cleans up. Only the first: later ones are ignored
+    while that cleanup (bounded: workers are killed, not waited for) runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame) -> None:
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)
+        raise Interrupted(signum)
+
+    saved = {sig: signal.signal(sig, stop) for sig in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ami3`` command; returns the exit status."""
     parser = build_parser()
@@ -52,15 +80,17 @@ def main(argv: list[str] | None = None) -> int:
     verbose = args.verbose + getattr(args, "sub_verbose", 0)
     _setup_logging(verbose)
     try:
-        return int(importlib.import_module(f"ami3.cli.{args.command}").run(args) or 0)
+        with stopping_on_signals():
+            return int(importlib.import_module(f"ami3.cli.{args.command}").run(args) or 0)
     except Ami3Error as exc:
         if verbose:
             traceback.print_exc()
         print(f"ami3 {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"ami3 {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print(f"ami3 {args.command}: {getattr(exc, 'message', 'interrupted')}",
+              file=sys.stderr, flush=True)
+        return getattr(exc, "exit_code", 128 + signal.SIGINT)
 
 
 def add_verbose(parser: argparse.ArgumentParser) -> None:

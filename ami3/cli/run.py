@@ -21,7 +21,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "that are up to date (same inputs, configuration and ami3 version) "
                        "are skipped; run-report.json in the output folder lists what was "
                        "processed, skipped and failed. Exit status 1 when anything failed, "
-                       "3 when another run holds the output folder.")
+                       "3 when another run holds the output folder, 130/143 when stopped by "
+                       "SIGINT/SIGTERM (the workers stop, the lock and scratch are removed; "
+                       "rerun to resume).")
     p.add_argument("config", help="run configuration (see `ami3 config show`)")
     p.add_argument("--output-dir", help="folder for all products (overrides [pipeline])")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",

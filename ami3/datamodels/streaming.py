@@ -19,6 +19,7 @@ for per-pixel statistics over a whole exposure (medians, means) in bounded memor
 
 from __future__ import annotations
 
+import fnmatch
 import os
 import tempfile
 from pathlib import Path
@@ -223,6 +224,10 @@ class BandMajor:
         self._fh.close()
 
 
+#: The names of :class:`SpillCube` files (what a run's start sweeps from its output folder).
+SPILL_GLOB = ".ami3_*.raw"
+
+
 class SpillCube(RawCube):
     """A cube written chunk by chunk (in order) to a temporary file, then read back.
 
@@ -233,6 +238,9 @@ class SpillCube(RawCube):
 
     def __init__(self, shape: tuple[int, int, int], dtype: np.dtype | type,
                  folder: str | os.PathLike | None = None, prefix: str = ".ami3_spill_") -> None:
+        if not fnmatch.fnmatchcase(f"{prefix}x.raw", SPILL_GLOB):
+            raise ValueError(f"spill prefix {prefix!r} must start with .ami3_ (so that "
+                             f"{SPILL_GLOB} finds what a killed run left)")
         fd, name = tempfile.mkstemp(prefix=prefix, suffix=".raw", dir=folder)
         os.close(fd)
         super().__init__(name, 0, shape, dtype)
