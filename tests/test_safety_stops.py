@@ -288,8 +288,8 @@ def test_a_worker_whose_run_died_exits():
     """The portable fallback: a worker's watchdog ends it once the run's process is gone."""
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True, check=True).stdout.strip()
-    code = ("import os; from ami3.batch.engines import _watch_parents; "
-            f"_watch_parents(os.getppid(), {dead}); print('not reached')")
+    code = ("import os; from ami3.orphans import watch_parents; "
+            f"watch_parents(os.getppid(), {dead}); print('not reached')")
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                           text=True, timeout=30)

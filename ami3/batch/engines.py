@@ -16,7 +16,6 @@ import logging
 import multiprocessing
 import os
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -24,7 +23,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
-from ami3.batch.lock import pid_alive
+from ami3 import orphans
 from ami3.batch.tasks import (
     TaskResult,
     WorkerContext,
@@ -87,32 +86,8 @@ def _restore_env(saved: dict[str, str | None]) -> None:
             os.environ[var] = value
 
 
-#: Seconds between a worker's checks that its parents are alive.
-WATCH_EVERY = 0.5
 #: Seconds stopped workers get to exit after SIGTERM before SIGKILL.
 STOP_GRACE = 2.0
-PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent() -> bool:
-    """Linux: the kernel SIGKILLs this process when its parent dies (prctl); True if set."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
-
-
-def _watch_parents(parent: int, run: int) -> None:
-    """Exit at once when this process is re-parented or the run's process ``run`` is gone
-    (the portable fallback of :func:`_die_with_parent`)."""
-    while os.getppid() == parent and pid_alive(run):
-        time.sleep(WATCH_EVERY)
-    os._exit(128 + signal.SIGKILL)
 
 
 def _init_worker(threads: int, run: int | None = None) -> None:
@@ -125,18 +100,18 @@ def _init_worker(threads: int, run: int | None = None) -> None:
     if run is None:
         return
     parent = os.getppid()
-    _die_with_parent()
-    if parent == 1 or not pid_alive(run):  # died before prctl took effect
-        os._exit(128 + signal.SIGKILL)
-    threading.Thread(target=_watch_parents, args=(parent, run), name="ami3-watch-parent",
-                     daemon=True).start()
+    orphans.die_with_parent()
+    if parent == 1 or not orphans.pid_alive(run):  # died before prctl took effect
+        os._exit(orphans.KILLED)
+    threading.Thread(target=orphans.watch_parents, args=(parent, run),
+                     name="ami3-watch-parent", daemon=True).start()
 
 
 def _preload(adapter: str) -> list[str]:
     """Modules the fork server imports once for all workers (the adapter's PRELOAD)."""
     from ami3.batch.tasks import load_adapter
 
-    return ["ami3.batch.tasks", "threadpoolctl", adapter,
+    return ["ami3.orphans", "ami3.batch.tasks", "threadpoolctl", adapter,
             *getattr(load_adapter(adapter), "PRELOAD", ())]
 
 
@@ -146,7 +121,8 @@ def worker_context(adapter: str, threads: int):
 
     The server imports the pipeline's modules once (``_preload``: seconds of CPU) and
     every worker forks from it; started early (:func:`prestart`), it imports them while
-    this process does the same. Its BLAS/OpenMP libraries load with ``threads`` threads.
+    this process does the same. Its BLAS/OpenMP libraries load with ``threads`` threads;
+    it dies with this process (:mod:`ami3.orphans`, imported first).
     """
     methods = multiprocessing.get_all_start_methods()
     if "forkserver" not in methods:
@@ -155,6 +131,8 @@ def worker_context(adapter: str, threads: int):
     from multiprocessing import forkserver
 
     saved = _set_thread_env(threads)
+    saved[orphans.RUN_PID_VAR] = os.environ.get(orphans.RUN_PID_VAR)
+    os.environ[orphans.RUN_PID_VAR] = str(os.getpid())
     try:
         context.set_forkserver_preload(_preload(adapter))
         forkserver.ensure_running()  # a no-op when it runs already

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from ami3.datamodels.streaming import SPILL_GLOB
 from ami3.errors import Ami3Error
+from ami3.orphans import pid_alive
 
 log = logging.getLogger(__name__)
 
@@ -51,19 +52,6 @@ def _read_info(fd: int) -> dict:
         return info if isinstance(info, dict) else {}
     except (OSError, ValueError):
         return {}
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether process ``pid`` exists on this host (a zombie counts as alive)."""
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def pid_namespace() -> str:
