@@ -32,7 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "0 all science calibrated; 1 anything failed; 2 usage or configuration "
                        "error; 3 another run holds the output folder; 4 finished, but some "
                        "science products are UNCALIBRATED (no usable calibrator; written as "
-                       "_uncaloi.fits), unless --allow-uncalibrated.")
+                       "_uncaloi.fits), unless --allow-uncalibrated; 130/143 stopped by "
+                       "SIGINT/SIGTERM (the workers stop, the lock and scratch are removed; "
+                       "rerun to resume).")
     p.add_argument("config", help="run configuration TOML (see `ami3 config show`), or a "
                    "jwst association *_asn.json: its science and psf members with the "
                    "default settings, products in the current folder unless --output-dir")
