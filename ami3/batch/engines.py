@@ -11,17 +11,23 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import queue
 import threading
+import time
+import uuid
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 from ami3.batch.tasks import (
+    TaskProgress,
     TaskResult,
     WorkerContext,
     clear_product_cache,
     execute,
+    progress_sink,
+    set_progress_sink,
     set_threads,
     warm_up,
 )
@@ -30,6 +36,8 @@ from ami3.errors import ConfigError
 log = logging.getLogger(__name__)
 
 Progress = Callable[[TaskResult], None]
+#: Receives the progress of the tasks within them (from this process or the workers).
+OnProgress = Callable[[TaskProgress], None]
 BACKENDS = ("local", "dask")
 
 
@@ -79,9 +87,84 @@ def _restore_env(saved: dict[str, str | None]) -> None:
             os.environ[var] = value
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, channel=None) -> None:
     for var in THREAD_VARS:
         os.environ[var] = str(threads)
+    if channel is not None:
+        set_progress_sink(_QueueSink(channel))
+
+
+class _QueueSink:
+    """A worker's progress sink: events go to its parent over a multiprocessing queue;
+    a full or broken queue drops them (progress must never fail a task)."""
+
+    def __init__(self, channel) -> None:
+        self.channel = channel
+
+    def __call__(self, event: TaskProgress) -> None:
+        try:
+            self.channel.put_nowait(event)
+        except Exception as exc:  # noqa: BLE001
+            log.debug("progress not sent: %s", exc)
+
+
+class _DaskSink:
+    """A Dask worker's progress sink: a ``distributed.Queue`` of the run (plain dicts)."""
+
+    def __init__(self, name: str) -> None:
+        from distributed import Queue
+
+        self.queue = Queue(name)
+
+    def __call__(self, event: TaskProgress) -> None:
+        try:
+            self.queue.put(asdict(event), timeout=5)
+        except Exception as exc:  # noqa: BLE001
+            log.debug("progress not sent: %s", exc)
+
+
+def dask_execute(task, ctx: WorkerContext, channel: str | None = None) -> TaskResult:
+    """:func:`execute` on a Dask worker, its progress sent to the queue ``channel``."""
+    try:
+        sink = _DaskSink(channel) if channel else None
+    except Exception as exc:  # noqa: BLE001 - no channel: run without progress
+        log.debug("no progress channel: %s", exc)
+        sink = None
+    with progress_sink(sink):
+        return execute(task, ctx)
+
+
+class _Listener:
+    """A thread handing the events ``get(timeout)`` returns to ``deliver`` until stopped
+    and the channel is drained."""
+
+    def __init__(self, get: Callable[[float], object], deliver: Callable[[object], None]
+                 ) -> None:
+        self.get, self.deliver = get, deliver
+        self.stopping = threading.Event()
+        self.thread = threading.Thread(target=self._loop, name="ami3-progress", daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        last = False
+        while True:
+            try:
+                event = self.get(0.2)
+            except (queue.Empty, TimeoutError):
+                if last:  # nothing came in a read begun after the stop: drained
+                    return
+                last = self.stopping.is_set()
+                continue
+            except Exception as exc:  # noqa: BLE001 - a closed channel ends the listener
+                log.debug("progress channel closed: %s", exc)
+                return
+            for one in event if isinstance(event, list) else (event,):
+                self.deliver(one)
+
+    def stop(self) -> None:
+        """Stop once the events already sent are delivered (at most a few seconds)."""
+        self.stopping.set()
+        self.thread.join(timeout=5)
 
 
 def _preload(adapter: str) -> list[str]:
@@ -125,9 +208,24 @@ def prestart(spec: EngineSpec, adapter: str) -> None:
 class Engine:
     """Runs tasks in this process, one after the other."""
 
-    def __init__(self, spec: EngineSpec, ctx: WorkerContext) -> None:
+    def __init__(self, spec: EngineSpec, ctx: WorkerContext,
+                 on_progress: OnProgress | None = None) -> None:
         self.spec, self.ctx = spec, ctx
         self._threads_before: int | None = None
+        self.on_progress = on_progress
+        self._progress_lock = threading.Lock()
+
+    def _deliver(self, event) -> None:
+        """Hand one progress event to ``on_progress`` (from any thread, one at a time)."""
+        if self.on_progress is None:
+            return
+        if isinstance(event, dict):
+            event = TaskProgress(**event)
+        with self._progress_lock:
+            try:
+                self.on_progress(event)
+            except Exception as exc:  # noqa: BLE001 - progress must never fail a run
+                log.debug("progress display failed: %s", exc)
 
     def __enter__(self) -> "Engine":
         return self
@@ -151,7 +249,8 @@ class Engine:
     def run_here(self, task, progress: Progress | None = None) -> TaskResult:
         """Run one task in this process."""
         self._remember_threads()
-        result = execute(task, self.ctx)
+        with progress_sink(self._deliver if self.on_progress else None):
+            result = execute(task, self.ctx)
         if progress:
             progress(result)
         return result
@@ -174,9 +273,12 @@ class ProcessEngine(Engine):
     #: tasks queued per worker beyond the one it runs, so it never waits for this process
     AHEAD = 2
 
-    def __init__(self, spec: EngineSpec, ctx: WorkerContext) -> None:
-        super().__init__(spec, ctx)
+    def __init__(self, spec: EngineSpec, ctx: WorkerContext,
+                 on_progress: OnProgress | None = None) -> None:
+        super().__init__(spec, ctx, on_progress)
         self.pool: ProcessPoolExecutor | None = None
+        self._channel = None
+        self._listener: _Listener | None = None
         self._saved_env: dict[str, str | None] = {}
         self._starter: threading.Thread | None = None
         self._ready: threading.Event | None = None
@@ -191,10 +293,14 @@ class ProcessEngine(Engine):
             # BLAS/OpenMP read these when loaded: spawned workers (no fork server) load
             # them with the workers' thread count
             self._saved_env = _set_thread_env(self.ctx.threads)
+            context = worker_context(self.ctx.adapter, self.ctx.threads)
+            if self.on_progress is not None:  # the workers' progress comes back on a queue
+                self._channel = context.Queue()
+                self._listener = _Listener(lambda t: self._channel.get(timeout=t),
+                                           self._deliver)
             self.pool = ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=worker_context(self.ctx.adapter,
-                                                                    self.ctx.threads),
-                initializer=_init_worker, initargs=(self.ctx.threads,))
+                max_workers=self.workers, mp_context=context,
+                initializer=_init_worker, initargs=(self.ctx.threads, self._channel))
         return self.pool
 
     def start(self) -> None:
@@ -227,6 +333,12 @@ class ProcessEngine(Engine):
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.pool = None
+        if self._listener is not None:
+            self._listener.stop()
+            self._listener = None
+        if self._channel is not None:
+            self._channel.close()
+            self._channel = None
         self._starter = None
         clear_product_cache()
         _restore_env(self._saved_env)
@@ -321,25 +433,58 @@ class DaskEngine(Engine):
 
         client = self._client()
         self._remember_threads()  # an in-process cluster runs tasks in this process
-        futures = {client.submit(execute, task, self.ctx, pure=False,
+        channel, listener = self._progress_channel(client)
+        futures = {client.submit(dask_execute, task, self.ctx, channel, pure=False,
                                  key=f"ami3-{task.kind}-{i}-{task.name}"): i
                    for i, task in enumerate(tasks)}
         results: dict[int, TaskResult] = {}
-        for future in dask_completed(list(futures), loop=client.loop):
-            i = futures[future]
-            try:
-                results[i] = future.result()
-            except Exception as exc:  # noqa: BLE001
-                results[i] = _failed(tasks[i], f"dask task error {type(exc).__name__}: {exc}")
-            if progress:
-                progress(results[i])
+        try:
+            for future in dask_completed(list(futures), loop=client.loop):
+                i = futures[future]
+                try:
+                    results[i] = future.result()
+                except Exception as exc:  # noqa: BLE001
+                    results[i] = _failed(tasks[i],
+                                         f"dask task error {type(exc).__name__}: {exc}")
+                if progress:
+                    progress(results[i])
+        finally:
+            if listener is not None:
+                listener.stop()
         return [results[i] for i in range(len(tasks))]
 
+    def _progress_channel(self, client) -> tuple[str | None, _Listener | None]:
+        """A ``distributed.Queue`` for the workers' progress and its listener (none when
+        nobody listens, or when the queue cannot be made: the run goes on without)."""
+        if self.on_progress is None:
+            return None, None
+        try:
+            from distributed import Queue
 
-def open_engine(spec: EngineSpec, ctx: WorkerContext) -> Engine:
-    """The engine ``spec`` names (use it as a context manager)."""
+            name = f"ami3-progress-{uuid.uuid4().hex}"
+            channel = Queue(name, client=client)
+        except Exception as exc:  # noqa: BLE001
+            log.debug("no progress channel: %s", exc)
+            return None, None
+        def poll(wait: float) -> list:
+            """What the workers sent since the last poll (a blocking get with a timeout
+            makes the scheduler log an error per timeout)."""
+            events = channel.get(batch=True)
+            if not events:
+                time.sleep(wait)
+                raise queue.Empty
+            return events
+
+        return name, _Listener(poll, self._deliver)
+
+
+def open_engine(spec: EngineSpec, ctx: WorkerContext,
+                on_progress: OnProgress | None = None) -> Engine:
+    """The engine ``spec`` names (use it as a context manager); ``on_progress`` gets the
+    progress of the tasks within them, wherever they run."""
     if spec.backend not in BACKENDS:
         raise ConfigError(f"execution.backend: {spec.backend!r} is not one of {list(BACKENDS)}")
     if spec.backend == "dask":
-        return DaskEngine(spec, ctx)
-    return ProcessEngine(spec, ctx) if spec.jobs > 1 else Engine(spec, ctx)
+        return DaskEngine(spec, ctx, on_progress)
+    cls = ProcessEngine if spec.jobs > 1 else Engine
+    return cls(spec, ctx, on_progress)

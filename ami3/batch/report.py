@@ -1,4 +1,8 @@
-"""``run-report.json``: what a batch run processed, skipped and failed, with timings.
+"""Run reports: what a batch run processed, skipped and failed, with timings.
+
+Each run writes its own ``run-report-<UTC time>-<pid>.json`` (e.g.
+``run-report-20260301T101500Z-4242.json``; kept, never overwritten) and a copy of it as
+``run-report.json``, the latest run's. Apart from the times the content is deterministic.
 
 ```json
 {"ami3_version": "0.1.0", "config": "...", "output_dir": "...", "engine": "local (2 jobs)",
@@ -16,13 +20,14 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ami3 import __version__
+from ami3.datamodels.io import atomic_output
 
 
 @dataclass
@@ -64,6 +69,9 @@ class ReportItem:
                    notes=list(result.notes), summary=summary)
 
     def line(self) -> str:
+        """``kind name: reason``, the name said once (reasons usually begin with it)."""
+        if self.name in self.reason.split(":", 1)[0]:
+            return f"{self.kind} {self.reason}"
         return f"{self.kind} {self.name}: {self.reason}"
 
 
@@ -97,17 +105,28 @@ def _iso(t: float) -> str:
 
 def write_report(path: Path, result, cfg=None) -> Path:
     """Write the JSON report atomically; returns its path."""
-    text = json.dumps(report_dict(result, cfg), indent=2, default=str)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a report is for everyone to read
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    text = json.dumps(report_dict(result, cfg), indent=2, default=str) + "\n"
+    with atomic_output(path, overwrite=True) as tmp:
+        tmp.write_text(text)
     return path
+
+
+def run_report_name(latest: str, when: float | None = None, pid: int | None = None) -> str:
+    """``run-report.json`` -> ``run-report-<UTC time>-<pid>.json``: one name per run."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(time.time() if when is None else when))
+    stem, dot, ext = latest.rpartition(".")
+    return f"{stem}-{stamp}-{os.getpid() if pid is None else pid}{dot}{ext}"
+
+
+def write_run_report(folder: Path, latest: str, result, cfg=None) -> Path:
+    """Write this run's own report (kept: :func:`run_report_name`) and a copy of it as
+    ``latest`` (replaced by each run); returns the run's own path."""
+    name, n = run_report_name(latest), 1
+    own = Path(folder) / name
+    while own.exists():  # a second run of this process within the same second
+        n += 1
+        own = own.with_name(name.replace(".json", f"-{n}.json"))
+    write_report(own, result, cfg)
+    with atomic_output(Path(folder) / latest, overwrite=True) as tmp:
+        shutil.copyfile(own, tmp)
+    return own

@@ -18,13 +18,20 @@ from typing import Any
 from ami3.batch.engines import BACKENDS, EngineSpec, open_engine, prestart
 from ami3.batch.lock import RunLock, remove_stale_temporaries
 from ami3.batch.plan import BatchPlan, PlannedGroup, group_task, key_steps, make_plan
-from ami3.batch.report import ReportItem, write_report
-from ami3.batch.tasks import DEFAULT_ADAPTER, TaskResult, WorkerContext, load_adapter
+from ami3.batch.report import ReportItem, write_run_report
+from ami3.batch.tasks import (
+    DEFAULT_ADAPTER,
+    TaskProgress,
+    TaskResult,
+    WorkerContext,
+    load_adapter,
+)
 from ami3.stpipe.config import merge, raise_problems, validate_params
 from ami3.stpipe.params import Param
 
 log = logging.getLogger(__name__)
 
+#: The latest run's report; every run's own is ``run-report-<UTC time>-<pid>.json``.
 REPORT_NAME = "run-report.json"
 
 #: The ``[execution]`` section of a run configuration.
@@ -50,6 +57,10 @@ class BatchOptions:
     dry_run: bool = False
     adapter: str = DEFAULT_ADAPTER
     progress: Callable[[TaskResult], None] | None = None
+    #: progress within the tasks (steps, integrations), from wherever they run
+    on_progress: Callable[[TaskProgress], None] | None = None
+    #: a phase begins: its kind ("exposure", "group") and the names of its tasks
+    on_phase: Callable[[str, list[str]], None] | None = None
 
 
 @dataclass
@@ -117,21 +128,28 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
     with RunLock(out):
         remove_stale_temporaries(out)
         ctx = WorkerContext(options.adapter, config, spec.threads)
-        with open_engine(spec, ctx) as engine:
+        with open_engine(spec, ctx, options.on_progress) as engine:
             if options.force:
                 engine.start()  # everything will run: workers start while the plan is made
             plan = make_plan(cfg, pipeline, adapter, force=options.force)
             result = BatchResult(plan=plan, engine=spec.label)
-            result.items = _run_phases(plan, pipeline, engine, options.progress)
+            result.items = _run_phases(plan, pipeline, engine, options)
         result.seconds = time.perf_counter() - t0
-        result.report_path = write_report(plan.output_dir / REPORT_NAME, result, cfg)
+        result.report_path = write_run_report(plan.output_dir, REPORT_NAME, result, cfg)
     return result
 
 
-def _run_phases(plan: BatchPlan, pipeline, engine, progress) -> list[ReportItem]:
+def _announce(options: BatchOptions, kind: str, tasks) -> None:
+    if options.on_phase is not None and tasks:
+        options.on_phase(kind, [t.name for t in tasks])
+
+
+def _run_phases(plan: BatchPlan, pipeline, engine, options: BatchOptions) -> list[ReportItem]:
+    progress = options.progress
     items = [ReportItem.unusable(r) for r in plan.unusable]
     todo = [e for e in plan.exposures if e.action == "run"]
     items += [ReportItem.skipped(e.task, e.reason) for e in plan.exposures if e.action == "skip"]
+    _announce(options, "exposure", [e.task for e in todo])
     results = engine.run([e.task for e in todo], progress)
     done = dict(zip((e.task.name for e in todo), results, strict=True))
     items += [ReportItem.from_result(r, role=plan.exposure_for(n).record.role)
@@ -150,6 +168,7 @@ def _run_phases(plan: BatchPlan, pipeline, engine, progress) -> list[ReportItem]
             loaded = tuple(made.get(prod) for _, prod in task.inputs)
             tasks.append(dataclasses.replace(task, loaded=loaded) if any(
                 p is not None for p in loaded) else task)
+    _announce(options, "group", tasks)
     for task, r in zip(tasks, engine.run(tasks, progress), strict=True):
         items.append(ReportItem.from_result(
             r, calibrators=[Path(raw).name for raw, _ in task.inputs[1:]]))

@@ -25,6 +25,7 @@ import threading
 import time
 import traceback
 from collections import OrderedDict
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +33,7 @@ from typing import Any
 
 from ami3.batch.provenance import Provenance
 from ami3.errors import Ami3Error
+from ami3.stpipe.progress import StepProgress, progress_hook
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +104,56 @@ class TaskResult:
     notes: list[str] = field(default_factory=list)
     #: a calibrator exposure's key product as read back from disk (else None)
     product: Any = field(default=None, repr=False)
+
+
+@dataclass(frozen=True)
+class TaskProgress:
+    """How far one task is: its step ``step`` has done ``done`` of ``total`` integrations
+    (0 when the step does not count them); ``fraction`` (0 to 1) of the task's steps."""
+
+    kind: str
+    name: str
+    step: str
+    done: int
+    total: int
+    fraction: float
+
+
+ProgressSink = Callable[[TaskProgress], None]
+
+#: Where this process sends the progress of the tasks it runs (None: nowhere).
+_sink: ProgressSink | None = None
+
+
+@contextmanager
+def progress_sink(sink: ProgressSink | None) -> Iterator[None]:
+    """Within the block, tasks run in this process report their progress to ``sink``."""
+    global _sink
+    before, _sink = _sink, sink
+    try:
+        yield
+    finally:
+        _sink = before
+
+
+def set_progress_sink(sink: ProgressSink | None) -> None:
+    """Send the progress of every task this process runs to ``sink`` (a worker's channel
+    to its parent, set once when the worker starts)."""
+    global _sink
+    _sink = sink
+
+
+def _step_hook(task, steps: tuple[str, ...]):
+    """The framework hook of one task: its steps' reports as :class:`TaskProgress`."""
+    def hook(event: StepProgress) -> None:
+        sink = _sink
+        if sink is None or event.step not in steps:
+            return
+        part = 1.0 if event.state == "end" else (
+            min(event.done / event.total, 1.0) if event.total else 0.0)
+        sink(TaskProgress(task.kind, task.name, event.step, event.done, event.total,
+                          (steps.index(event.step) + part) / len(steps)))
+    return hook
 
 
 _local = threading.local()
@@ -269,7 +321,10 @@ def _execute(task: ExposureTask | GroupTask, ctx: WorkerContext) -> TaskResult:
     try:
         adapter = load_adapter(ctx.adapter)
         runner = _run_exposure if task.kind == "exposure" else _run_group
-        result = runner(task, ctx, adapter)
+        steps = tuple(getattr(adapter, "EXPOSURE_STEPS" if task.kind == "exposure"
+                              else "GROUP_STEPS", ()))
+        with progress_hook(_step_hook(task, steps)):
+            result = runner(task, ctx, adapter)
     except Ami3Error as exc:
         result = TaskResult(task.kind, task.name, error=str(exc).splitlines()[0])
     except Exception as exc:  # noqa: BLE001 - one bad input must not stop the batch
@@ -277,6 +332,6 @@ def _execute(task: ExposureTask | GroupTask, ctx: WorkerContext) -> TaskResult:
         result = TaskResult(task.kind, task.name,
                             error=f"{task.name}: internal error {type(exc).__name__}: {exc}")
     result.seconds = time.perf_counter() - t0
-    if result.error:
-        log.error("%s", result.error)
+    if result.error:  # the runner reports it (once) with the run's outcome
+        log.info("failed: %s", result.error)
     return result

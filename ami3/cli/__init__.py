@@ -3,6 +3,9 @@
 Each module named in ``COMMANDS`` provides ``add_parser(subparsers)`` and
 ``run(args) -> int``. Errors derived from :class:`ami3.Ami3Error` become one-line messages
 with their exit code (2 usage/config, 1 data/processing); ``-v`` adds the traceback.
+
+Logging is quiet by default: warnings and errors only (results go to stdout). ``-v``
+adds what each step did (INFO), ``-vv`` debugging detail, ``-q`` leaves errors only.
 """
 
 from __future__ import annotations
@@ -28,17 +31,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"ami3 {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more logging; -v also shows tracebacks on errors")
+                        help="more logging (-v: what each step did, -vv: debugging); "
+                        "-v also shows tracebacks on errors")
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="errors only: no warnings, no progress")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(f"ami3.cli.{name}").add_parser(sub)
     return parser
 
 
-def _setup_logging(verbosity: int) -> None:
-    level = logging.DEBUG if verbosity > 1 else logging.INFO
+def log_level(verbosity: int, quiet: bool = False) -> int:
+    """ERROR with ``quiet``, else WARNING, INFO (-v) or DEBUG (-vv)."""
+    if quiet:
+        return logging.ERROR
+    return (logging.WARNING, logging.INFO)[verbosity] if verbosity < 2 else logging.DEBUG
+
+
+def _setup_logging(level: int) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S", stream=sys.stderr)
+    log.setLevel(level)  # ami3's own loggers, also where the root already has handlers
     logging.getLogger("matplotlib").setLevel(logging.WARNING)
 
 
@@ -50,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     verbose = args.verbose + getattr(args, "sub_verbose", 0)
-    _setup_logging(verbose)
+    args.quiet = args.quiet or getattr(args, "sub_quiet", False)
+    before = log.level
+    _setup_logging(log_level(verbose, args.quiet))
     try:
         return int(importlib.import_module(f"ami3.cli.{args.command}").run(args) or 0)
     except Ami3Error as exc:
@@ -61,12 +76,17 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"ami3 {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        log.setLevel(before)  # main() called in-process (tests) leaves no trace
 
 
 def add_verbose(parser: argparse.ArgumentParser) -> None:
-    """Let ``-v`` follow the sub-command too (``ami3 run cfg.toml -v``)."""
+    """Let ``-v`` and ``-q`` follow the sub-command too (``ami3 run cfg.toml -v``)."""
     parser.add_argument("-v", "--verbose", dest="sub_verbose", action="count", default=0,
-                        help="more logging; shows tracebacks on errors")
+                        help="more logging (-v: what each step did, -vv: debugging); "
+                        "shows tracebacks on errors")
+    parser.add_argument("-q", "--quiet", dest="sub_quiet", action="store_true",
+                        help="errors only: no warnings, no progress")
 
 
 if __name__ == "__main__":  # pragma: no cover

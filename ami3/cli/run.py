@@ -2,15 +2,21 @@
 
 The run goes through the batch runner (``ami3.batch``): science exposures are grouped
 with their calibrators from the headers, products that are up to date are skipped, the
-output folder is locked, and ``run-report.json`` records what happened.
+output folder is locked, and a run report records what happened: each run's own
+``run-report-<UTC time>-<pid>.json`` (kept) and ``run-report.json``, a copy of the latest.
+Progress goes to stderr (a bar on a terminal, plain lines otherwise; none with ``-q`` or
+``--no-progress``), the summary table to stdout.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import sys
 
 from ami3.cli import add_verbose
+from ami3.cli.progress import RunProgress
 from ami3.errors import ConfigError
 
 
@@ -19,7 +25,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description="Run badpix -> crop -> extract -> clip -> calibrate (-> fit) "
                        "on the [inputs] of CONFIG.toml and print a summary table. Products "
                        "that are up to date (same inputs, configuration and ami3 version) "
-                       "are skipped; run-report.json in the output folder lists what was "
+                       "are skipped; run-report-<UTC time>-<pid>.json in the output folder (and "
+                       "run-report.json, a copy of the latest) lists what was "
                        "processed, skipped and failed. Exit status 1 when anything failed, "
                        "3 when another run holds the output folder.")
     p.add_argument("config", help="run configuration (see `ami3 config show`)")
@@ -27,7 +34,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a setting, e.g. --set steps.extract.window_radius=30 "
                    "(repeatable)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress (a bar on a terminal, else one line per finished "
+                   "exposure or group)")
     p.add_argument("--dry-run", action="store_true",
                    help="print the plan (groups, products, what would be skipped) and stop")
     p.add_argument("--force", action="store_true",
@@ -67,13 +76,16 @@ def batch_table(result) -> str:
     return _table(rows)
 
 
-def _progress(enabled: bool):
-    if not enabled:
-        return None
-    def show(r) -> None:
-        state = "FAILED" if r.error else "done"
-        print(f"  {r.kind} {r.name}: {state} ({r.seconds:.1f} s)", file=sys.stderr)
-    return show
+@contextlib.contextmanager
+def _logging_beside(shown: RunProgress | None):
+    """Log records printed above the progress bar, not through it."""
+    if shown is None or not shown.tty:
+        yield
+        return
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    with logging_redirect_tqdm(loggers=[logging.getLogger()]):
+        yield
 
 
 def run(args: argparse.Namespace) -> int:
@@ -88,9 +100,18 @@ def run(args: argparse.Namespace) -> int:
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: must be 1 or more")
     options = BatchOptions(jobs=args.jobs, scheduler=args.scheduler, force=args.force,
-                           dry_run=args.dry_run, adapter=default_adapter(),
-                           progress=_progress(not args.no_progress and sys.stderr.isatty()))
-    result = run_batch(cfg, options)
+                           dry_run=args.dry_run, adapter=default_adapter())
+    quiet = getattr(args, "quiet", False)
+    shown = None if args.no_progress or quiet or args.dry_run else RunProgress()
+    if shown is not None:
+        options.progress, options.on_progress = shown.finished, shown.step
+        options.on_phase = shown.phase
+    try:
+        with _logging_beside(shown):
+            result = run_batch(cfg, options)
+    finally:
+        if shown is not None:
+            shown.close()
     if args.dry_run:
         print(format_plan(result.plan))
         return 0

@@ -58,6 +58,18 @@ class ObservableMeans:
     keep: np.ndarray
 
 
+#: Integrations an exposure needs: its errors are the scatter between them.
+MIN_INTEGRATIONS = 2
+
+
+def too_few_integrations(n: int) -> str | None:
+    """Why ``n`` integrations cannot give observables with honest errors (None if they can)."""
+    if n >= MIN_INTEGRATIONS:
+        return None
+    return (f"only {n} integration{'s' if n != 1 else ''}; the errors come from the scatter "
+            f"between integrations, so at least {MIN_INTEGRATIONS} are needed")
+
+
 def _numpy(x) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()

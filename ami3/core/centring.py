@@ -35,13 +35,14 @@ phase slope ``-2 pi f . (dx, dy)`` the extraction removes.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 import torch
 
-from ami3.core.cubes import add_frames, chunks, is_array, nanmedian_frame, scan
+from ami3.core.cubes import Progress, add_frames, chunks, is_array, nanmedian_frame, scan
 from ami3.errors import ProcessingError
 from ami3.instrument import PIXEL_SCALE_MAS, get_filter
 
@@ -64,6 +65,7 @@ class Centres:
     method : centring method used
     n_filled : number of non-finite pixels replaced before centring (all integrations)
     converged : (nints,) bool, last iteration moved the centre by < 1e-4 pixel
+    failed : (nints,) bool, no measurable centre (empty frame: the median centre), or None
     """
 
     x: np.ndarray
@@ -71,6 +73,7 @@ class Centres:
     method: str
     n_filled: int
     converged: np.ndarray
+    failed: np.ndarray | None = None
 
 
 @dataclass
@@ -404,7 +407,7 @@ def find_centres(images, *, filter_name: str,
                  method: str = "fourier", window_sigma: float | None = None,
                  n_iter: int = 4, start: tuple[float, float] | None = None,
                  refine_px: float = 0.1, threads: int | None = 1,
-                 chunk: int = 256) -> Centres:
+                 chunk: int = 256, progress: Progress | None = None) -> Centres:
     """PSF centre of every integration, pixels, to ~1e-3 pixel on a point source.
 
     The window is first converged (Newton, ``n_iter`` steps) on the mean frame; every
@@ -434,17 +437,19 @@ def find_centres(images, *, filter_name: str,
         on small or shared machines
     chunk : integrations measured together (the results depend on it only in the last
         bits of float32 matrix products)
+    progress : called with (integrations done, total) after each chunk; a second pass
+        (mirror fill) counts on from the first, its total then doubled
     """
     from ami3.core.observables import cpu_threads
 
     with cpu_threads(threads):
         return _find_centres(images, filter_name, pixel_scale_mas, method, window_sigma,
-                             n_iter, start, refine_px, max(int(chunk), 1))
+                             n_iter, start, refine_px, max(int(chunk), 1), progress)
 
 
 def _find_centres(images, filter_name: str, pixel_scale_mas: tuple[float, float], method: str,
                   window_sigma: float | None, n_iter: int, start: tuple[float, float] | None,
-                  refine_px: float, chunk: int) -> Centres:
+                  refine_px: float, chunk: int, progress: Progress | None = None) -> Centres:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     arr = images.detach().cpu().numpy() if isinstance(images, torch.Tensor) else images
@@ -455,11 +460,17 @@ def _find_centres(images, filter_name: str, pixel_scale_mas: tuple[float, float]
     freqs = torch.from_numpy(slope_frequencies(filter_name, pixel_scale_mas))
     fit = dict(freqs=freqs, sigma=sigma, method=method, n_iter=n_iter, refine_px=refine_px,
                chunk=chunk)
-    x, y, converged = _measure(FilledCube(arr, fill, chunk), start, **fit)
-    x_med, y_med = float(np.nanmedian(x)), float(np.nanmedian(y))
+    n = arr.shape[0]
+    x, y, converged = _measure(FilledCube(arr, fill, chunk), start, **fit,
+                               progress=progress and (lambda k: progress(k, n)))
+    failed = ~(np.isfinite(x) & np.isfinite(y))
+    if failed.all():
+        raise ValueError("no PSF found (every centre is undefined: empty or flat frames?)")
+    x_med, y_med = float(np.median(x[~failed])), float(np.median(y[~failed]))
     if _warn_filled(fill.count, x_med, y_med, 2 * sigma):
         mirror = (np.nan_to_num(x, nan=x_med), np.nan_to_num(y, nan=y_med), 2 * sigma)
-        x, y, converged = _measure(FilledCube(arr, fill, chunk, mirror), (x_med, y_med), **fit)
+        x, y, converged = _measure(FilledCube(arr, fill, chunk, mirror), (x_med, y_med), **fit,
+                                   progress=progress and (lambda k: progress(n + k, 2 * n)))
     failed = ~(np.isfinite(x) & np.isfinite(y))
     if failed.all():
         raise ValueError("no PSF found (every centre is undefined: empty or flat frames?)")
@@ -469,20 +480,26 @@ def _find_centres(images, filter_name: str, pixel_scale_mas: tuple[float, float]
         x[failed], y[failed] = np.median(x[~failed]), np.median(y[~failed])
         converged = converged & ~failed
     n_filled = 0 if fill.count is None else int(fill.count.sum())
-    return Centres(x=x, y=y, method=method, n_filled=n_filled, converged=converged)
+    return Centres(x=x, y=y, method=method, n_filled=n_filled, converged=converged,
+                   failed=failed)
 
 
 def _measure(data: FilledCube, start: tuple[float, float] | None, *, freqs: torch.Tensor,
-             sigma: float, method: str, n_iter: int, refine_px: float,
-             chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centres (x, y) and convergence flags (nints,) of the filled images."""
+             sigma: float, method: str, n_iter: int, refine_px: float, chunk: int,
+             progress: Callable[[int], None] | None = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centres (x, y) and convergence flags (nints,) of the filled images; ``progress``
+    gets the integrations measured so far after each chunk."""
     mean = data.mean()
     x_start, y_start = start if start is not None else coarse_centre(mean.numpy())
     cx, cy, resp, step = _newton(mean, (x_start, y_start), freqs, sigma, method, n_iter)
     inv = torch.linalg.inv(resp).T
-    out = [_measure_block(torch.from_numpy(data.block(sl)), cx, cy, inv, step < 1e-3, freqs,
-                          sigma, method, n_iter, refine_px)
-           for sl in chunks(data.shape[0], chunk)]
+    out = []
+    for sl in chunks(data.shape[0], chunk):
+        out.append(_measure_block(torch.from_numpy(data.block(sl)), cx, cy, inv, step < 1e-3,
+                                  freqs, sigma, method, n_iter, refine_px))
+        if progress:
+            progress(sl.stop)
     return tuple(np.concatenate([o[k] for o in out]) for k in range(3))
 
 

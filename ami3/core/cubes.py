@@ -29,6 +29,9 @@ BAND_BYTES = 8 << 20
 #: Frames summed in float32 before the float64 running total (:func:`add_frames`).
 SUM_BLOCK = 16
 
+#: A progress callback of the streaming functions: (integrations done, total).
+Progress = Callable[[int, int], None]
+
 
 def is_array(cube) -> bool:
     return isinstance(cube, np.ndarray)

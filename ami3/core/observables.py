@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ami3.core.averaging import closure_amplitudes
-from ami3.core.cubes import chunks
+from ami3.core.cubes import Progress, chunks
 from ami3.core.fringes import (
     COS,
     N_BASELINES,
@@ -480,7 +480,8 @@ def _collect(rows) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v, axis=0) for k, v in out.items()}
 
 
-def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, reach):
+def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, reach,
+                tick=None):
     """As :func:`_run_chunks` for the ``fringe`` method: one fit operator for the exposure,
     noise-weighted from its first NOISE_SAMPLE integrations, those without missing pixels
     where any are complete (whatever ``chunk``; ``ami3.core.fringes``); also the weights'
@@ -499,6 +500,8 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, 
             vis, v2, bias, bis, dc, c = fringe_observables(
                 img.reshape(img.shape[0], -1) @ proj, op, plan)
             yield vis, v2, bias, bis, dc, c, bad
+            if tick:
+                tick(sl.stop)
 
     cat = _collect(rows())
     cat["read_ratio"] = op.read_ratio
@@ -558,7 +561,8 @@ def fourier_response(plan: ExtractionPlan, centre: tuple[float, float]) -> Respo
     return response_maps(psf, fourier_kernels(plan, centre, w), w, centre, plan.geom.freq)
 
 
-def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n_iter):
+def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n_iter,
+                tick=None):
     def rows():
         for sl in chunks(np.shape(images)[0], chunk):
             img, bad = _clean(images[sl], device, dtype)
@@ -568,6 +572,8 @@ def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n
                 raw = measure_chunk(img, _as_tensor(centres[sl], device, dtype), plan,
                                     n_iter=n_iter)
             yield *observables_from_chunk(raw, plan), raw.dc, raw.centres, bad
+            if tick:
+                tick(sl.stop)
 
     return _collect(rows())
 
@@ -599,7 +605,8 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
                 centres=None, options: ExtractOptions = ExtractOptions(),
                 device: str = "cpu", chunk: int = 256,
                 dtype: torch.dtype = torch.float32,
-                fixed_window: bool | None = None, threads: int | None = 1) -> RawMeasurement:
+                fixed_window: bool | None = None, threads: int | None = 1,
+                progress: Progress | None = None) -> RawMeasurement:
     """Per-integration observables of a cube of cut images.
 
     Parameters
@@ -614,18 +621,26 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
         per integration; None: fixed unless the centres spread by more than
         FIXED_WINDOW_MAX_SPREAD pixels
     threads : torch and BLAS CPU threads while extracting (None: as set)
+    progress : called with (integrations done, total) after each chunk; a second pass
+        (re-centred windows) counts on from the first, its total then doubled
     """
     with cpu_threads(threads if str(device) == "cpu" else None):
         return _extract_raw(images, pixel_scale, filter_name, centres=centres, options=options,
-                            device=device, chunk=chunk, dtype=dtype, fixed_window=fixed_window)
+                            device=device, chunk=chunk, dtype=dtype, fixed_window=fixed_window,
+                            progress=progress)
 
 
 def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, chunk, dtype,
-                 fixed_window) -> RawMeasurement:
+                 fixed_window, progress=None) -> RawMeasurement:
     nints, ny, nx = np.shape(images)
     plan = make_plan((ny, nx), tuple(float(s) for s in pixel_scale), filter_name, options)
     n_iter = options.n_iter if options.n_iter is not None else (2 if centres is not None else 4)
-    kw = dict(device=device, dtype=dtype, chunk=chunk)
+    passes = [0]  # passes over the cube finished (progress counts on across passes)
+
+    def tick(k: int) -> None:
+        progress(passes[0] * nints + k, (passes[0] + 1) * nints)
+
+    kw = dict(device=device, dtype=dtype, chunk=chunk, tick=tick if progress else None)
     spread = None if centres is None else _spread(np.asarray(centres, dtype=float))
     use_fixed = fixed_window if fixed_window is not None else (
         spread is None or spread <= FIXED_WINDOW_MAX_SPREAD)
@@ -645,6 +660,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
             log.info("centres spread by %.3f pixels: re-centring the window on every "
                      "integration", _spread(cat["c"]))
             use_fixed, centres, n_iter = False, cat["c"], 2
+            passes[0] += 1
     if not use_fixed:
         if centres is None:
             centres = np.zeros((nints, 2))

@@ -374,6 +374,31 @@ def _log_read(path: Path, layout: str, meta: ExposureMeta, has_err: bool,
              meta.filter, meta.nints, "" if has_err else ", no ERR extension", how)
 
 
+def check_signal(path: Path, blocks) -> None:
+    """InputDataError when SCI has no integration, or none with a finite non-zero pixel;
+    one warning naming the integrations without signal (all zero or NaN) otherwise.
+
+    ``blocks``: (first integration, (m, ny, nx) block of SCI) pairs covering the cube."""
+    empty, n, finite = [], 0, False
+    for start, block in blocks:
+        block = np.asarray(block)
+        ok = np.isfinite(block)
+        finite = finite or bool(ok.any())
+        signal = (ok & (block != 0)).any(axis=(1, 2))
+        empty += [start + k for k in np.flatnonzero(~signal)]
+        n += len(block)
+    if n == 0:
+        raise InputDataError(f"{path}: no integrations (NINTS = 0: SCI is empty)")
+    if not finite:
+        raise InputDataError(f"{path}: SCI is entirely NaN/inf")
+    if len(empty) == n:
+        raise InputDataError(f"{path}: SCI is zero in every integration (no signal)")
+    if empty:
+        shown = ", ".join(map(str, empty[:10])) + (", ..." if len(empty) > 10 else "")
+        log.warning("%s: %d of %d integrations have no signal (all zero or NaN: %s); they "
+                    "will be rejected", path.name, len(empty), n, shown)
+
+
 def read_calints(path: str | os.PathLike) -> Exposure:
     """Read a NIRISS AMI calints file (either layout) or an ami3 image product.
 
@@ -389,8 +414,7 @@ def read_calints(path: str | os.PathLike) -> Exposure:
                                  "(nints, ny, nx) cube")
         sci = _native(sci, np.float32)
         nonfinite = ~np.isfinite(sci)
-        if nonfinite.all():
-            raise InputDataError(f"{path}: SCI is entirely NaN/inf")
+        check_signal(path, [(0, sci)])
         meta = _meta(path, layout, primary, sci_h, sci.shape[0])
         err = _native(hdul["ERR"].data, np.float32) if layout == "extensions" and \
             "ERR" in hdul else None
@@ -481,8 +505,7 @@ def open_calints(path: str | os.PathLike, *, chunk: int = 16) -> Exposure:
                  or any(c is not None and c.shape != sci.shape for c in (err, dq)))
         if whole:
             return read_calints(path)
-        if not any(np.isfinite(sci[i:i + chunk]).any() for i in range(0, sci.nints, chunk)):
-            raise InputDataError(f"{path}: SCI is entirely NaN/inf")
+        check_signal(path, ((i, sci[i:i + chunk]) for i in range(0, sci.nints, chunk)))
         primary, sci_h = hdul[0].header, sci_hdu.header
         meta = _meta(path, layout, primary, sci_h, sci.nints)
         tables, origin = _tables_and_origin(hdul, sci_h, lazy=path)

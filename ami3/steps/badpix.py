@@ -256,6 +256,7 @@ class BadPixStep(Step):
                 pick.offer(sl.start, window, result)
             apply_correction(arrays["sci"], arrays["err"], arrays["dq"], result, win, sigma)
             sink.write(sl, arrays)
+            self.progress(sl.stop, exposure.nints)
         meta = replace(exposure.meta, header=exposure.meta.header.copy(),
                        sci_header=exposure.meta.sci_header.copy())
         tables = exposure.tables | {"BADPIX": badpix_table(  # leaves unread tables unread

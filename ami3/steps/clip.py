@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from astropy.table import Table
 
-from ami3.core.averaging import mean_observables
+from ami3.core.averaging import mean_observables, too_few_integrations
 from ami3.core.clipping import (
     OBSERVABLES,
     ClipOptions,
@@ -145,14 +145,18 @@ class ClipStep(Step):
     def process(self, raw: RawObservables) -> ClippedObservables:
         name = raw.filename or "input"
         opts = self._options()
+        few = too_few_integrations(raw.nints)
+        if few:
+            raise InputDataError(f"{name}: {few}")
         try:
             sel = select_frames(frame_metrics(raw), cp=raw.cp, v2=raw.v2, ca=raw.ca,
                                 options=opts)
         except ValueError as exc:
             raise InputDataError(f"{name}: {exc}") from None
-        if sel.n_kept < 2:
+        if too_few_integrations(sel.n_kept):
             raise ProcessingError(f"{name}: only {sel.n_kept} of {raw.nints} integrations "
-                                  f"survive clipping ({sel.counts()}); loosen steps.clip")
+                                  f"survive clipping (rejected: {sel.counts()}); loosen "
+                                  "steps.clip")
         means = mean_observables(raw.vis, raw.v2, raw.bispectrum, keep=sel.keep)
         mean = MeanObservables.from_raw(raw, means)
         table = clip_table(sel, np.asarray(raw.frames["INT"]))

@@ -117,12 +117,15 @@ class CropStep(Step):
             centres = find_centres(exposure.sci, filter_name=exposure.meta.filter,
                                    pixel_scale_mas=exposure.meta.pixel_scale,
                                    method=self.method, window_sigma=self.window_sigma,
-                                   n_iter=self.n_iter, chunk=self.chunk)
+                                   n_iter=self.n_iter, chunk=self.chunk,
+                                   progress=self.progress)
         except ValueError as exc:
             raise InputDataError(f"{name}: cannot centre ({exc})") from None
-        if not centres.converged.all():
+        stuck = ~centres.converged if centres.failed is None else (
+            ~centres.converged & ~centres.failed)  # empty frames are reported as such
+        if stuck.any():
             self.log.warning("%s: centring did not converge in %d of %d integrations",
-                             name, int((~centres.converged).sum()), len(centres.x))
+                             name, int(stuck.sum()), len(centres.x))
         try:
             plan = plan_cuts(centres.x, centres.y, self.size, exposure.sci.shape[1:],
                              per_integration=self.per_integration)

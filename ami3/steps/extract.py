@@ -8,7 +8,7 @@ import numpy as np
 from astropy.io import fits
 from astropy.table import Table
 
-from ami3.core.averaging import mean_observables
+from ami3.core.averaging import mean_observables, too_few_integrations
 from ami3.core.observables import (
     FRINGE_MAX_REACH,
     FRINGE_WEIGHTS,
@@ -170,6 +170,9 @@ class ExtractStep(Step):
             filt = get_filter(exposure.meta.filter)
         except ValueError as exc:
             raise InputDataError(f"{name}: {exc}") from None
+        few = too_few_integrations(exposure.nints)
+        if few:
+            raise InputDataError(f"{name}: {few}")
         if self.device == "cuda":
             import torch
 
@@ -185,7 +188,7 @@ class ExtractStep(Step):
             self.log.info("%s: no CENTRES table; measuring the PSF centres", name)
         m = extract_raw(exposure.sci, exposure.meta.pixel_scale, filt.name, centres=centres,
                         options=opts, device=self.device, chunk=self.chunk,
-                        threads=self.threads or None)
+                        threads=self.threads or None, progress=self.progress)
         info = ObservationInfo.from_meta(exposure.meta)
         uv = sky_uv(m.plan.geom.freq, m.plan.geom.wavelength, exposure.meta.pixel_scale,
                     cd=exposure.meta.cd, pa_aper=exposure.meta.pa_aper)

@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 from ami3.errors import ConfigError
 from ami3.stpipe.config import load_toml, raise_problems, validate_params
 from ami3.stpipe.params import COMMON_PARAMS, Param
+from ami3.stpipe.progress import StepProgress, report
 from ami3.stpipe.provenance import inherit, param_hash, stamp
 
 _STEM_SUFFIXES = ("calints", "badpix", "crop", "rawoi", "oi", "caloi", "rateints", "cal")
@@ -99,7 +100,9 @@ class Step:
         self.log.info("%s on %s", self.class_alias, self.input_name)
         self.log.debug("%s parameters: %s", self.class_alias, self.params)
         t0 = time.perf_counter()
+        self._report(0, 0, "start")
         product = self.process(obj)
+        self._report(0, 0, "end")
         self.log.info("%s done in %.2f s", self.class_alias, time.perf_counter() - t0)
         inherit(getattr(obj, "header", None), getattr(product, "header", None))
         self._stamp(product, "COMPLETE")
@@ -109,6 +112,14 @@ class Step:
 
     def process(self, input: Any) -> Any:  # pragma: no cover - abstract
         raise NotImplementedError(f"{type(self).__name__}.process")
+
+    def progress(self, done: int, total: int) -> None:
+        """Report ``done`` of ``total`` integrations of the input processed (per chunk)."""
+        self._report(done, total, "chunk")
+
+    def _report(self, done: int, total: int, state: str) -> None:
+        report(StepProgress(self.class_alias, self.input_name or "input", int(done),
+                            int(total), state))
 
     def resolve_input(self, input: Any) -> Any:
         """A path is read with ``input_loader``; an object passes as it is.
