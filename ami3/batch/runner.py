@@ -33,14 +33,21 @@ from ami3.batch.plan import (
     make_plan,
     plan_inputs,
 )
-from ami3.batch.report import ReportItem, write_report
-from ami3.batch.tasks import DEFAULT_ADAPTER, TaskResult, WorkerContext, load_adapter
+from ami3.batch.report import ReportItem, write_run_report
+from ami3.batch.tasks import (
+    DEFAULT_ADAPTER,
+    TaskProgress,
+    TaskResult,
+    WorkerContext,
+    load_adapter,
+)
 from ami3.errors import Interrupted
 from ami3.runconfig import EXECUTION_SPEC
 from ami3.stpipe.config import merge, raise_problems, validate_params
 
 log = logging.getLogger(__name__)
 
+#: The latest run's report; every run's own is ``run-report-<UTC time>-<pid>.json``.
 REPORT_NAME = "run-report.json"
 
 
@@ -56,6 +63,10 @@ class BatchOptions:
     adapter: str = DEFAULT_ADAPTER
     progress: Callable[[TaskResult], None] | None = None
     allow_uncalibrated: bool | None = None
+    #: progress within the tasks (steps, integrations), from wherever they run
+    on_progress: Callable[[TaskProgress], None] | None = None
+    #: a phase begins: its kind ("exposure", "group") and the names of its tasks
+    on_phase: Callable[[str, list[str]], None] | None = None
 
 
 @dataclass
@@ -181,27 +192,33 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
         ctx = WorkerContext(options.adapter, config, spec.threads)
         tally = _Tally()
         try:
-            with open_engine(spec, ctx) as engine:
+            with open_engine(spec, ctx, options.on_progress) as engine:
                 if options.force:
                     engine.start()  # everything will run: workers start while planning
                 plan = make_plan(cfg, pipeline, adapter, force=options.force, inputs=inputs)
                 tally.start(plan)
                 result = BatchResult(plan=plan, engine=spec.label, allow_uncalibrated=allow)
-                result.items = _run_phases(plan, pipeline, engine,
-                                           tally.counting(options.progress), tally)
+                result.items = _run_phases(plan, pipeline, engine, options, tally)
         except KeyboardInterrupt as exc:  # the engine has stopped its workers
             remove_stale_temporaries(out, quiet=True)
             raise tally.interrupted(exc) from None
         result.seconds = time.perf_counter() - t0
-        result.report_path = write_report(plan.output_dir / REPORT_NAME, result, cfg)
+        result.report_path = write_run_report(plan.output_dir, REPORT_NAME, result, cfg)
     return result
 
 
-def _run_phases(plan: BatchPlan, pipeline, engine, progress,
+def _announce(options: BatchOptions, kind: str, tasks) -> None:
+    if options.on_phase is not None and tasks:
+        options.on_phase(kind, [t.name for t in tasks])
+
+
+def _run_phases(plan: BatchPlan, pipeline, engine, options: BatchOptions,
                 tally: _Tally | None = None) -> list[ReportItem]:
+    progress = options.progress if tally is None else tally.counting(options.progress)
     items = [ReportItem.unusable(r) for r in plan.unusable]
     todo = [e for e in plan.exposures if e.action == "run"]
     items += [ReportItem.skipped(e.task, e.reason) for e in plan.exposures if e.action == "skip"]
+    _announce(options, "exposure", [e.task for e in todo])
     results = engine.run([e.task for e in todo], progress)
     done = dict(zip((e.task.name for e in todo), results, strict=True))
     items += [ReportItem.from_result(r, role=plan.exposure_for(n).record.role)
@@ -222,6 +239,7 @@ def _run_phases(plan: BatchPlan, pipeline, engine, progress,
                 p is not None for p in loaded) else task)
     if tally is not None:
         tally.groups_done = len(plan.groups) - len(tasks)  # skipped or failed already
+    _announce(options, "group", tasks)
     for task, r in zip(tasks, engine.run(tasks, progress), strict=True):
         items.append(ReportItem.from_result(
             r, calibrators=[Path(raw).name for raw, _ in task.inputs[1:]],
