@@ -23,3 +23,14 @@ class ProcessingError(Ami3Error):
     """A failure while processing valid inputs; exit status 1."""
 
     exit_code = 1
+
+
+def os_error(exc: OSError, path: object, action: str,
+             kind: type[Ami3Error] = ProcessingError) -> Ami3Error:
+    """One line for an OSError: ``<path>: cannot <action>: <reason>`` (raise it ``from None``).
+
+    kind : ProcessingError for writing (default), InputDataError for reading
+    """
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    where = exc.filename if exc.filename and str(exc.filename) != str(path) else None
+    return kind(f"{path}: cannot {action}: {reason}" + (f" ({where})" if where else ""))

@@ -84,8 +84,18 @@ class Ami3Pipeline(Pipeline):
         extract measures them chunk by chunk; the whole-exposure numbers (median and mean
         frames, the cut, the outlier threshold) come from extra passes over the chunks or
         bands of pixels. Memory therefore does not grow with NINTS, and every product is
-        bit-identical to running the steps one by one on the cube in memory.
+        bit-identical to running the steps one by one on the cube in memory. No step
+        writes over ``path`` (ConfigError before anything is written).
         """
+        path = Path(path)
+        self.input_paths = (path,)
+        try:
+            self.check_outputs(path.name)
+            return self._exposure_steps(path)
+        finally:
+            self.input_paths = ()
+
+    def _exposure_steps(self, path: Path) -> Any:
         product: Any = open_calints(path)
         exposures = [product]
         try:

@@ -16,6 +16,15 @@ output_dir = "ami3-output"
 [steps.extract]
 method = "fft"
 ```
+
+Relative paths. A path written in the TOML file resolves against the folder of that
+file; a path given on the command line (``--output-dir``, or a ``--set`` value such as
+``--set steps.crop.output_dir=crops``) against the current working directory. This holds
+for every path key: ``inputs.science``, ``inputs.calibrators``, ``inputs.association``,
+``pipeline.output_dir``, ``steps.<alias>.output_dir`` and ``steps.calibrate.calibrators``
+(``output_file`` is a file name inside the step's output folder; ``[[inputs.groups]]``
+holds file-name globs, not paths). The RunConfig holds absolute paths only, so where the
+run is started from no longer matters once it is loaded.
 """
 
 from __future__ import annotations
@@ -26,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ami3.stpipe.config import load_toml, merge, parse_assignment, raise_problems
+from ami3.stpipe.config import absolute_paths, load_toml, merge, parse_assignment, raise_problems
 
 TOP_LEVEL = ("inputs", "pipeline", "steps", "execution")
 INPUT_KEYS = ("science", "calibrators", "association", "calibrator_targets", "groups")
@@ -70,6 +79,9 @@ def _association(path: Path, problems: list[str]) -> tuple[list[Path], list[Path
     except FileNotFoundError:
         problems.append(f"inputs.association: {path} does not exist")
         return [], []
+    except OSError as exc:
+        problems.append(f"inputs.association: {path}: cannot read it: {exc.strerror or exc}")
+        return [], []
     except (ValueError, KeyError, IndexError, TypeError) as exc:
         problems.append(f"inputs.association: {path} is not a jwst association ({exc})")
         return [], []
@@ -82,14 +94,41 @@ def _association(path: Path, problems: list[str]) -> tuple[list[Path], list[Path
     return sci, cal
 
 
+#: (section, key) of ``[pipeline]`` / ``[steps.<alias>]`` values that are paths; "*" is
+#: any step alias.
+PATH_KEYS = (("inputs", "science"), ("inputs", "calibrators"), ("inputs", "association"),
+             ("pipeline", "output_dir"), ("steps.*", "output_dir"),
+             ("steps.calibrate", "calibrators"))
+
+
+def resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
+    """A copy of configuration ``data`` with every relative path (``PATH_KEYS``) made
+    absolute against ``base``: the TOML file's folder, or the current folder for the
+    command line's values."""
+    data = merge(data)
+    for section, key in PATH_KEYS:
+        head, _, alias = section.partition(".")
+        tables = data.get(head)
+        if not isinstance(tables, dict):
+            continue
+        if alias:
+            tables = [t for a, t in tables.items() if alias in ("*", a) and isinstance(t, dict)]
+        else:
+            tables = [tables]
+        for table in tables:
+            if key in table:
+                table[key] = absolute_paths(table[key], base)
+    return data
+
+
 def load_run_config(path: str | Path | None, sets: list[str] = (),
                     output_dir: str | None = None, *, check_files: bool = True,
                     problems_out: list[str] | None = None) -> RunConfig:
     """Read, merge (file < ``--set`` < ``--output-dir``) and check a run configuration."""
-    data: dict[str, Any] = load_toml(path) if path else {}
     base = Path(path).resolve().parent if path else Path.cwd()
-    for text in sets:
-        data = merge(data, parse_assignment(text))
+    data = resolve_paths(load_toml(path), base) if path else {}
+    for text in sets:  # the command line's paths: relative to the current folder
+        data = merge(data, resolve_paths(parse_assignment(text), Path.cwd()))
     problems = [f"unknown section [{k}]; valid: {', '.join(TOP_LEVEL)}" for k in data
                 if k not in TOP_LEVEL]
     inputs = data.get("inputs", {})
@@ -102,9 +141,6 @@ def load_run_config(path: str | Path | None, sets: list[str] = (),
         if inputs.get("association"):
             s, c = _association(base / inputs["association"], problems)
             science, calibrators = science + s, calibrators + c
-    out_dir = data.get("pipeline", {}).get("output_dir")
-    if out_dir and not Path(out_dir).is_absolute():
-        data = merge(data, {"pipeline": {"output_dir": str(base / out_dir)}})
     if output_dir:  # the command line's, relative to the current folder
         data = merge(data, {"pipeline": {"output_dir": str(Path(output_dir).resolve())}})
     if problems_out is not None:

@@ -16,6 +16,7 @@ from astropy.io import fits
 
 from ami3.batch.provenance import input_entry
 from ami3.datamodels.calints import exposure_mjd, mode_problem
+from ami3.stpipe.outputs import file_key
 
 log = logging.getLogger(__name__)
 
@@ -84,14 +85,42 @@ def read_record(path: Path, listed_role: str,
         checksum=checksum, error=mode_problem(path, header))
 
 
+def distinct_inputs(science: Iterable[Path], calibrators: Iterable[Path]
+                    ) -> tuple[dict[Path, str], list[str]]:
+    """({path: listed role} with each file once, warnings about the files listed twice).
+
+    Two paths are one file when they name the same file (a symlink, a hard link, the same
+    file through another folder); the first path listed is kept, and a file listed as a
+    calibrator is a calibrator.
+    """
+    roles: dict[Path, str] = {}
+    first: dict[tuple, Path] = {}
+    notes = []
+    for role, paths in (("science", science), ("calibrator", calibrators)):
+        for p in map(Path, paths):
+            key = file_key(p)
+            if key not in first:
+                first[key] = p
+                roles[p] = role
+                continue
+            kept = first[key]
+            if p != kept:
+                notes.append(f"{p}: the same file as {kept}; processed once")
+            if role == "calibrator":
+                roles[kept] = role
+    return roles, notes
+
+
 def scan_inputs(science: Iterable[Path], calibrators: Iterable[Path],
                 calibrator_targets: Iterable[str] = ()) -> list[InputRecord]:
-    """Records of every input (a file listed twice is taken once; a listed calibrator wins).
+    """Records of every input (a file listed twice, by any path, is taken once: see
+    :func:`distinct_inputs`; a listed calibrator wins).
 
     Order: the files sorted by name, so plans and reports do not depend on glob order.
     """
-    roles: dict[Path, str] = {Path(p): "science" for p in science}
-    roles.update({Path(p): "calibrator" for p in calibrators})
+    roles, notes = distinct_inputs(science, calibrators)
+    for note in notes:
+        log.warning("%s", note)
     targets = list(calibrator_targets)
     order = sorted(roles, key=lambda p: (p.name, str(p)))
     records = [read_record(p, roles[p], targets) for p in order]

@@ -17,7 +17,7 @@ import socket
 import time
 from pathlib import Path
 
-from ami3.errors import Ami3Error
+from ami3.errors import Ami3Error, os_error
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +56,16 @@ class RunLock:
         self.release()
 
     def acquire(self) -> None:
-        """Take the lock (taking over a dead run's); RunLockedError when a live run holds it."""
+        """Take the lock (taking over a dead run's); RunLockedError when a live run holds it.
+
+        An OSError (folder missing or read-only) becomes a one-line ProcessingError.
+        """
+        try:
+            self._acquire()
+        except OSError as exc:
+            raise os_error(exc, self.path, "create the run lock") from None
+
+    def _acquire(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         while True:
             fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)

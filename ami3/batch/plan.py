@@ -12,14 +12,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from ami3 import __version__
 from ami3.batch.grouping import ScienceGroup, make_groups, parse_overrides
-from ami3.batch.inventory import InputRecord, scan_inputs
+from ami3.batch.inventory import InputRecord, distinct_inputs, scan_inputs
 from ami3.batch.provenance import Provenance, config_hash, product_status
 from ami3.batch.tasks import ExposureTask, GroupTask
 from ami3.errors import ConfigError
+from ami3.stpipe.step import NamedInput
 
 
 @dataclass
@@ -53,14 +53,6 @@ class BatchPlan:
         return next(e for e in self.exposures if e.record.name == name)
 
 
-@dataclass(frozen=True)
-class _Named:
-    """Stands in for a product when asking a step where it would save it."""
-
-    filename: str
-    header: Any = None
-
-
 def _final_exposure_step(pipeline, exposure_steps: tuple[str, ...]) -> str:
     active = [a for a in exposure_steps if not pipeline.steps[a].skip]
     if not active:
@@ -79,7 +71,31 @@ def key_steps(pipeline, exposure_steps: tuple[str, ...]) -> tuple[str, str]:
 
 
 def product_path(pipeline, alias: str, input_name: str) -> Path:
-    return Path(pipeline.steps[alias].output_path(_Named(input_name))).resolve()
+    return Path(pipeline.steps[alias].output_path(NamedInput(input_name))).resolve()
+
+
+def planned_outputs(cfg, pipeline, adapter) -> list[tuple[Path, str]]:
+    """(path, who writes it) of every product the run could write, for every input: the
+    saved products, extras and plots of each exposure and group step (a group step's
+    for every input, whatever its role turns out to be: the headers are not read yet).
+
+    Of inputs sharing a file name only the first counts (the others are unusable,
+    :func:`_unique_names`).
+    """
+    roles, _ = distinct_inputs(cfg.science, cfg.calibrators)
+    names = {p.name: p for p in reversed(list(roles))}
+    out = []
+    for name in sorted(names):
+        for alias in adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS:
+            out += [(p, f"{who} of {name}")
+                    for p, who in pipeline.steps[alias].planned_outputs(name)]
+    return out
+
+
+def step_folders(pipeline, aliases) -> dict[str, Path]:
+    """{alias: absolute folder its products go to} of the steps that write anything."""
+    return {a: pipeline.steps[a].resolved_output_dir.resolve() for a in aliases
+            if not pipeline.steps[a].skip}
 
 
 def _step_params(pipeline, aliases) -> dict[str, dict]:

@@ -15,14 +15,13 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ami3 import __version__
+from ami3.datamodels.io import atomic_output
 
 
 @dataclass
@@ -98,16 +97,6 @@ def _iso(t: float) -> str:
 def write_report(path: Path, result, cfg=None) -> Path:
     """Write the JSON report atomically; returns its path."""
     text = json.dumps(report_dict(result, cfg), indent=2, default=str)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a report is for everyone to read
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_output(path, overwrite=True) as tmp:
+        tmp.write_text(text + "\n")
     return path

@@ -1,5 +1,9 @@
 """``run_batch``: plan, lock the output folder, run exposures then groups, write the report.
 
+Before anything is written the run's outputs are checked (:func:`check_outputs`): every
+step writes into the output folder or a folder below it (the lock covers those), no
+product lands on an input, and no two products on one file; else ConfigError.
+
 Phase 1 runs one task per exposure that is not up to date; phase 2 one task per science
 group, once the exposures it needs are there. A failing input is reported and the rest
 go on; ``BatchResult.failed`` is non-empty when anything failed (``ami3 run`` exits 1).
@@ -16,11 +20,23 @@ from pathlib import Path
 from typing import Any
 
 from ami3.batch.engines import BACKENDS, EngineSpec, open_engine, prestart
-from ami3.batch.lock import RunLock, remove_stale_temporaries
-from ami3.batch.plan import BatchPlan, PlannedGroup, group_task, key_steps, make_plan
+from ami3.batch.inventory import distinct_inputs
+from ami3.batch.lock import LOCK_NAME, RunLock, remove_stale_temporaries
+from ami3.batch.plan import (
+    BatchPlan,
+    PlannedGroup,
+    group_task,
+    key_steps,
+    make_plan,
+    planned_outputs,
+    step_folders,
+)
 from ami3.batch.report import ReportItem, write_report
 from ami3.batch.tasks import DEFAULT_ADAPTER, TaskResult, WorkerContext, load_adapter
+from ami3.errors import ConfigError
 from ami3.stpipe.config import merge, raise_problems, validate_params
+from ami3.stpipe.outputs import output_clashes, refuse_clashes
+from ami3.stpipe.step import make_folder
 from ami3.stpipe.params import Param
 
 log = logging.getLogger(__name__)
@@ -100,6 +116,22 @@ def batch_pipeline_config(cfg, adapter) -> tuple[dict[str, Any], Any]:
     return config, adapter.build_pipeline(merge(config))
 
 
+def check_outputs(cfg, pipeline, adapter, out: Path) -> None:
+    """ConfigError, before anything is written, when a step would write outside the
+    output folder ``out`` (the folder the run locks), or a product of the run would land
+    on an input (the configuration file included) or on another product."""
+    folders = step_folders(pipeline, adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS)
+    outside = [f"steps.{a}.output_dir: {f} is outside the run's output folder {out}; in a "
+               "batch run every step writes there or in a folder below it (which the run "
+               "locks)" for a, f in folders.items() if not f.is_relative_to(out)]
+    if outside:
+        raise ConfigError(outside[0])
+    planned = planned_outputs(cfg, pipeline, adapter)
+    planned += [(out / REPORT_NAME, "the run report"), (out / LOCK_NAME, "the run lock")]
+    inputs = list(distinct_inputs(cfg.science, cfg.calibrators)[0])
+    refuse_clashes(output_clashes(planned, inputs + ([cfg.source] if cfg.source else [])))
+
+
 def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
     """Run (or with ``dry_run`` only plan) the batch a RunConfig describes."""
     options = options or BatchOptions()
@@ -109,13 +141,16 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
     if not options.dry_run:
         prestart(spec, options.adapter)  # the workers' server imports while this process does
     config, pipeline = batch_pipeline_config(cfg, adapter)
+    out = Path(config["output_dir"])
+    check_outputs(cfg, pipeline, adapter, out)
     if options.dry_run:
         plan = make_plan(cfg, pipeline, adapter, force=options.force)
         return BatchResult(plan, engine=spec.label)
-    out = Path(config["output_dir"])
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     with RunLock(out):
-        remove_stale_temporaries(out)
+        folders = step_folders(pipeline, adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS)
+        for folder in sorted({out, *folders.values()}):
+            remove_stale_temporaries(folder)
         ctx = WorkerContext(options.adapter, config, spec.threads)
         with open_engine(spec, ctx) as engine:
             if options.force:

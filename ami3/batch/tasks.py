@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from ami3.batch.provenance import Provenance
-from ami3.errors import Ami3Error
+from ami3.errors import Ami3Error, os_error
 
 log = logging.getLogger(__name__)
 
@@ -272,6 +272,9 @@ def _execute(task: ExposureTask | GroupTask, ctx: WorkerContext) -> TaskResult:
         result = runner(task, ctx, adapter)
     except Ami3Error as exc:
         result = TaskResult(task.kind, task.name, error=str(exc).splitlines()[0])
+    except OSError as exc:  # a file that could not be read or written, named
+        result = TaskResult(task.kind, task.name, error=str(os_error(exc, task.name,
+                                                                     "be processed")))
     except Exception as exc:  # noqa: BLE001 - one bad input must not stop the batch
         log.debug("%s", traceback.format_exc())
         result = TaskResult(task.kind, task.name,

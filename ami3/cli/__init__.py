@@ -58,6 +58,12 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         print(f"ami3 {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:  # a file ami3 could not read or write: one line naming it
+        if verbose:
+            traceback.print_exc()
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"ami3 {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"ami3 {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -115,8 +115,14 @@ class Exposure:
         return any(is_lazy(a) for a in (self.sci, self.err, self.dq))
 
     def _hdus(self) -> tuple[fits.HDUList, dict[int, object]]:
-        """The HDU list; file-backed cubes get zero-stride stand-ins, listed by HDU index."""
+        """The HDU list; file-backed cubes get zero-stride stand-ins, listed by HDU index.
+
+        The primary header loses any EXTNAME (a single-HDU input names its PRIMARY
+        "SCI"), so the SCI extension is the file's only HDU of that name.
+        """
         primary = fits.PrimaryHDU(header=self.meta.header.copy())
+        for key in ("EXTNAME", "EXTVER"):
+            primary.header.remove(key, ignore_missing=True, remove_all=True)
         sci_header = self.meta.sci_header.copy()
         sci_header["ORIGINX"] = (self.origin[0], "x of pixel 0 in the SUB80 frame")
         sci_header["ORIGINY"] = (self.origin[1], "y of pixel 0 in the SUB80 frame")
@@ -191,9 +197,16 @@ def _open(path: Path, *, read_data: bool = True) -> fits.HDUList:
     return hdul
 
 
+def _sci_extension(hdul: fits.HDUList) -> fits.ImageHDU | None:
+    """The first extension named SCI (not the PRIMARY, which a single-HDU file names SCI)."""
+    return next((h for h in hdul[1:] if h.name == "SCI" and isinstance(h, fits.ImageHDU)),
+                None)
+
+
 def _cube_hdu(hdul: fits.HDUList, path: Path) -> tuple[str, fits.Header, fits.Header, np.ndarray]:
-    if "SCI" in hdul and hdul["SCI"].data is not None and hdul.index_of("SCI") > 0:
-        return "extensions", hdul[0].header, hdul["SCI"].header, hdul["SCI"].data
+    sci = _sci_extension(hdul)
+    if sci is not None and sci.data is not None:
+        return "extensions", hdul[0].header, sci.header, sci.data
     if hdul[0].data is not None:
         return "single-hdu", hdul[0].header, hdul[0].header, hdul[0].data
     raise InputDataError(f"{path}: no SCI image found (neither a SCI extension nor a primary cube)")
@@ -469,7 +482,7 @@ def open_calints(path: str | os.PathLike, *, chunk: int = 16) -> Exposure:
     path = Path(path)
     with _open(path, read_data=False) as hdul:
         size = os.path.getsize(path)
-        sci_hdu = hdul["SCI"] if "SCI" in hdul and hdul.index_of("SCI") > 0 else hdul[0]
+        sci_hdu = _sci_extension(hdul) or hdul[0]
         sci = _lazy_image(sci_hdu, path, size, np.float32)
         layout = "extensions" if sci_hdu is not hdul[0] else "single-hdu"
         err = dq = None

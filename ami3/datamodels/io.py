@@ -10,7 +10,7 @@ from pathlib import Path
 
 from astropy.io import fits
 
-from ami3.errors import ProcessingError
+from ami3.errors import ProcessingError, os_error
 
 #: Integrations encoded and written at a time by :func:`atomic_write_stream`.
 STREAM_CHUNK = 64
@@ -24,19 +24,26 @@ def atomic_output(path: str | os.PathLike, *, overwrite: bool = False,
     On any exception the temporary file is removed and ``path`` is untouched, so a killed
     or failed write never leaves a truncated product. Refuses to replace an existing file
     unless ``overwrite``. The file gets the usual umask mode (mkstemp would give 0600).
+    An OSError (folder missing or read-only, disk full) becomes a one-line
+    ProcessingError naming ``path``.
     """
     path = Path(path)
     if path.exists() and not overwrite:
         raise ProcessingError(f"{path}: exists; refusing to overwrite (use overwrite/--force)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+        os.close(fd)
+    except OSError as exc:
+        raise os_error(exc, path, "write") from None
     try:
         yield Path(tmp)
         umask = os.umask(0o022)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
+    except OSError as exc:
+        raise os_error(exc, path, "write") from None
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

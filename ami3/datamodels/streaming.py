@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ami3.errors import os_error
+
 #: Bytes read per ``columns`` call and integration block (the block is re-read per band).
 _BLOCK_BYTES = 1 << 20
 #: Bytes of frames read at a time by :meth:`RawCube.section` (a buffer that stays in cache).
@@ -233,8 +235,12 @@ class SpillCube(RawCube):
 
     def __init__(self, shape: tuple[int, int, int], dtype: np.dtype | type,
                  folder: str | os.PathLike | None = None, prefix: str = ".ami3_spill_") -> None:
-        fd, name = tempfile.mkstemp(prefix=prefix, suffix=".raw", dir=folder)
-        os.close(fd)
+        try:
+            fd, name = tempfile.mkstemp(prefix=prefix, suffix=".raw", dir=folder)
+            os.close(fd)
+        except OSError as exc:
+            raise os_error(exc, folder or tempfile.gettempdir(),
+                           "create a scratch file") from None
         super().__init__(name, 0, shape, dtype)
         self.written = 0
         self.datasum = 0
@@ -248,7 +254,10 @@ class SpillCube(RawCube):
                              f"{self.written}")
         raw = self.codec.encode(chunk, consume)
         self.datasum = fits_sum(raw, self.datasum)
-        self._fh.write(memoryview(raw).cast("B"))
+        try:
+            self._fh.write(memoryview(raw).cast("B"))
+        except OSError as exc:
+            raise os_error(exc, self.path, "write a scratch file") from None
         self.written += len(chunk)
 
     def section(self, i0: int, i1: int, rows: slice, cols: slice) -> np.ndarray:

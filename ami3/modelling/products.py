@@ -122,6 +122,16 @@ def limits_csv(lim: LimitsResult) -> str:
     return "\n".join(rows) + "\n"
 
 
+def product_names(stem: str, *, mcmc: bool, limits: bool) -> list[str]:
+    """The file names :func:`write_products` writes for a fit with these options."""
+    names = [f"{stem}_fit.json", f"{stem}_chi2map.png"]
+    if mcmc:
+        names.append(f"{stem}_corner.png")
+    if limits:
+        names += [f"{stem}_limits.fits", f"{stem}_limits.csv", f"{stem}_limits.png"]
+    return names
+
+
 def write_products(r: FitResult, output_dir: str | os.PathLike, stem: str,
                    *, overwrite: bool = True) -> list[Path]:
     """Write every product of ``r`` into ``output_dir``; returns the paths written."""

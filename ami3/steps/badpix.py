@@ -228,6 +228,9 @@ class BadPixStep(Step):
         Param("save_plots", bool, False, "write a before/after PNG of one integration"),
     )
 
+    def plot_names(self) -> tuple[str, ...]:
+        return ("badpix_int*",) if self.save_plots else ()
+
     def process(self, exposure: Exposure) -> Exposure:
         name = exposure.meta.filename
         if not exposure.meta.filter:

@@ -203,6 +203,7 @@ class CalibrateStep(Step):
     class_alias = "calibrate"
     default_suffix = "caloi"
     input_loader = staticmethod(load_observables)
+    path_params = ("output_dir", "calibrators")
     spec = (
         Param("calibrators", list, [], "calibrator *_oi.fits files, used when the step is "
               "given only the target", item=str),
@@ -229,6 +230,8 @@ class CalibrateStep(Step):
         if not isinstance(input, CalibrationInput):
             input = CalibrationInput(input, tuple(self.calibrators))
         target = super().resolve_input(input.target)
+        self.input_paths += tuple(Path(c) for c in input.calibrators
+                                  if isinstance(c, (str, os.PathLike)))
         return CalibrationInput(target, tuple(input.calibrators))
 
     def process(self, bundle: CalibrationInput) -> MeanObservables:

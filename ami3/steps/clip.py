@@ -129,6 +129,9 @@ class ClipStep(Step):
               "rejected ones marked"),
     )
 
+    def plot_names(self) -> tuple[str, ...]:
+        return ("clip",) if self.save_plots else ()
+
     def _options(self) -> ClipOptions:
         try:
             return ClipOptions(

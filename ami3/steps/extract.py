@@ -98,6 +98,9 @@ def product_header(exposure: Exposure, opts: ExtractOptions,
     return h
 
 
+#: The diagnostic plots ``save_plots`` writes: ``<stem>_extract_<tag>.png``.
+PLOT_TAGS = ("power", "v2", "cp")
+
 
 class ExtractStep(Step):
     """Complex visibilities, V2, closure phases and amplitudes of every integration.
@@ -144,6 +147,12 @@ class ExtractStep(Step):
         Param("save_oi", bool, True, "also write the per-exposure _oi.fits (off in the pipeline, "
               "where the clip step writes the final one)"),
     )
+
+    def extra_suffixes(self) -> tuple[str, ...]:
+        return ("oi",) if self.save_oi else ()
+
+    def plot_names(self) -> tuple[str, ...]:
+        return tuple(f"extract_{tag}" for tag in PLOT_TAGS) if self.save_plots else ()
 
     def _options(self, exposure: Exposure) -> ExtractOptions:
         opts = ExtractOptions(method=self.method, window=self.window,
@@ -220,8 +229,9 @@ class ExtractStep(Step):
         from ami3.plotting.extract import plot_closure_phases, plot_power_spectrum, plot_v2
 
         power = mean_power_spectrum(exposure.sci, m.centres, m.plan)
-        for fig, tag in ((plot_power_spectrum(power, m.plan.geom), "power"),
-                         (plot_v2(mean), "v2"), (plot_closure_phases(mean), "cp")):
+        figures = (plot_power_spectrum(power, m.plan.geom), plot_v2(mean),
+                   plot_closure_phases(mean))
+        for fig, tag in zip(figures, PLOT_TAGS, strict=True):
             path = self.plot_path(f"extract_{tag}")
             fig.savefig(path, dpi=100)
             self.log.info("wrote %s", path)

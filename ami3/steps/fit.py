@@ -67,6 +67,14 @@ class FitStep(Step):
         data = fitdata_from_oifits(oif, name=Path(str(name)).name)
         return fit_companion([data], self.options())
 
+    def planned_outputs(self, input_name: str) -> list[tuple[Path, str]]:
+        if self.skip or not self.save_results:
+            return []
+        from ami3.modelling.products import product_names
+
+        names = product_names(product_stem(input_name), mcmc=self.mcmc, limits=self.limits)
+        return [(self.resolved_output_dir / n, "steps.fit") for n in names]
+
     def save_product(self, product: FitResult, suffix: str | None = None) -> Path:
         from ami3.modelling.products import write_products
 

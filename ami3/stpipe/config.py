@@ -7,7 +7,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from ami3.errors import ConfigError
+from ami3.errors import ConfigError, os_error
 from ami3.stpipe.params import Param
 
 if sys.version_info >= (3, 11):
@@ -24,8 +24,20 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such configuration file") from None
+    except OSError as exc:
+        raise os_error(exc, path, "read the configuration", ConfigError) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def absolute_paths(value: Any, base: Path) -> Any:
+    """``value`` (a path, or a list of them; globs allowed) made absolute against ``base``;
+    "" and values of other types (left for the checks to report) as they are."""
+    if isinstance(value, list):
+        return [absolute_paths(v, base) for v in value]
+    if isinstance(value, str) and value and not Path(value).is_absolute():
+        return str(base / value)
+    return value
 
 
 def merge(base: Mapping[str, Any], *overrides: Mapping[str, Any]) -> dict[str, Any]:

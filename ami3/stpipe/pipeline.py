@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, ClassVar
 
 from ami3.stpipe.config import raise_problems, render_section, validate_params
@@ -38,6 +39,13 @@ class Pipeline(Step):
             alias: cls(steps_cfg.get(alias, {}), parent=self)
             for alias, cls in self.step_defs.items()
         }
+
+    def planned_outputs(self, input_name: str) -> list[tuple[Path, str]]:
+        """Every file the steps (and the pipeline itself) would write for one input."""
+        if self.skip:
+            return []
+        steps = [o for step in self.steps.values() for o in step.planned_outputs(input_name)]
+        return steps + super().planned_outputs(input_name)
 
     def process(self, input: Any) -> Any:
         product = input

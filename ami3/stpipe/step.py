@@ -1,8 +1,11 @@
 """The Step base class: declared parameters, a fixed run sequence, provenance and saving.
 
-``run()`` always does: resolve the input, log the parameters, honour ``skip``, call
+``run()`` always does: resolve the input, log the parameters, honour ``skip``, check
+that nothing it would write lands on an input or on another of its outputs, call
 ``process()``, stamp provenance, save when ``save_results``. ``process()`` computes and
 returns a product; it never writes files itself (``save_extra`` asks the framework to).
+A step declares what else it writes (``extra_suffixes``, ``plot_names``) so that the
+check, and a batch run's plan, know every file before anything is written.
 
 A product is any object with ``header`` (an astropy ``fits.Header``, the primary header),
 ``filename`` (the original input file name, used for naming) and
@@ -19,8 +22,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, ClassVar
 
-from ami3.errors import ConfigError
-from ami3.stpipe.config import load_toml, raise_problems, validate_params
+from ami3.errors import ConfigError, os_error
+from ami3.stpipe.config import absolute_paths, load_toml, raise_problems, validate_params
+from ami3.stpipe.outputs import file_key, output_clashes, refuse_clashes
 from ami3.stpipe.params import COMMON_PARAMS, Param
 from ami3.stpipe.provenance import inherit, param_hash, stamp
 
@@ -48,6 +52,8 @@ class Step:
     spec: ClassVar[tuple[Param, ...]] = ()
     #: Defaults of common parameters that differ for this step, e.g. {"skip": True}.
     common_defaults: ClassVar[dict[str, Any]] = {}
+    #: Parameters holding paths: relative ones in a TOML file resolve against its folder.
+    path_params: ClassVar[tuple[str, ...]] = ("output_dir",)
     #: Reads a path given as input into the object ``process`` expects.
     input_loader: ClassVar[Callable[[str | os.PathLike], Any] | None] = None
 
@@ -61,6 +67,8 @@ class Step:
         self.parent = parent
         self.log = logging.getLogger(f"ami3.step.{self.class_alias}")
         self.input_name: str | None = None
+        #: files this run was given by path (never written over; see protected_inputs)
+        self.input_paths: tuple[Path, ...] = ()
 
     def __getattr__(self, name: str) -> Any:
         params = self.__dict__.get("params")
@@ -82,20 +90,34 @@ class Step:
     @classmethod
     def call(cls, input: Any, config: str | os.PathLike | Mapping[str, Any] | None = None,
              **overrides: Any) -> Any:
-        """Build the step from defaults < config (dict or TOML file) < overrides and run it."""
+        """Build the step from defaults < config (dict or TOML file) < overrides and run it.
+
+        Relative paths in a TOML file resolve against its folder, those in ``overrides``
+        against the current folder.
+        """
         if isinstance(config, (str, os.PathLike)):
             data = load_toml(config)
-            config = data.get("steps", {}).get(cls.class_alias, data)
+            base = Path(config).resolve().parent
+            config = dict(data.get("steps", {}).get(cls.class_alias, data))
+            for name in cls.path_params:
+                if name in config:
+                    config[name] = absolute_paths(config[name], base)
         return cls(config, **overrides).run(input)
 
     # -- the fixed run sequence -------------------------------------------------------
     def run(self, input: Any) -> Any:
-        """Resolve the input, skip or process, stamp provenance, save; return the product."""
+        """Resolve the input, skip or process, stamp provenance, save; return the product.
+
+        Before processing, the files the step would write are checked against its inputs
+        and each other (:meth:`check_outputs`).
+        """
+        self.input_paths = ()
         obj = self.resolve_input(input)
         if self.skip:
             self.log.info("%s: skipped", self.class_alias)
             self._stamp(obj, "SKIPPED")
             return obj
+        self.check_outputs(self.input_name or "input")
         self.log.info("%s on %s", self.class_alias, self.input_name)
         self.log.debug("%s parameters: %s", self.class_alias, self.params)
         t0 = time.perf_counter()
@@ -117,6 +139,7 @@ class Step:
         """
         if isinstance(input, (str, os.PathLike)):
             self.input_name = Path(input).name
+            self.input_paths += (Path(input),)
             if self.input_loader is None:
                 raise ConfigError(f"step {self.class_alias} cannot read files; pass an object")
             return type(self).input_loader(input)
@@ -146,10 +169,49 @@ class Step:
         name = getattr(product, "filename", None) or self.input_name or "product"
         return self.resolved_output_dir / f"{product_stem(name)}_{suffix}.fits"
 
+    def protected_inputs(self) -> tuple[Path, ...]:
+        """The input files of this run and of the parent's: never written over."""
+        parent = self.parent.protected_inputs() if self.parent is not None else ()
+        return self.input_paths + parent
+
+    def extra_suffixes(self) -> tuple[str, ...]:
+        """Suffixes of the products ``process`` saves with ``save_extra`` (override)."""
+        return ()
+
+    def plot_names(self) -> tuple[str, ...]:
+        """Names (``*`` where an index goes) of the plots ``process`` writes (override)."""
+        return ()
+
+    def planned_outputs(self, input_name: str) -> list[tuple[Path, str]]:
+        """(path, "steps.<alias>") of every file this step would write for an input
+        named ``input_name``: product, extras, plots."""
+        if self.skip:
+            return []
+        named, who = NamedInput(input_name), f"steps.{self.class_alias}"
+        out = [self.plot_file(name, input_name) for name in self.plot_names()]
+        if self.save_results:
+            out += [self.output_path(named)]
+            out += [self.output_path(named, s) for s in self.extra_suffixes()]
+        return [(p, who) for p in out]
+
+    def check_outputs(self, input_name: str) -> None:
+        """ConfigError, before anything is written, when an output of this run would land
+        on one of its inputs or two outputs on one file."""
+        refuse_clashes(output_clashes(self.planned_outputs(input_name),
+                                      self.protected_inputs()))
+
     def save_product(self, product: Any, suffix: str | None = None) -> Path:
-        """Write ``product`` atomically (replacing an earlier product of the same name)."""
+        """Write ``product`` atomically (replacing an earlier product of the same name).
+
+        Never over an input of the run (:meth:`protected_inputs`): ConfigError.
+        """
         path = self.output_path(product, suffix)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        key = file_key(path)
+        for source in self.protected_inputs():
+            if file_key(source) == key:
+                raise ConfigError(f"{path}: steps.{self.class_alias} would write over its "
+                                  "input; choose another output_dir or suffix")
+        make_folder(path.parent)
         if path.exists():
             self.log.info("replacing earlier product %s", path)
         product.write(path, overwrite=True)
@@ -163,6 +225,25 @@ class Step:
 
     def plot_path(self, name: str) -> Path:
         """``<output_dir>/<stem>_<name>.png`` for a diagnostic plot (folder created)."""
-        out = self.resolved_output_dir
-        out.mkdir(parents=True, exist_ok=True)
-        return out / f"{product_stem(self.input_name or 'product')}_{name}.png"
+        path = self.plot_file(name, self.input_name or "product")
+        make_folder(path.parent)
+        return path
+
+    def plot_file(self, name: str, input_name: str) -> Path:
+        """``<output_dir>/<stem>_<name>.png`` (nothing created)."""
+        return self.resolved_output_dir / f"{product_stem(input_name)}_{name}.png"
+
+
+def make_folder(folder: Path) -> None:
+    """``mkdir -p folder``; an OSError becomes one line naming the folder."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise os_error(exc, folder, "create the output folder") from None
+
+
+class NamedInput:
+    """Stands in for a product when asking where a step would save it."""
+
+    def __init__(self, filename: str) -> None:
+        self.filename = filename
