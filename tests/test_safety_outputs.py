@@ -80,6 +80,19 @@ def test_output_folder_on_the_inputs_with_their_suffix_is_refused(fakes, tmp_pat
     assert digest(inp) == before  # nothing written, not even the lock or a report
 
 
+def test_the_shipped_pipeline_refuses_too(tmp_path, capsys):
+    """The case as a user meets it: ``ami3 run`` with the default steps (all saved)."""
+    inp = tmp_path / "in"
+    inp.mkdir()
+    fake_inputs(inp)
+    before = digest(inp)
+    cfg = write_cfg(tmp_path / "run.toml", "in/*_calints.fits")
+    rc = main(["run", str(cfg), "--output-dir", str(inp), "--set", "steps.badpix.suffix=calints"])
+    line = one_error_line(capsys.readouterr().err)
+    assert rc == 2 and "steps.badpix" in line and "would write over the input" in line
+    assert digest(inp) == before
+
+
 def test_two_steps_with_one_suffix_are_refused(fakes, tmp_path, capsys):
     fake_inputs(tmp_path)
     cfg = write_cfg(tmp_path / "run.toml", "*_calints.fits")
@@ -149,6 +162,24 @@ def test_output_folder_that_cannot_be_made_is_one_line(fakes, tmp_path, capsys):
     rc = main(["run", str(cfg)])
     line = one_error_line(capsys.readouterr().err)
     assert rc == 1 and str(tmp_path / "afile" / "sub") in line
+
+
+def test_read_only_output_folder_is_one_line(fakes, tmp_path, capsys, monkeypatch):
+    """(as root chmod stops nothing: the lock file's creation is refused instead)"""
+    fake_inputs(tmp_path)
+    cfg = write_cfg(tmp_path / "run.toml", "*_calints.fits")
+    real_open = os.open
+
+    def read_only(path, flags, *args):
+        if flags & os.O_CREAT:
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+        return real_open(path, flags, *args)
+
+    monkeypatch.setattr(os, "open", read_only)
+    rc = main(["run", str(cfg)])
+    line = one_error_line(capsys.readouterr().err)
+    assert rc == 1 and str(tmp_path / "out" / ".ami3-run.lock") in line
+    assert "Permission denied" in line
 
 
 def test_disk_full_is_one_line_naming_the_file(fakes, tmp_path, capsys, monkeypatch):
