@@ -23,8 +23,9 @@ file; a path given on the command line (``--output-dir``, or a ``--set`` value s
 for every path key: ``inputs.science``, ``inputs.calibrators``, ``inputs.association``,
 ``pipeline.output_dir``, ``steps.<alias>.output_dir`` and ``steps.calibrate.calibrators``
 (``output_file`` is a file name inside the step's output folder; ``[[inputs.groups]]``
-holds file-name globs, not paths). The RunConfig holds absolute paths only, so where the
-run is started from no longer matters once it is loaded.
+holds file-name globs, not paths). A loaded RunConfig holds absolute paths only (an
+empty ``output_dir`` still means the current folder), so the folder a run is started
+from matters only for the command line's paths.
 """
 
 from __future__ import annotations
@@ -94,8 +95,8 @@ def _association(path: Path, problems: list[str]) -> tuple[list[Path], list[Path
     return sci, cal
 
 
-#: (section, key) of ``[pipeline]`` / ``[steps.<alias>]`` values that are paths; "*" is
-#: any step alias.
+#: (section, key) of the values that are paths (or lists of them); "steps.*" is every
+#: step.
 PATH_KEYS = (("inputs", "science"), ("inputs", "calibrators"), ("inputs", "association"),
              ("pipeline", "output_dir"), ("steps.*", "output_dir"),
              ("steps.calibrate", "calibrators"))

@@ -83,9 +83,8 @@ def planned_outputs(cfg, pipeline, adapter) -> list[tuple[Path, str]]:
     :func:`_unique_names`).
     """
     roles, _ = distinct_inputs(cfg.science, cfg.calibrators)
-    names = {p.name: p for p in reversed(list(roles))}
     out = []
-    for name in sorted(names):
+    for name in sorted({p.name for p in roles}):
         for alias in adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS:
             out += [(p, f"{who} of {name}")
                     for p, who in pipeline.steps[alias].planned_outputs(name)]

@@ -36,8 +36,8 @@ from ami3.batch.tasks import DEFAULT_ADAPTER, TaskResult, WorkerContext, load_ad
 from ami3.errors import ConfigError
 from ami3.stpipe.config import merge, raise_problems, validate_params
 from ami3.stpipe.outputs import output_clashes, refuse_clashes
-from ami3.stpipe.step import make_folder
 from ami3.stpipe.params import Param
+from ami3.stpipe.step import make_folder
 
 log = logging.getLogger(__name__)
 
