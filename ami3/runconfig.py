@@ -24,6 +24,15 @@ x_asn.json``): its "science" members are the science exposures, its "psf" member
 calibrators (member names relative to the association's folder), every setting is the
 default and relative paths given on the command line resolve against the current folder
 (products go there unless ``--output-dir`` says otherwise).
+Relative paths. A path written in the TOML file resolves against the folder of that
+file; a path given on the command line (``--output-dir``, or a ``--set`` value such as
+``--set steps.crop.output_dir=crops``) against the current working directory. This holds
+for every path key: ``inputs.science``, ``inputs.calibrators``, ``inputs.association``,
+``pipeline.output_dir``, ``steps.<alias>.output_dir`` and ``steps.calibrate.calibrators``
+(``output_file`` is a file name inside the step's output folder; ``[[inputs.groups]]``
+holds file-name globs, not paths). A loaded RunConfig holds absolute paths only (an
+empty ``output_dir`` still means the current folder), so the folder a run is started
+from matters only for the command line's paths.
 """
 
 from __future__ import annotations
@@ -36,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from ami3.stpipe.config import (
+    absolute_paths,
     load_toml,
     merge,
     parse_assignment,
@@ -215,6 +225,33 @@ def check_sections(data: dict[str, Any]) -> list[str]:
     return problems
 
 
+#: (section, key) of the values that are paths (or lists of them); "steps.*" is every
+#: step.
+PATH_KEYS = (("inputs", "science"), ("inputs", "calibrators"), ("inputs", "association"),
+             ("pipeline", "output_dir"), ("steps.*", "output_dir"),
+             ("steps.calibrate", "calibrators"))
+
+
+def resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:
+    """A copy of configuration ``data`` with every relative path (``PATH_KEYS``) made
+    absolute against ``base``: the TOML file's folder, or the current folder for the
+    command line's values."""
+    data = merge(data)
+    for section, key in PATH_KEYS:
+        head, _, alias = section.partition(".")
+        tables = data.get(head)
+        if not isinstance(tables, dict):
+            continue
+        if alias:
+            tables = [t for a, t in tables.items() if alias in ("*", a) and isinstance(t, dict)]
+        else:
+            tables = [tables]
+        for table in tables:
+            if key in table:
+                table[key] = absolute_paths(table[key], base)
+    return data
+
+
 def load_run_config(path: str | Path | None, sets: list[str] = (),
                     output_dir: str | None = None, *, check_files: bool = True,
                     problems_out: list[str] | None = None) -> RunConfig:
@@ -222,12 +259,12 @@ def load_run_config(path: str | Path | None, sets: list[str] = (),
     direct = bool(path) and is_association(path)
     if direct:  # ``ami3 run x_asn.json``: the association and every default
         data: dict[str, Any] = {"inputs": {"association": str(Path(path).resolve())}}
-        for text in sets:
-            data = merge(data, parse_assignment(text))
         base = Path.cwd()
     else:
-        data = merged_config(path, sets)
         base = Path(path).resolve().parent if path else Path.cwd()
+        data = resolve_paths(load_toml(path), base) if path else {}
+    for text in sets:  # the command line's paths: relative to the current folder
+        data = merge(data, resolve_paths(parse_assignment(text), Path.cwd()))
     problems = check_sections(data)
     data = {k: v if isinstance(v, dict) else {} for k, v in data.items()}  # as checked
     inputs = as_lists(data.get("inputs", {}), INPUTS_SPEC)
@@ -241,9 +278,6 @@ def load_run_config(path: str | Path | None, sets: list[str] = (),
             science, calibrators = science + s_, calibrators + c
             problems += asn_problems if direct else [f"inputs.association: {p}"
                                                      for p in asn_problems]
-    out_dir = data.get("pipeline", {}).get("output_dir")
-    if isinstance(out_dir, str) and out_dir and not Path(out_dir).is_absolute():
-        data = merge(data, {"pipeline": {"output_dir": str(base / out_dir)}})
     if output_dir:  # the command line's, relative to the current folder
         data = merge(data, {"pipeline": {"output_dir": str(Path(output_dir).resolve())}})
     if problems_out is not None:

@@ -126,6 +126,12 @@ def test_copies_are_recognised_by_path_filename_and_exposure_identity(tmp_path, 
             _with_cards(sci, **identity)
             _with_cards(other, **identity)
             _with_cards(genuine, **{**identity, "EXPSTART": 60003.0})
+    if how == "symlink":  # the same file listed twice is one input: no copy to calibrate by
+        records = scan_inputs([sci, other], [genuine])
+        assert sorted(r.name for r in records) == ["a_calints.fits", "z_calints.fits"]
+        _, (group,) = make_groups(records)
+        assert [c.name for c in group.calibrators] == ["z_calints.fits"]
+        return
     records = scan_inputs([sci], [other, genuine])
     _, (group,) = make_groups(records)
     assert [c.name for c in group.calibrators] == ["z_calints.fits"]

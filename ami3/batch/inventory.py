@@ -29,6 +29,7 @@ from pathlib import Path
 from astropy.io import fits
 
 from ami3.datamodels.calints import exposure_mjd, exposure_pointing, mode_problem, peak_counts
+from ami3.stpipe.outputs import file_key
 
 log = logging.getLogger(__name__)
 
@@ -184,15 +185,43 @@ def read_record(path: Path, listed_role: str, calibrator_targets: Iterable[str] 
         ngroups=_int_card(header, "NGROUPS"), peak=float("nan") if error else peak_counts(path))
 
 
+def distinct_inputs(science: Iterable[Path], calibrators: Iterable[Path]
+                    ) -> tuple[dict[Path, str], list[str]]:
+    """({path: listed role} with each file once, warnings about the files listed twice).
+
+    Two paths are one file when they name the same file (a symlink, a hard link, the same
+    file through another folder); the first path listed is kept, and a file listed as a
+    calibrator is a calibrator.
+    """
+    roles: dict[Path, str] = {}
+    first: dict[tuple, Path] = {}
+    notes = []
+    for role, paths in (("science", science), ("calibrator", calibrators)):
+        for p in map(Path, paths):
+            key = file_key(p)
+            if key not in first:
+                first[key] = p
+                roles[p] = role
+                continue
+            kept = first[key]
+            if p != kept:
+                notes.append(f"{p}: the same file as {kept}; processed once")
+            if role == "calibrator":
+                roles[kept] = role
+    return roles, notes
+
+
 def scan_inputs(science: Iterable[Path], calibrators: Iterable[Path],
                 calibrator_targets: Iterable[str] = (), roles: str = "header"
                 ) -> list[InputRecord]:
-    """Records of every input (a file listed twice is taken once; a listed calibrator wins).
+    """Records of every input (a file listed twice, by any path, is taken once: see
+    :func:`distinct_inputs`; a listed calibrator wins).
 
     Order: the files sorted by name, so plans and reports do not depend on glob order.
     """
-    listed: dict[Path, str] = {Path(p): "science" for p in science}
-    listed.update({Path(p): "calibrator" for p in calibrators})
+    listed, notes = distinct_inputs(science, calibrators)
+    for note in notes:
+        log.warning("%s", note)
     targets = list(calibrator_targets)
     order = sorted(listed, key=lambda p: (p.name, str(p)))
     records = [read_record(p, listed[p], targets, roles) for p in order]

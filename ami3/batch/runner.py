@@ -1,5 +1,9 @@
 """``run_batch``: plan, lock the output folder, run exposures then groups, write the report.
 
+Before anything is written the run's outputs are checked (:func:`check_outputs`): every
+step writes into the output folder or a folder below it (the lock covers those), no
+product lands on an input, and no two products on one file; else ConfigError.
+
 Phase 1 runs one task per exposure that is not up to date; phase 2 one task per science
 group, once the exposures it needs are there. A failing input is reported and the rest
 go on; ``BatchResult.failed`` is non-empty when anything failed (``ami3 run`` exits 1).
@@ -24,7 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from ami3.batch.engines import EngineSpec, open_engine, prestart
-from ami3.batch.lock import RunLock, remove_stale_temporaries
+from ami3.batch.inventory import distinct_inputs
+from ami3.batch.lock import LOCK_NAME, RunLock, remove_stale_temporaries
 from ami3.batch.plan import (
     BatchPlan,
     PlannedGroup,
@@ -32,6 +37,8 @@ from ami3.batch.plan import (
     key_steps,
     make_plan,
     plan_inputs,
+    planned_outputs,
+    step_folders,
 )
 from ami3.batch.report import ReportItem, write_run_report
 from ami3.batch.tasks import (
@@ -41,9 +48,11 @@ from ami3.batch.tasks import (
     WorkerContext,
     load_adapter,
 )
-from ami3.errors import Interrupted
+from ami3.errors import ConfigError, Interrupted
 from ami3.runconfig import EXECUTION_SPEC
 from ami3.stpipe.config import merge, raise_problems, validate_params
+from ami3.stpipe.outputs import output_clashes, refuse_clashes
+from ami3.stpipe.step import make_folder
 
 log = logging.getLogger(__name__)
 
@@ -167,6 +176,20 @@ class _Tally:
         if self.groups_done >= 0:
             done += f" and {self.groups_done} of {self.groups} science groups"
         return Interrupted(signum, f"interrupted after {done}; rerun to resume")
+def check_outputs(cfg, pipeline, adapter, out: Path) -> None:
+    """ConfigError, before anything is written, when a step would write outside the
+    output folder ``out`` (the folder the run locks), or a product of the run would land
+    on an input (the configuration file included) or on another product."""
+    folders = step_folders(pipeline, adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS)
+    outside = [f"steps.{a}.output_dir: {f} is outside the run's output folder {out}; in a "
+               "batch run every step writes there or in a folder below it (which the run "
+               "locks)" for a, f in folders.items() if not f.is_relative_to(out)]
+    if outside:
+        raise ConfigError(outside[0])
+    planned = planned_outputs(cfg, pipeline, adapter)
+    planned += [(out / REPORT_NAME, "the run report"), (out / LOCK_NAME, "the run lock")]
+    inputs = list(distinct_inputs(cfg.science, cfg.calibrators)[0])
+    refuse_clashes(output_clashes(planned, inputs + ([cfg.source] if cfg.source else [])))
 
 
 def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
@@ -181,14 +204,17 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
     allow = options.allow_uncalibrated
     if allow is None:
         allow = execution_values(cfg.execution)["allow_uncalibrated"]
+    out = Path(config["output_dir"])
+    check_outputs(cfg, pipeline, adapter, out)
     inputs = plan_inputs(cfg)  # roles decided (or refused) before anything is written
     if options.dry_run:
         plan = make_plan(cfg, pipeline, adapter, force=options.force, inputs=inputs)
         return BatchResult(plan, engine=spec.label, allow_uncalibrated=allow)
-    out = Path(config["output_dir"])
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     with RunLock(out):
-        remove_stale_temporaries(out)
+        folders = step_folders(pipeline, adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS)
+        for folder in sorted({out, *folders.values()}):
+            remove_stale_temporaries(folder)
         ctx = WorkerContext(options.adapter, config, spec.threads)
         tally = _Tally()
         try:
@@ -200,7 +226,8 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
                 result = BatchResult(plan=plan, engine=spec.label, allow_uncalibrated=allow)
                 result.items = _run_phases(plan, pipeline, engine, options, tally)
         except KeyboardInterrupt as exc:  # the engine has stopped its workers
-            remove_stale_temporaries(out, quiet=True)
+            for folder in sorted({out, *folders.values()}):
+                remove_stale_temporaries(folder, quiet=True)
             raise tally.interrupted(exc) from None
         result.seconds = time.perf_counter() - t0
         result.report_path = write_run_report(plan.output_dir, REPORT_NAME, result, cfg)
