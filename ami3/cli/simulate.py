@@ -7,6 +7,12 @@ import textwrap
 
 from ami3.cli import add_verbose
 from ami3.errors import ConfigError
+from ami3.simulate.params import (
+    NIRISS_INTRAPIXEL_EDGE,
+    NIRISS_IPC_DIAGONAL,
+    NIRISS_IPC_EDGE,
+    NIRISS_MIGRATION_STRENGTH,
+)
 
 #: flag -> SimParams field
 _FLAGS = {
@@ -14,8 +20,31 @@ _FLAGS = {
     "sep": "sep_mas", "pa": "pa_deg", "dmag": "dmag", "size": "size_mas", "roll": "roll_deg",
     "offset": "offset_px", "jitter": "jitter_px", "piston_rms": "piston_rms_nm",
     "visit_seed": "visit_seed", "bad_pixels": "bad_pixels", "hot_pixels": "hot_pixels",
-    "cosmic_rays": "cosmic_rays", "seed": "seed",
+    "cosmic_rays": "cosmic_rays", "seed": "seed", "ngroups": "ngroups",
+    "flat_error": "flat_error", "flat_seed": "flat_seed", "pointing": "pointing_arcsec",
+    "charge_migration": "charge_migration", "migration_strength": "migration_strength",
+    "ipc": "ipc", "ipc_edge": "ipc_edge", "ipc_diagonal": "ipc_diagonal",
+    "intrapixel": "intrapixel", "intrapixel_edge": "intrapixel_edge",
 }
+
+#: (flag, metavar or None for a switch, help) of the detector-physics options
+_PHYSICS_FLAGS = (
+    ("--charge-migration", None, "brighter-fatter charge migration up the ramp over NGROUPS"),
+    ("--migration-strength", "S",
+     f"fraction of new charge deflected at 30000 e- (default {NIRISS_MIGRATION_STRENGTH:g})"),
+    ("--ipc", None, "3 x 3 inter-pixel capacitance"),
+    ("--ipc-edge", "F", f"IPC to each edge neighbour (default {NIRISS_IPC_EDGE:g})"),
+    ("--ipc-diagonal", "F", f"IPC to each corner (default {NIRISS_IPC_DIAGONAL:g})"),
+    ("--intrapixel", None, "separable intra-pixel sensitivity"),
+    ("--intrapixel-edge", "F",
+     f"response loss at the pixel edges, relative to the centre (default "
+     f"{NIRISS_INTRAPIXEL_EDGE:g})"),
+)
+
+#: --detector-physics switches these on (each at its default strength unless given).
+_PHYSICS = ("charge_migration", "ipc", "intrapixel")
+#: --detector-physics flat-field error rms unless --flat-error is given.
+PHYSICS_FLAT_ERROR = 0.005
 
 _EPILOG = """\
 units: SCI/ERR in DN/s = electrons / GAIN / (NGROUPS * TFRAME) (GAIN, EFFINTTM, XPOSURE
@@ -73,6 +102,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hot-pixels", type=int, metavar="N", help="unflagged hot pixels")
     p.add_argument("--cosmic-rays", type=int, metavar="N", help="cosmic-ray hits flagged JUMP_DET")
     p.add_argument("--seed", type=int, metavar="N", help="exposure seed (default 0)")
+    p.add_argument("--ngroups", type=int, metavar="N", help="groups per integration (default 5)")
+    d = p.add_argument_group(
+        "detector physics", "each off unless switched on; strengths default to NIRISS-like "
+        "values (see ami3.simulate.SimParams)")
+    d.add_argument("--detector-physics", action="store_true",
+                   help="switch on charge migration, IPC and intra-pixel response, and a "
+                   f"{PHYSICS_FLAT_ERROR:g} rms flat-field error unless --flat-error is given")
+    for flag, metavar, text in _PHYSICS_FLAGS:
+        if metavar is None:
+            d.add_argument(flag, action="store_const", const=True, help=text)
+        else:
+            d.add_argument(flag, type=float, metavar=metavar, help=text)
+    d.add_argument("--flat-error", type=float, metavar="RMS",
+                   help="rms of the per-pixel flat-field error map (default 0)")
+    d.add_argument("--flat-seed", type=int, metavar="N",
+                   help="seed of the flat-field map, fixed on the detector (default: visit seed)")
+    d.add_argument("--pointing", type=float, nargs=2, metavar=("X", "Y"),
+                   help="pointing offset XOFFSET YOFFSET, arcsec: moves the star across the "
+                   "detector (default 0 0)")
     add_verbose(p)
 
 
@@ -81,6 +129,9 @@ def _params_from_flags(args: argparse.Namespace):
 
     values = {field: getattr(args, flag) for flag, field in _FLAGS.items()
               if getattr(args, flag) is not None}
+    if args.detector_physics:
+        values.update({name: True for name in _PHYSICS})
+        values.setdefault("flat_error", PHYSICS_FLAT_ERROR)
     return SimParams.from_mapping(values, source="ami3 simulate")
 
 
@@ -88,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
     from ami3.simulate import read_truth, run_config, simulate_exposure
 
     used = [f"--{flag.replace('_', '-')}" for flag in _FLAGS if getattr(args, flag) is not None]
+    used += ["--detector-physics"] if args.detector_physics else []
     if args.configs:
         if args.out or used:
             extra = (["--out"] if args.out else []) + used

@@ -78,15 +78,31 @@ def build_headers(params: "SimParams", truth: "SimTruth") -> tuple[fits.Header, 
         ("AMI3VER", __version__, "ami3 version"),
         ("SIMSEED", p.seed, "exposure random seed"),
         ("VISSEED", p.effective_visit_seed, "visit random seed"),
-    ]:
+        ("XOFFSET", p.pointing_arcsec[0], "[arcsec] pointing offset, detector x"),
+        ("YOFFSET", p.pointing_arcsec[1], "[arcsec] pointing offset, detector y"),
+    ] + _physics_cards(p):
         ph[key] = (val, com)
     return ph, _sci_header(p, truth)
+
+
+def _physics_cards(p: "SimParams") -> list[tuple[str, object, str]]:
+    """The simulated detector physics, 0 where switched off (the TRUTH table has them too)."""
+    return [
+        ("SIMCMIG", p.migration_strength if p.charge_migration else 0.0,
+         "charge migration strength at 30000 e-, 0 = off"),
+        ("SIMIPCE", p.ipc_edge if p.ipc else 0.0, "IPC to each edge neighbour, 0 = off"),
+        ("SIMIPCD", p.ipc_diagonal if p.ipc else 0.0, "IPC to each corner, 0 = off"),
+        ("SIMIPIX", p.intrapixel_edge if p.intrapixel else 0.0,
+         "intra-pixel response loss at the edges"),
+        ("SIMFLAT", p.flat_error, "flat-field error rms, 0 = off"),
+        ("SIMFSEED", p.effective_flat_seed, "flat-field map seed"),
+    ]
 
 
 def _sci_header(p: "SimParams", truth: "SimTruth") -> fits.Header:
     cd = cd_matrix(truth.pa_aper, p.pixel_scale_mas)
     # CRVAL is the sky position of the nominal pixel: the star minus its offset.
-    dra_cos, ddec = cd @ np.asarray(p.offset_px, float)
+    dra_cos, ddec = cd @ np.asarray(p.star_offset_px, float)
     crval1 = p.target_ra - dra_cos / np.cos(np.deg2rad(p.target_dec))
     crval2 = p.target_dec - ddec
     h = fits.Header()

@@ -1,7 +1,25 @@
-"""Detector effects: flat-field error, Poisson and read noise, defects, DQ flags.
+"""Detector effects: flat-field error, charge migration, inter-pixel capacitance, Poisson
+and read noise, defects, DQ flags.
 
 Every random draw has its own stream, ``numpy.random.default_rng([seed, stream])``, so
 e.g. adding cosmic rays never changes the photon noise of the same seed.
+
+Charge migration (the brighter-fatter effect) is followed up the ramp: the integration's
+expected charge arrives in ``ngroups`` equal steps; at each step a pixel holding charge Q
+(its charge before the step plus half the step's own arrival, i.e. at the step's middle)
+sends the fraction ``min(strength * Q / q_ref, MIGRATION_CAP)`` of its new charge to its 4
+edge neighbours in equal parts (only to neighbours inside the array, so the total is
+conserved). The integration's value is the slope of the ramp between its first and last
+group reads, times NGROUPS (the simulator's electrons-per-integration convention:
+SCI = electrons / GAIN / (NGROUPS * TFRAME)). To first order in the strength the ramp is
+a quadratic in time, and for a quadratic every weighting symmetric about the ramp's middle
+(the jwst ramp fit's ordinary and "optimal" weights, uniform at low signal, ends-heavy
+at high signal) gives this same slope, so the value matches the jwst ramp fit of a
+noiseless ramp to that order. With one group there is no slope: the value is the single
+read (its migration uses the half-step charge).
+
+Inter-pixel capacitance couples the read voltages of neighbours: the (noisy) collected
+charge is convolved with a 3 x 3 kernel summing to 1 (zero outside the array).
 """
 
 from __future__ import annotations
@@ -11,9 +29,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ami3.instrument import DQ
+from ami3.instrument.detector import CHARGE_MIGRATION_LIMIT_E
 
-__all__ = ["Defects", "STREAMS", "apply_defects", "draw_defects", "flat_pattern", "noisy_electrons",
-           "jitter_offsets"]
+__all__ = ["Defects", "MIGRATION_CAP", "STREAMS", "apply_defects", "apply_ipc", "draw_defects",
+           "flat_pattern", "ipc_kernel", "jitter_offsets", "migrate_charge", "noisy_electrons"]
+
+#: Largest fraction of a pixel's new charge that charge migration may deflect.
+MIGRATION_CAP = 0.5
 
 #: Random-stream numbers (second entry of the seed sequence) per purpose.
 STREAMS = {"drift": 1, "jitter": 2, "photon": 3, "read": 4, "bad": 5, "hot": 6, "cosmic": 7,
@@ -93,12 +115,78 @@ def draw_defects(
     )
 
 
-def noisy_electrons(expected_e: np.ndarray, read_noise_e: float, seed: int) -> np.ndarray:
-    """Poisson draw of ``expected_e`` (nints, ny, nx) e- plus Gaussian read noise."""
+def noisy_electrons(expected_e: np.ndarray, read_noise_e: float, seed: int,
+                    ipc: np.ndarray | None = None) -> np.ndarray:
+    """Poisson draw of ``expected_e`` (nints, ny, nx) e-, then the 3 x 3 ``ipc`` kernel
+    (None: none), then Gaussian read noise."""
     photon = np.random.default_rng([int(seed), STREAMS["photon"]])
     read = np.random.default_rng([int(seed), STREAMS["read"]])
     counts = photon.poisson(np.maximum(expected_e, 0.0)).astype(float)
+    if ipc is not None:
+        counts = apply_ipc(counts, ipc)
     return counts + read_noise_e * read.standard_normal(expected_e.shape)
+
+
+def ipc_kernel(edge: float, diagonal: float) -> np.ndarray:
+    """Inter-pixel capacitance kernel (3, 3): ``edge`` to each of the 4 edge neighbours,
+    ``diagonal`` to each corner, the rest (1 - 4 edge - 4 diagonal) stays; sums to 1."""
+    k = np.full((3, 3), float(diagonal))
+    k[0, 1] = k[1, 0] = k[1, 2] = k[2, 1] = float(edge)
+    k[1, 1] = 1.0 - 4.0 * (float(edge) + float(diagonal))
+    return k
+
+
+def apply_ipc(charge: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """Convolve ``charge`` (..., ny, nx) with the (3, 3) ``kernel`` (zero outside the array)."""
+    c = np.asarray(charge, float)
+    pad = np.pad(c, [(0, 0)] * (c.ndim - 2) + [(1, 1), (1, 1)])
+    ny, nx = c.shape[-2:]
+    out = np.zeros_like(c)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            # charge at (y - dy, x - dx) couples into (y, x) with weight kernel[1 + dy, 1 + dx]
+            out += kernel[1 + dy, 1 + dx] * pad[..., 1 - dy:1 - dy + ny, 1 - dx:1 - dx + nx]
+    return out
+
+
+def migrate_charge(
+    expected_e: np.ndarray, ngroups: int, strength: float, *,
+    q_ref: float = CHARGE_MIGRATION_LIMIT_E, cap: float = MIGRATION_CAP,
+) -> np.ndarray:
+    """Electrons per integration (..., ny, nx) after charge migration up the ramp.
+
+    ``expected_e`` (..., ny, nx): the integration's charge without migration (it arrives
+    in ``ngroups`` equal steps). A pixel holding Q deflects ``min(strength * Q / q_ref,
+    cap)`` of each step's new charge to its edge neighbours (model in the module
+    docstring); the result is (last read - first read) / (ngroups - 1) * ngroups, or the
+    single read when ``ngroups == 1``. ``strength`` 0 returns the input unchanged.
+    """
+    lam = np.asarray(expected_e, float)
+    if strength <= 0:
+        return lam
+    step = lam / ngroups
+    ny, nx = lam.shape[-2:]
+    # number of in-array edge neighbours of every pixel (4 inside, 3 on edges, 2 in corners)
+    nb = np.full((ny, nx), 4.0)
+    nb[0, :] -= 1
+    nb[-1, :] -= 1
+    nb[:, 0] -= 1
+    nb[:, -1] -= 1
+    q = np.zeros_like(lam)
+    first = None
+    for _ in range(ngroups):
+        frac = np.minimum(strength * (q + 0.5 * step) / q_ref, cap)
+        share = frac * step / nb
+        q = q + step * (1.0 - frac)
+        q[..., 1:, :] += share[..., :-1, :]
+        q[..., :-1, :] += share[..., 1:, :]
+        q[..., :, 1:] += share[..., :, :-1]
+        q[..., :, :-1] += share[..., :, 1:]
+        if first is None:
+            first = q.copy()
+    if ngroups == 1:
+        return q
+    return (q - first) * (ngroups / (ngroups - 1.0))
 
 
 def apply_defects(

@@ -12,9 +12,12 @@ from ami3.instrument.detector import CHARGE_MIGRATION_LIMIT_E
 from ami3.simulate import calints_writer
 from ami3.simulate.detector import (
     apply_defects,
+    apply_ipc,
     draw_defects,
     flat_pattern,
+    ipc_kernel,
     jitter_offsets,
+    migrate_charge,
     noisy_electrons,
 )
 from ami3.simulate.optics import (
@@ -74,7 +77,7 @@ def scene_light(
     def spectrum_at(x: float, y: float):
         grid = oversampled_psf(pupil, wl, w, (x, y), pixel_scale=params.pixel_scale_mas,
                                oversample=params.oversample, shape=SUB80_SHAPE, margin=margin)
-        return grid, pixel_spectrum(grid)
+        return grid, pixel_spectrum(grid, params.intrapixel_edge if params.intrapixel else 0.0)
 
     grid, unit = spectrum_at(x0, y0)
     coef = np.full(unit.shape, sources[0].flux_fraction, complex)
@@ -119,7 +122,8 @@ def simulate_exposure(params: SimParams) -> SimResult:
     """
     pupil = _pupil(params)
     cx, cy = default_centre(SUB80_SHAPE)
-    star = (cx + params.offset_px[0], cy + params.offset_px[1])
+    dx, dy = params.star_offset_px
+    star = (cx + dx, cy + dy)
     sources = place_sources(star, params.all_companions, params.roll_deg, params.v3i_yang_deg,
                             params.pixel_scale_mas)
     jitter = jitter_offsets(params.nints, params.jitter_px, params.seed)
@@ -142,7 +146,12 @@ def simulate_exposure(params: SimParams) -> SimResult:
 
 
 def _detect(light_e: np.ndarray, params: SimParams, defects) -> tuple[np.ndarray, ...]:
-    """Electrons of the scene -> (sci, err float32 DN/s, dq uint32)."""
+    """Electrons of the scene -> (sci, err float32 DN/s, dq uint32).
+
+    Order: expected charge (scene, background, hot pixels) times the flat-field map ->
+    charge migration up the ramp -> Poisson -> inter-pixel capacitance -> read noise ->
+    cosmic rays and DQ.
+    """
     rows = SUB80_REFERENCE_ROWS
     lam = light_e + params.background_e
     lam[:, :rows, :] = 0.0
@@ -151,11 +160,16 @@ def _detect(light_e: np.ndarray, params: SimParams, defects) -> tuple[np.ndarray
     if lam.max(initial=0.0) > CHARGE_MIGRATION_LIMIT_E:
         log.warning("brightest pixel %.0f e- per integration exceeds %.0f e- (charge migration)",
                     lam.max(), CHARGE_MIGRATION_LIMIT_E)
+    if params.flat_error > 0:
+        lam = lam * flat_pattern(lam.shape[1:], params.flat_error, params.effective_flat_seed)
+    if params.charge_migration:
+        lam = migrate_charge(lam, params.ngroups, params.migration_strength)
+        lam[:, :rows, :] = 0.0
+    ipc = ipc_kernel(params.ipc_edge, params.ipc_diagonal) if params.ipc else None
     if params.noiseless:
-        e = lam
+        e = lam if ipc is None else apply_ipc(lam, ipc)
     else:
-        flat = flat_pattern(lam.shape[1:], params.flat_error, params.effective_visit_seed)
-        e = noisy_electrons(lam * flat, params.read_noise_e, params.seed)
+        e = noisy_electrons(lam, params.read_noise_e, params.seed, ipc)
     e, dq = apply_defects(e, defects, reference_rows=rows)
     var = (lam if params.noiseless else np.maximum(e, 0.0)) + params.read_noise_e**2
     conv = params.gain * params.integration_time

@@ -19,6 +19,11 @@ Conventions
   spectrum by the pixel-box transfer sinc(f) sinc(f)), sub-pixel shifts (phase ramps) and
   extended-source convolutions are done exactly in the Fourier domain, then the result is
   sampled at the pixel centres (spectrum folding, which keeps the detector's aliasing).
+- Intra-pixel sensitivity: the pixel's response across its area is the separable profile
+  ``r(u) r(v)``, ``r(u) = (1 - a (2u)^2) / (1 - a/3)`` for u, v in [-1/2, 1/2] pixel from
+  its centre (1 - a at the edges relative to the centre; mean 1, so a uniform source gives
+  the same counts). The pixel transfer sinc(f) becomes the exact transform of r times the
+  box (:func:`pixel_transfer`); ``a = 0`` is the plain box.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ from ami3.simulate.pupil import Pupil, make_pupil
 
 __all__ = [
     "MAS_TO_RAD", "OversampledImage", "field", "oversampled_psf", "pixelate", "psf",
-    "pixel_spectrum", "default_centre", "shift_ramp",
+    "pixel_spectrum", "pixel_transfer", "default_centre", "shift_ramp",
 ]
 
 MAS_TO_RAD = np.pi / (180.0 * 3600.0 * 1000.0)
@@ -137,13 +142,31 @@ def oversampled_psf(
     return OversampledImage(out, tuple(shape), oversample, margin)
 
 
-def pixel_spectrum(image: OversampledImage) -> np.ndarray:
-    """FFT of the oversampled image times the pixel-box transfer; Nyquist bins zeroed."""
+def pixel_transfer(f: np.ndarray, edge_loss: float = 0.0) -> np.ndarray:
+    """Transfer function of one pixel axis at ``f`` cycles per pixel: the transform of
+    ``r(u) = (1 - a (2u)^2) / (1 - a/3)`` on [-1/2, 1/2] with ``a = edge_loss``."""
+    f = np.asarray(f, float)
+    if edge_loss == 0:
+        return np.sinc(f)
+    w = 2.0 * np.pi * f
+    small = np.abs(w) < 0.1
+    ws = np.where(small, 1.0, w)
+    half = 0.5 * ws
+    # int_{-1/2}^{1/2} u^2 cos(w u) du, and its Taylor series near w = 0
+    second = 2.0 * (0.25 * np.sin(half) / ws + np.cos(half) / ws**2 - 2.0 * np.sin(half) / ws**3)
+    second = np.where(small, 1.0 / 12.0 - w**2 / 160.0 + w**4 / 10752.0, second)
+    return (np.sinc(f) - 4.0 * edge_loss * second) / (1.0 - edge_loss / 3.0)
+
+
+def pixel_spectrum(image: OversampledImage, intrapixel_edge: float = 0.0) -> np.ndarray:
+    """FFT of the oversampled image times the pixel transfer (:func:`pixel_transfer`, with
+    intra-pixel edge loss ``intrapixel_edge``; 0 = uniform pixel); Nyquist bins zeroed."""
     spec = np.fft.fft2(image.data)
     ny, nx = spec.shape
     fy = np.fft.fftfreq(ny)
     fx = np.fft.fftfreq(nx)
-    spec *= np.outer(np.sinc(fy * image.oversample), np.sinc(fx * image.oversample))
+    spec *= np.outer(pixel_transfer(fy * image.oversample, intrapixel_edge),
+                     pixel_transfer(fx * image.oversample, intrapixel_edge))
     if ny % 2 == 0:
         spec[ny // 2, :] = 0.0
     if nx % 2 == 0:

@@ -17,7 +17,14 @@ from ami3.instrument import (
 )
 from ami3.simulate.scene import SCENE_KINDS
 
-__all__ = ["SimParams"]
+__all__ = ["SimParams", "NIRISS_IPC_EDGE", "NIRISS_IPC_DIAGONAL", "NIRISS_INTRAPIXEL_EDGE",
+           "NIRISS_MIGRATION_STRENGTH"]
+
+#: Detector-physics defaults, near measured NIRISS values (sources in the SimParams docs).
+NIRISS_MIGRATION_STRENGTH = 0.02
+NIRISS_IPC_EDGE = 0.006
+NIRISS_IPC_DIAGONAL = 0.0006
+NIRISS_INTRAPIXEL_EDGE = 0.03
 
 
 @dataclass(frozen=True)
@@ -49,7 +56,8 @@ class SimParams:
         ``read_noise_e`` (e- per pixel per integration), ``background_e`` (e- per pixel per
         integration), ``flat_error`` (rms of a static multiplicative pixel pattern),
         ``gain`` (e-/DN), ``ngroups`` and ``tframe`` (s): SCI = electrons / gain /
-        (ngroups * tframe), in DN/s. ``noiseless``: no Poisson, read noise or flat error.
+        (ngroups * tframe), in DN/s. ``noiseless``: no Poisson or read noise (the flat
+        error and the detector physics below, being deterministic, still apply).
     Defects
         ``bad_pixels`` (NaN in SCI, DO_NOT_USE), ``cosmic_rays`` (``cosmic_ray_e`` x
         U(0.5, 1.5) e- added in one integration, flagged JUMP_DET), and, unflagged,
@@ -61,6 +69,27 @@ class SimParams:
         ``pupil_samples`` (tile points per hole), ``mask_rotation_deg``,
         ``flat_to_flat_m``, ``distortion`` (commissioning affine map of the holes),
         ``pixel_scale_mas`` (x, y).
+    Detector physics (each off by default, so a plain simulation is the ideal detector;
+    switched on, the strengths default to NIRISS-like values)
+        ``charge_migration`` with ``migration_strength``: the brighter-fatter effect up the
+        ramp over ``ngroups`` (model in :mod:`ami3.simulate.detector`): a pixel holding Q
+        e- deflects ``migration_strength * Q / 30000 e-`` (at most 0.5) of its new charge
+        to its 4 edge neighbours. The default 0.02 makes the brightest pixel of an F480M
+        point source peaking at 30,000 e- lose 0.8 % of its charge with 5 groups (0.7 %
+        with 13; F380M 1.0 %), the seed paper's "below 1 % at a 30,000 e- peak"; at
+        AB Dor's 62,000 e- (13 groups) it loses 1.4 %. ``ipc`` with
+        ``ipc_edge`` (to each edge neighbour, default 0.6 %) and ``ipc_diagonal`` (to each
+        corner, default 0.06 %): a 3 x 3 kernel summing to 1, on the collected charge
+        (so it correlates the photon noise). ``intrapixel`` with ``intrapixel_edge``
+        (default 3 %): separable response ``1 - a (2u)^2`` across the pixel, normalised
+        to mean 1 (see :mod:`ami3.simulate.optics`). ``flat_seed`` (None: the visit seed)
+        seeds the ``flat_error`` map, which is fixed on the detector: give all exposures
+        one ``flat_seed`` and move the star across the map with ``pointing_arcsec``.
+    Pointing offset
+        ``pointing_arcsec`` (x, y): the telescope offset written as XOFFSET/YOFFSET; the
+        star moves by ``pointing_arcsec * 1000 / pixel_scale_mas`` pixels along the
+        detector x (column) and y (row) axes (on top of ``offset_px``), over the fixed
+        flat-field map.
     Header
         target_name, target_ra, target_dec (deg), is_psf, date_obs, time_obs, program,
         observation, visit, pi_name.
@@ -106,6 +135,15 @@ class SimParams:
     flat_to_flat_m: float = 0.82
     distortion: bool = False
     pixel_scale_mas: tuple[float, float] = field(default=PIXEL_SCALE_MAS)
+    charge_migration: bool = False
+    migration_strength: float = NIRISS_MIGRATION_STRENGTH
+    ipc: bool = False
+    ipc_edge: float = NIRISS_IPC_EDGE
+    ipc_diagonal: float = NIRISS_IPC_DIAGONAL
+    intrapixel: bool = False
+    intrapixel_edge: float = NIRISS_INTRAPIXEL_EDGE
+    flat_seed: int | None = None
+    pointing_arcsec: tuple[float, float] = (0.0, 0.0)
     target_name: str = "SIM-TARGET"
     target_ra: float = 82.18735
     target_dec: float = -65.44798
@@ -122,6 +160,7 @@ class SimParams:
         object.__setattr__(self, "scene", str(self.scene).strip().lower())
         object.__setattr__(self, "offset_px", tuple(float(v) for v in self.offset_px))
         object.__setattr__(self, "pixel_scale_mas", tuple(float(v) for v in self.pixel_scale_mas))
+        object.__setattr__(self, "pointing_arcsec", tuple(float(v) for v in self.pointing_arcsec))
         object.__setattr__(self, "companions",
                            tuple(tuple(float(v) for v in c) for c in self.companions))
         problems = _problems(self)
@@ -137,6 +176,21 @@ class SimParams:
     @property
     def effective_visit_seed(self) -> int:
         return self.seed if self.visit_seed is None else int(self.visit_seed)
+
+    @property
+    def effective_flat_seed(self) -> int:
+        return self.effective_visit_seed if self.flat_seed is None else int(self.flat_seed)
+
+    @property
+    def pointing_px(self) -> tuple[float, float]:
+        """The pointing offset in detector pixels (dx, dy)."""
+        return (self.pointing_arcsec[0] * 1000.0 / self.pixel_scale_mas[0],
+                self.pointing_arcsec[1] * 1000.0 / self.pixel_scale_mas[1])
+
+    @property
+    def star_offset_px(self) -> tuple[float, float]:
+        """The primary's offset from the nominal pixel: ``offset_px`` plus the pointing."""
+        return (self.offset_px[0] + self.pointing_px[0], self.offset_px[1] + self.pointing_px[1])
 
     @property
     def effective_drift_nm(self) -> float:
@@ -202,6 +256,13 @@ def _problems(p: SimParams) -> list[str]:
          "offset_px must be (dx, dy) within 20 px"),
         (len(p.pixel_scale_mas) == 2 and min(p.pixel_scale_mas) > 0,
          "pixel_scale_mas must be (x, y) > 0"),
+        (len(p.pointing_arcsec) == 2 and len(p.offset_px) == 2
+         and max(map(abs, p.star_offset_px)) <= 20,
+         "pointing_arcsec must be (x, y), the star (offset_px plus pointing) within 20 px"),
+        (0 <= p.migration_strength <= 1, "migration_strength must be in [0, 1]"),
+        (min(p.ipc_edge, p.ipc_diagonal) >= 0 and 4 * (p.ipc_edge + p.ipc_diagonal) < 1,
+         "ipc_edge, ipc_diagonal must be >= 0 with 4 (edge + diagonal) < 1"),
+        (0 <= p.intrapixel_edge < 1, "intrapixel_edge must be in [0, 1)"),
         (all(len(c) == 3 for c in p.companions),
          "companions must be (sep_mas, pa_deg, dmag) triples"),
     ]
