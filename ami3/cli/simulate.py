@@ -161,4 +161,11 @@ def _describe(truth) -> str:
     for s in truth.sources[1:]:
         text += f", companion {s.sep_mas:g} mas PA {s.pa_deg:g} dmag {s.dmag:g}"
     text += f", roll {p.roll_deg:g}, seed {p.seed}, visit seed {p.effective_visit_seed}"
+    physics = [name for name, on in (("charge migration", p.charge_migration), ("IPC", p.ipc),
+                                     ("intra-pixel", p.intrapixel),
+                                     (f"flat {p.flat_error:g}", p.flat_error > 0)) if on]
+    if physics:
+        text += ", " + ", ".join(physics)
+    if any(p.pointing_arcsec):
+        text += f', pointing ({p.pointing_arcsec[0]:g}", {p.pointing_arcsec[1]:g}")'
     return text

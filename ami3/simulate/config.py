@@ -9,6 +9,9 @@ Format::
     photons = 1e7
     visit_seed = 7          # shared static wavefront and flat error
     piston_rms_nm = 20.0
+    charge_migration = true # detector physics (also ipc, intrapixel), off unless set
+    flat_error = 0.005      # flat-field error map, fixed on the detector:
+    flat_seed = 3           # one map for every exposure, whatever its seeds
 
     [[exposure]]            # one table per output file
     out = "target_calints.fits"   # required; relative paths are relative to this file
@@ -23,6 +26,7 @@ Format::
     scene = "point"
     is_psf = true
     target_name = "HD 37093"
+    pointing_arcsec = [-0.915, 0.924]   # XOFFSET/YOFFSET: the star on other pixels
 
 Keys are the :class:`ami3.simulate.SimParams` field names (tuples as TOML arrays, e.g.
 ``companions = [[300.0, 120.0, 5.0]]``). An exposure's value overrides ``[defaults]``.

@@ -172,10 +172,12 @@ def migrate_charge(
     nb[-1, :] -= 1
     nb[:, 0] -= 1
     nb[:, -1] -= 1
+    room = np.where(nb > 0, 1.0, 0.0)  # a lone pixel has nowhere to send charge
+    nb = np.maximum(nb, 1.0)
     q = np.zeros_like(lam)
     first = None
     for _ in range(ngroups):
-        frac = np.minimum(strength * (q + 0.5 * step) / q_ref, cap)
+        frac = np.minimum(strength * (q + 0.5 * step) / q_ref, cap) * room
         share = frac * step / nb
         q = q + step * (1.0 - frac)
         q[..., 1:, :] += share[..., :-1, :]
