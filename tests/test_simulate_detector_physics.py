@@ -238,11 +238,31 @@ def test_flat_map_does_not_move_with_the_pointing():
         assert np.allclose(on.sci[0][lit] / off.sci[0][lit], flat[lit], rtol=1e-5)
 
 
+def test_recentred_cube_keeps_the_star_and_slides_the_flat_map():
+    p = SimParams(noiseless=True, read_noise_e=0.0, flat_error=0.01, flat_seed=4, **FAST)
+    pointing = (-0.915, 0.924)
+    d = np.array(pointing) * 1000.0 / np.array(PIXEL_SCALE_MAS)
+    whole = np.round(d).astype(int)
+    res = simulate_exposure(p.replace(pointing_arcsec=pointing, recentre=True))
+    assert np.allclose(res.truth.star_xy, 40.0 + d - whole, atol=1e-12)
+    off = simulate_exposure(p.replace(pointing_arcsec=pointing, recentre=True, flat_error=0.0))
+    # the detector's map, drawn independently: the subarray's pixels, then a wider frame
+    m = 24
+    core = 1 + 0.01 * np.random.default_rng([4, 103]).standard_normal((80, 80))
+    big = 1 + 0.01 * np.random.default_rng([4, 104]).standard_normal((80 + 2 * m,) * 2)
+    big[m:m + 80, m:m + 80] = core
+    seen = big[m + whole[1]:m + whole[1] + 80, m + whole[0]:m + whole[0] + 80]
+    lit = off.sci[0] > 1e-3 * np.nanmax(off.sci[0])
+    assert np.allclose(res.sci[0][lit] / off.sci[0][lit], seen[lit], rtol=1e-5)
+    assert (res.primary_header["SIMWINX"], res.primary_header["SIMWINY"]) == tuple(whole)
+
+
 # -- parameters, headers, truth, command line ----------------------------------------------
 
 @pytest.mark.parametrize("bad", [dict(migration_strength=-0.1), dict(ipc_edge=0.3),
                                  dict(intrapixel_edge=1.0), dict(pointing_arcsec=(2.0, 0.0)),
-                                 dict(pointing_arcsec=(1.0,))])
+                                 dict(pointing_arcsec=(1.0,)),
+                                 dict(pointing_arcsec=(1.7, 0.0), recentre=True)])
 def test_bad_physics_parameters_are_refused(bad):
     with pytest.raises(ConfigError, match="simulation parameters"):
         SimParams(**bad)

@@ -22,6 +22,7 @@ _FLAGS = {
     "visit_seed": "visit_seed", "bad_pixels": "bad_pixels", "hot_pixels": "hot_pixels",
     "cosmic_rays": "cosmic_rays", "seed": "seed", "ngroups": "ngroups",
     "flat_error": "flat_error", "flat_seed": "flat_seed", "pointing": "pointing_arcsec",
+    "recentre": "recentre",
     "charge_migration": "charge_migration", "migration_strength": "migration_strength",
     "ipc": "ipc", "ipc_edge": "ipc_edge", "ipc_diagonal": "ipc_diagonal",
     "intrapixel": "intrapixel", "intrapixel_edge": "intrapixel_edge",
@@ -121,6 +122,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--pointing", type=float, nargs=2, metavar=("X", "Y"),
                    help="pointing offset XOFFSET YOFFSET, arcsec: moves the star across the "
                    "detector (default 0 0)")
+    d.add_argument("--recentre", action="store_const", const=True,
+                   help="cut the cube around the star (the window follows the pointing's "
+                   "whole pixels), as program 1093's cubes were")
     add_verbose(p)
 
 

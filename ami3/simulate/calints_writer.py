@@ -96,6 +96,8 @@ def _physics_cards(p: "SimParams") -> list[tuple[str, object, str]]:
          "intra-pixel response loss at the edges"),
         ("SIMFLAT", p.flat_error, "flat-field error rms, 0 = off"),
         ("SIMFSEED", p.effective_flat_seed, "flat-field map seed"),
+        ("SIMWINX", p.window_origin_px[0], "[px] cube origin on the detector, x"),
+        ("SIMWINY", p.window_origin_px[1], "[px] cube origin on the detector, y"),
     ]
 
 

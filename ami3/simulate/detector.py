@@ -31,15 +31,19 @@ import numpy as np
 from ami3.instrument import DQ
 from ami3.instrument.detector import CHARGE_MIGRATION_LIMIT_E
 
-__all__ = ["Defects", "MIGRATION_CAP", "STREAMS", "apply_defects", "apply_ipc", "draw_defects",
-           "flat_pattern", "ipc_kernel", "jitter_offsets", "migrate_charge", "noisy_electrons"]
+__all__ = ["Defects", "FLAT_MARGIN", "MIGRATION_CAP", "STREAMS", "apply_defects", "apply_ipc",
+           "draw_defects", "flat_pattern", "ipc_kernel", "jitter_offsets", "migrate_charge",
+           "noisy_electrons"]
 
 #: Largest fraction of a pixel's new charge that charge migration may deflect.
 MIGRATION_CAP = 0.5
 
 #: Random-stream numbers (second entry of the seed sequence) per purpose.
 STREAMS = {"drift": 1, "jitter": 2, "photon": 3, "read": 4, "bad": 5, "hot": 6, "cosmic": 7,
-           "flat": 103}
+           "flat": 103, "flat_surround": 104}
+
+#: How far (pixels) the detector's flat-field map reaches beyond the subarray on each side.
+FLAT_MARGIN = 24
 
 
 @dataclass(frozen=True)
@@ -75,12 +79,28 @@ def jitter_offsets(nints: int, jitter_px: float, seed: int) -> np.ndarray:
     return jitter_px * rng.standard_normal((nints, 2))
 
 
-def flat_pattern(shape: tuple[int, int], flat_error: float, visit_seed: int) -> np.ndarray:
-    """Static multiplicative flat-field error (ny, nx): 1 + flat_error * N(0, 1)."""
+def flat_pattern(shape: tuple[int, int], flat_error: float, visit_seed: int,
+                 origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """Static multiplicative flat-field error (ny, nx): 1 + flat_error * N(0, 1).
+
+    The map is fixed on the detector; ``origin`` (x, y) whole pixels moves the window
+    read out (within ``FLAT_MARGIN``): the subarray's own pixels come from the ``flat``
+    stream, the surrounding detector from ``flat_surround``.
+    """
     if flat_error <= 0:
         return np.ones(shape)
     rng = np.random.default_rng([int(visit_seed), STREAMS["flat"]])
-    return 1.0 + flat_error * rng.standard_normal(shape)
+    core = 1.0 + flat_error * rng.standard_normal(shape)
+    ox, oy = (int(v) for v in origin)
+    if (ox, oy) == (0, 0):
+        return core
+    m = FLAT_MARGIN
+    if max(abs(ox), abs(oy)) > m:
+        raise ValueError(f"flat-field window origin {origin} beyond {m} pixels")
+    around = np.random.default_rng([int(visit_seed), STREAMS["flat_surround"]])
+    big = 1.0 + flat_error * around.standard_normal((shape[0] + 2 * m, shape[1] + 2 * m))
+    big[m:m + shape[0], m:m + shape[1]] = core
+    return big[m + oy:m + oy + shape[0], m + ox:m + ox + shape[1]]
 
 
 def draw_defects(

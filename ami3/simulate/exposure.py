@@ -161,7 +161,8 @@ def _detect(light_e: np.ndarray, params: SimParams, defects) -> tuple[np.ndarray
         log.warning("brightest pixel %.0f e- per integration exceeds %.0f e- (charge migration)",
                     lam.max(), CHARGE_MIGRATION_LIMIT_E)
     if params.flat_error > 0:
-        lam = lam * flat_pattern(lam.shape[1:], params.flat_error, params.effective_flat_seed)
+        lam = lam * flat_pattern(lam.shape[1:], params.flat_error, params.effective_flat_seed,
+                                 params.window_origin_px)
     if params.charge_migration:
         lam = migrate_charge(lam, params.ngroups, params.migration_strength)
         lam[:, :rows, :] = 0.0

@@ -15,6 +15,7 @@ from ami3.instrument import (
     READ_NOISE_E,
     TFRAME_SUB80,
 )
+from ami3.simulate.detector import FLAT_MARGIN
 from ami3.simulate.scene import SCENE_KINDS
 
 __all__ = ["SimParams", "NIRISS_IPC_EDGE", "NIRISS_IPC_DIAGONAL", "NIRISS_INTRAPIXEL_EDGE",
@@ -89,7 +90,9 @@ class SimParams:
         ``pointing_arcsec`` (x, y): the telescope offset written as XOFFSET/YOFFSET; the
         star moves by ``pointing_arcsec * 1000 / pixel_scale_mas`` pixels along the
         detector x (column) and y (row) axes (on top of ``offset_px``), over the fixed
-        flat-field map.
+        flat-field map. ``recentre``: cut the cube around the star, as program 1093's
+        uploaded cubes were: the window follows the whole-pixel part of the pointing (the
+        flat map moves under it, within 24 pixels), the star keeps only its sub-pixel part.
     Header
         target_name, target_ra, target_dec (deg), is_psf, date_obs, time_obs, program,
         observation, visit, pi_name.
@@ -144,6 +147,7 @@ class SimParams:
     intrapixel_edge: float = NIRISS_INTRAPIXEL_EDGE
     flat_seed: int | None = None
     pointing_arcsec: tuple[float, float] = (0.0, 0.0)
+    recentre: bool = False
     target_name: str = "SIM-TARGET"
     target_ra: float = 82.18735
     target_dec: float = -65.44798
@@ -188,9 +192,20 @@ class SimParams:
                 self.pointing_arcsec[1] * 1000.0 / self.pixel_scale_mas[1])
 
     @property
+    def window_origin_px(self) -> tuple[int, int]:
+        """Where the output cube sits on the detector (x, y) whole pixels: the rounded
+        pointing with ``recentre``, else (0, 0)."""
+        if not self.recentre:
+            return 0, 0
+        return int(round(self.pointing_px[0])), int(round(self.pointing_px[1]))
+
+    @property
     def star_offset_px(self) -> tuple[float, float]:
-        """The primary's offset from the nominal pixel: ``offset_px`` plus the pointing."""
-        return (self.offset_px[0] + self.pointing_px[0], self.offset_px[1] + self.pointing_px[1])
+        """The primary's offset from the cube's nominal pixel: ``offset_px`` plus the
+        pointing (less the window's move with ``recentre``)."""
+        ox, oy = self.window_origin_px
+        return (self.offset_px[0] + self.pointing_px[0] - ox,
+                self.offset_px[1] + self.pointing_px[1] - oy)
 
     @property
     def effective_drift_nm(self) -> float:
@@ -257,8 +272,10 @@ def _problems(p: SimParams) -> list[str]:
         (len(p.pixel_scale_mas) == 2 and min(p.pixel_scale_mas) > 0,
          "pixel_scale_mas must be (x, y) > 0"),
         (len(p.pointing_arcsec) == 2 and len(p.offset_px) == 2
-         and max(map(abs, p.star_offset_px)) <= 20,
-         "pointing_arcsec must be (x, y), the star (offset_px plus pointing) within 20 px"),
+         and max(map(abs, p.star_offset_px)) <= 20
+         and max(map(abs, p.window_origin_px)) <= FLAT_MARGIN,
+         "pointing_arcsec must be (x, y), the star (offset_px plus pointing) within 20 px "
+         f"(with recentre: the pointing within {FLAT_MARGIN} px)"),
         (0 <= p.migration_strength <= 1, "migration_strength must be in [0, 1]"),
         (min(p.ipc_edge, p.ipc_diagonal) >= 0 and 4 * (p.ipc_edge + p.ipc_diagonal) < 1,
          "ipc_edge, ipc_diagonal must be >= 0 with 4 (edge + diagonal) < 1"),
