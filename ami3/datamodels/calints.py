@@ -213,17 +213,37 @@ def _cube_hdu(hdul: fits.HDUList, path: Path) -> tuple[str, fits.Header, fits.He
 
 
 def exposure_mjd(header: fits.Header) -> float:
-    """MJD of an exposure: EXPMID, else EXPSTART, else DATE-OBS + TIME-OBS, else NaN."""
+    """MJD of an exposure: EXPMID, else EXPSTART, else DATE-OBS + TIME-OBS, else NaN (also
+    when the cards hold no valid time: :func:`time_problem` says why)."""
+    mjd, _ = _mjd_and_problem(header)
+    return mjd
+
+
+def time_problem(header: fits.Header) -> str | None:
+    """Why the header gives no valid observation time (None when it does): the products'
+    MJD and TIME columns need one."""
+    return _mjd_and_problem(header)[1]
+
+
+def _mjd_and_problem(header: fits.Header) -> tuple[float, str | None]:
     for key in ("EXPMID", "EXPSTART"):
         if key in header:
-            return float(header[key])
+            try:
+                value = float(header[key])
+            except (TypeError, ValueError):
+                return float("nan"), f"{key} = {header[key]!r} is not an MJD"
+            if np.isfinite(value):
+                return value, None
+            return float("nan"), f"{key} = {header[key]!r} is not an MJD"
     date, time = header.get("DATE-OBS"), header.get("TIME-OBS", "00:00:00")
-    if date:
-        try:
-            return float(Time(f"{date}T{time}" if "T" not in date else date, scale="utc").mjd)
-        except ValueError:
-            pass
-    return float("nan")
+    if not date:
+        return float("nan"), "no observation time (none of EXPMID, EXPSTART, DATE-OBS)"
+    text = f"{date}T{time}" if "T" not in str(date) else str(date)
+    try:
+        return float(Time(text, scale="utc").mjd), None
+    except ValueError:
+        return float("nan"), (f"DATE-OBS = {date!r}, TIME-OBS = {time!r} is not a valid "
+                              "UTC date and time")
 
 
 #: Exposures whose XOFFSET/YOFFSET differ by at most this (arcsec) share a pointing: the
@@ -271,7 +291,8 @@ def peak_counts(path: Path, *, max_ints: int = 32) -> float:
 
 
 def mode_problem(path: Path, header: fits.Header) -> str | None:
-    """One line saying why a (merged primary + SCI) header is no NIRISS AMI exposure, or None."""
+    """One line saying why a (merged primary + SCI) header is no usable NIRISS AMI exposure
+    (not NIRISS, not AMI, not the NRM, no valid observation time), or None."""
     instrument = str(header.get("INSTRUME", "")).strip()
     if instrument != "NIRISS":
         return f"{path}: INSTRUME is {instrument or 'absent'!r}, not NIRISS"
@@ -282,7 +303,8 @@ def mode_problem(path: Path, header: fits.Header) -> str | None:
     pupil = str(header.get("PUPIL", "")).strip()
     if pupil != "NRM":
         return f"{path}: PUPIL is {pupil or 'absent'!r}; ami3 needs the NRM"
-    return None
+    when = time_problem(header)
+    return f"{path}: {when}" if when else None
 
 
 def _cd_matrix(h: fits.Header) -> np.ndarray | None:
