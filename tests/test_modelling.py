@@ -7,7 +7,14 @@ import pytest
 from scipy.special import log_ndtr
 from scipy.stats import chi2 as chi2_dist
 from scipy.stats import norm
-from test_modelling_util import F480M, MAS, niriss_uv, synthetic_oifits, true_vis
+from test_modelling_util import (
+    F480M,
+    MAS,
+    closure_operator,
+    niriss_uv,
+    synthetic_oifits,
+    true_vis,
+)
 
 from ami3.modelling import (
     SceneModel,
@@ -88,28 +95,22 @@ def test_whitened_chi2_follows_chi2_with_rank_dof(noise, corr):
     w = build_whitener(d, cov_model="diagonal" if noise == "diagonal" else "auto")
     assert w.ndof == 36
     _, _, tri, _, _ = niriss_uv()
-    cov_cp = np.deg2rad(1.0) ** 2 * (np.eye(35) if noise == "diagonal"
-                                     else _baseline_cov(tri) / 3.0)
     n = 4000
     r = np.concatenate([0.02 * rng.standard_normal((n, 21)),
-                        rng.multivariate_normal(np.zeros(35), cov_cp, size=n, method="eigh")],
-                       axis=1)
+                        _cp_noise(rng, tri, n, diagonal=noise == "diagonal")], axis=1)
     chi = np.sum(w.whiten(r) ** 2, axis=-1)
     assert abs(chi.mean() - 36) < 4 * np.sqrt(2 * 36 / n)
     assert abs(chi.var() / (2 * 36) - 1) < 0.1
 
 
-def _baseline_cov(tri):
-    """T T^T for the closure operator of triangles (i, j, k): phi_ij + phi_jk - phi_ik."""
-    from itertools import combinations
-
-    index = {p: k for k, p in enumerate(combinations(range(7), 2))}
-    op = np.zeros((len(tri), 21))
-    for t, (i, j, k) in enumerate(tri.tolist()):
-        op[t, index[(i, j)]] += 1
-        op[t, index[(j, k)]] += 1
-        op[t, index[(i, k)]] -= 1
-    return op @ op.T
+def _cp_noise(rng, tri, n, *, diagonal=False, sigma_deg=1.0):
+    """(n, 35) CP noise (rad): independent, or from independent baseline phases of sd
+    sigma / sqrt(3) through the closure operator (an explicit factor of the covariance:
+    the same draws on every CPU, unlike multivariate_normal of a rank-15 matrix)."""
+    if diagonal:
+        return np.deg2rad(sigma_deg) * rng.standard_normal((n, len(tri)))
+    op = closure_operator(tri)
+    return np.deg2rad(sigma_deg) / np.sqrt(3.0) * (rng.standard_normal((n, 21)) @ op.T)
 
 
 def test_diagonal_model_on_baseline_noise_overstates_chi2():
@@ -119,8 +120,7 @@ def test_diagonal_model_on_baseline_noise_overstates_chi2():
     d = fitdata_from_oifits(oif, "syn")
     w = build_whitener(d, {"cp"}, cov_model="diagonal")
     _, _, tri, _, _ = niriss_uv()
-    r = rng.multivariate_normal(np.zeros(35), np.deg2rad(1.0) ** 2 * _baseline_cov(tri) / 3,
-                                size=4000, method="eigh")
+    r = _cp_noise(rng, tri, 4000)
     chi = np.sum(w.whiten(r) ** 2, axis=-1)
     assert chi.mean() == pytest.approx(15 * 7 / 3, rel=0.05)
 
@@ -212,24 +212,38 @@ def test_closure_amplitudes_model_statistics_and_fit():
 
 def test_sample_covariance_from_few_frames_is_shrunk():
     """OI_CORR from n = 10 integrations (rank <= 9 < 15): without shrinkage fresh noise
-    gets chi2 far above its dof; with AMI3NFRM known the whitened chi2 stays honest."""
+    gets chi2 above its dof; with AMI3NFRM known the whitened chi2 is what a diagonal
+    covariance estimated from n frames gives.
+
+    The 15 CP in the closure basis are shrunk fully to the diagonal of their sample
+    covariance (weight min(1, 15 / 10)), so fresh noise y gets chi2 = sum y_i^2 / s_ii
+    with (n - 1) s_ii / c_ii ~ chi2(n - 1) independent of y: E chi2 / dof =
+    E[(n - 1) / chi2(n - 1)] = (n - 1) / (n - 3) = 9 / 7 exactly. Each of K = 200
+    10-frame samples gives its exact expectation E chi2 / dof = |W L|_F^2 / dof (W the
+    whitener, L the factor of the true covariance); their mean must lie within 4 standard
+    errors of 9 / 7, and the unshrunk one must exceed it by more than 4 standard errors
+    of the paired difference (measured: 1.30 +- 0.017 shrunk, 1.73 +- 0.04 raw).
+    """
     rng = np.random.default_rng(5)
     _, _, tri, _, _ = niriss_uv()
-    true_cov = np.deg2rad(1.0) ** 2 * _baseline_cov(tri) / 3.0
-    frames = rng.multivariate_normal(np.zeros(35), true_cov * 10, size=10, method="eigh")
-    sample = np.cov(frames, rowvar=False) / 10  # covariance of the 10-frame mean
+    factor = np.deg2rad(1.0) / np.sqrt(3.0) * closure_operator(tri)  # true cov = L L^T
     d = fitdata_from_oifits(synthetic_oifits([], sigma_cp_deg=1.0, noise="baseline",
                                              write_corr=True), "syn")
-    err = np.sqrt(np.diag(sample))
-    d.cp_err = err
-    d.corr = sample / np.outer(err, err)
-    noise = rng.multivariate_normal(np.zeros(35), true_cov, size=2000, method="eigh")
-    means = []
-    for nframes in (None, 10):
-        d.nframes = nframes
-        w = build_whitener(d, {"cp"})
-        means.append(np.mean(np.sum(w.whiten(noise) ** 2, axis=-1)) / w.ndof)
-    # the raw sample covariance fakes significance; shrunk, what is left is mostly the
-    # t-like inflation of variances estimated from 10 frames ((n - 1) / (n - 3) = 1.29)
-    assert means[0] > 1.7
-    assert 0.8 < means[1] < 1.6 and means[1] < means[0] - 0.3
+    ratios = []
+    for _ in range(200):
+        frames = np.sqrt(10) * rng.standard_normal((10, 21)) @ factor.T  # 10 x the mean's
+        sample = np.cov(frames, rowvar=False) / 10  # covariance of the 10-frame mean
+        err = np.sqrt(np.diag(sample))
+        d.cp_err = err
+        d.corr = sample / np.outer(err, err)
+        row = []
+        for nframes in (None, 10):
+            d.nframes = nframes
+            w = build_whitener(d, {"cp"})
+            row.append(np.sum(w.whiten(factor.T) ** 2) / w.ndof)
+        ratios.append(row)
+    raw, shrunk = np.array(ratios).T
+    k = len(shrunk)
+    assert abs(shrunk.mean() - 9 / 7) < 4 * shrunk.std(ddof=1) / np.sqrt(k), shrunk.mean()
+    gap = raw - shrunk
+    assert gap.mean() > 4 * gap.std(ddof=1) / np.sqrt(k), (raw.mean(), shrunk.mean())

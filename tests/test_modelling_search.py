@@ -39,13 +39,24 @@ def test_binary_recovered_within_errors_default_search():
     assert 0 <= b.pa_deg < 360
 
 
+@pytest.mark.slow
 def test_one_sigma_intervals_are_honest():
-    """Coverage of the reported 1-sigma intervals over 40 noise realisations."""
+    """Coverage of the reported 1-sigma intervals over N = 200 noise realisations.
+
+    An honest interval holds the truth with probability P = 0.683, so the number of hits
+    of one parameter is Binomial(N, P): its fraction has sd sqrt(P (1 - P) / N) = 0.033,
+    and each fraction must lie within 4 sd of P ([0.55, 0.81]). The three hits of one
+    realisation are nearly independent (|r| < 0.06 over 1400 realisations), so their
+    pooled fraction has sd sqrt(P (1 - P) / 3N) = 0.019 and must lie within 4 of those
+    ([0.61, 0.76]). The four checks together fail an honest estimator with probability
+    ~3e-4, whichever realisation a CPU's arithmetic draws. (1400 realisations gave 0.71,
+    0.68, 0.72: the sep and dmag errors are a little conservative, well inside.)
+    """
     rng = np.random.default_rng(11)
     dra, ddec = sep_pa_to_radec(SEP, PA)
     box = (dra - 60, dra + 60, ddec - 60, ddec + 60)
     hits = {"sep": 0, "pa": 0, "dmag": 0}
-    n = 40
+    n, p = 200, 0.6827
     for _ in range(n):
         r = fit_companion([_data(rng, _truth())],
                           FitOptions(box=box, step=12.0, nrefine=2, residual_search=False))
@@ -54,9 +65,10 @@ def test_one_sigma_intervals_are_honest():
         hits["pa"] += abs((b.pa_deg - PA + 180) % 360 - 180) < b.pa_err
         hits["dmag"] += abs(b.dmag[0] - DMAG) < b.dmag_err[0]
     cover = {k: v / n for k, v in hits.items()}
-    assert all(0.55 <= c <= 0.80 for c in cover.values()), cover
+    sd = np.sqrt(p * (1 - p) / n)
+    assert all(abs(c - p) <= 4 * sd for c in cover.values()), (cover, 4 * sd)
     pooled = sum(hits.values()) / (3 * n)
-    assert 0.58 <= pooled <= 0.78, cover
+    assert abs(pooled - p) <= 4 * sd / np.sqrt(3), (pooled, cover)
 
 
 def test_single_star_gives_no_false_detections():

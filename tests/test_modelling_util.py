@@ -73,6 +73,19 @@ def niriss_uv(rot_deg=0.0):
     return pairs, bl, tri, leg1, leg2
 
 
+def closure_operator(tri, pairs=None):
+    """(ntri, nbl) operator T of closure phases: phi_ij + phi_jk - phi_ik (T T^T: the
+    CP covariance of unit independent baseline-phase noise)."""
+    pairs = np.array(baseline_pairs(7)) if pairs is None else pairs
+    index = {tuple(p): k for k, p in enumerate(pairs.tolist())}
+    op = np.zeros((len(tri), len(pairs)))
+    for t, (i, j, k) in enumerate(tri.tolist()):
+        op[t, index[(i, j)]] += 1
+        op[t, index[(j, k)]] += 1
+        op[t, index[(i, k)]] -= 1
+    return op
+
+
 def synthetic_oifits(comps, *, filt=F480M, sigma_v2=0.01, sigma_cp_deg=0.5, rng=None,
                      noise="diagonal", write_corr=False, rot_deg=0.0, header=None,
                      sigma_lca=None):
@@ -91,17 +104,16 @@ def synthetic_oifits(comps, *, filt=F480M, sigma_v2=0.01, sigma_cp_deg=0.5, rng=
          * true_vis(-(leg1 + leg2)[:, 0], -(leg1 + leg2)[:, 1], wave, band, comps))
     cp = np.rad2deg(np.angle(b))
     v2n = v2 + sigma_v2 * rng.standard_normal(v2.size)
+    # noise drawn through an explicit factor of its covariance (not multivariate_normal,
+    # whose eigenvectors of the rank-15 baseline covariance differ between LAPACK builds):
+    # the same realisation on every CPU
     if noise == "diagonal":
         cov = np.eye(len(tri)) * sigma_cp_deg**2
+        cpn = cp + sigma_cp_deg * rng.standard_normal(len(tri))
     else:
-        op = np.zeros((len(tri), len(pairs)))
-        index = {tuple(p): k for k, p in enumerate(pairs.tolist())}
-        for t, (i, j, k) in enumerate(tri.tolist()):
-            op[t, index[(i, j)]] += 1
-            op[t, index[(j, k)]] += 1
-            op[t, index[(i, k)]] -= 1
+        op = closure_operator(tri, pairs)
         cov = op @ op.T * sigma_cp_deg**2 / 3.0
-    cpn = cp + rng.multivariate_normal(np.zeros(len(tri)), cov, method="eigh")
+        cpn = cp + sigma_cp_deg / np.sqrt(3.0) * (op @ rng.standard_normal(len(pairs)))
     oif = _assemble(bl, pairs, leg1, leg2, tri, wave, band, v2n, sigma_v2, cpn, cov,
                     write_corr, header)
     if sigma_lca is not None:
