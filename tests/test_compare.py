@@ -138,3 +138,46 @@ def test_folders_pair_products_by_name(tmp_path, ref, capsys):
     assert "missing from the product folder" in capsys.readouterr().out
     with pytest.raises(InputDataError, match="no such file"):
         compare(tmp_path / "nothing", ref)
+
+
+def _tables(path, *, err_scale=1.0, corr_shift=0.0, z_shift=0.0, offset_shift=0.0):
+    """A product with an observable and its error, OI_CORR and a frame-selection table;
+    the error column scaled, CORR / OFFSET_Z / OFFSET of row 1 moved as asked."""
+    vis2 = fits.BinTableHDU.from_columns([
+        fits.Column("VIS2DATA", "D", array=np.array([0.5, 0.6, 0.7])),
+        fits.Column("VIS2ERR", "D", array=np.array([0.01, 0.02, 0.04]) * err_scale)],
+        name="OI_VIS2")
+    corr = fits.BinTableHDU.from_columns([
+        fits.Column("IINDX", "J", array=np.array([1, 1, 2])),
+        fits.Column("CORR", "D", array=np.array([0.9, -0.2 + corr_shift, 0.001]))],
+        name="OI_CORR")
+    clip = fits.BinTableHDU.from_columns([
+        fits.Column("INT", "J", array=np.arange(1, 5)),
+        fits.Column("OFFSET", "D", array=np.array([0.004, 0.012 + offset_shift, 0.008, 0.006])),
+        fits.Column("OFFSET_Z", "D", array=np.array([0.2, 0.57 + z_shift, 0.4, 0.3]))],
+        name="AMI3_CLIP")
+    fits.HDUList([fits.PrimaryHDU(), vis2, corr, clip]).writeto(path)
+    return path
+
+
+def _moved(result):
+    return {(d.hdu, d.column, d.rows) for d in result.differences}
+
+
+def test_errors_correlations_and_z_scores_in_units_of_errors(tmp_path):
+    """What another CPU changes (float32 sums in another order: errors by ~1e-4 of
+    themselves, correlations by ~1e-4, offsets by ~1e-3 of their scatter) is within
+    nsigma = 0.01 of each quantity's error; moves of 2 x nsigma are differences."""
+    ref = _tables(tmp_path / "ref.fits")
+    tiny = _tables(tmp_path / "tiny.fits", err_scale=1 + 2e-4, corr_shift=1e-4, z_shift=1e-3,
+                   offset_shift=4e-6)
+    assert compare_files(tiny, ref, nsigma=0.01, rtol=1e-5).ok
+    assert not compare_files(tiny, ref, nsigma=0.0, rtol=0.0).ok  # not bit-identical
+    for kw, hdu, col, rows in [
+            (dict(err_scale=1.02), "OI_VIS2", "VIS2ERR", (0, 1, 2)),
+            (dict(corr_shift=0.02), "OI_CORR", "CORR", (1,)),
+            (dict(z_shift=0.02), "AMI3_CLIP", "OFFSET_Z", (1,)),
+            (dict(offset_shift=0.02 * 0.003), "AMI3_CLIP", "OFFSET", (1,))]:
+        moved = _tables(tmp_path / f"{col}.fits", **kw)
+        assert _moved(compare_files(moved, ref, nsigma=0.01, rtol=1e-5)) == {(hdu, col, rows)}
+        assert compare_files(moved, ref, nsigma=0.05, rtol=1e-5).ok

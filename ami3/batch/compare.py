@@ -7,7 +7,13 @@ Rules
   An HDU missing on either side is a difference.
 - Observables, the columns of :data:`OBSERVABLE_ERRORS`, differ when
   ``|product - reference| > nsigma * error`` (error: the reference's error column; phases
-  are compared modulo 360 deg).
+  are compared modulo 360 deg). Their error columns are compared the same way, in units
+  of themselves: an error bar may move by ``nsigma`` of itself.
+- Numbers already in units of an error (:data:`SIGMA_UNIT_COLUMNS`: correlation
+  coefficients cov_ij / (sigma_i sigma_j), z-scores) differ when ``|a - b| > nsigma``.
+- Per-integration metrics of the frame-selection table (:data:`FRAME_METRICS`) differ
+  when ``|a - b|`` exceeds both ``nsigma`` times the reference column's scatter over the
+  integrations (the scale the frame selection judges them by) and the ``rtol`` rule.
 - Every other numeric column or image differs where ``|a - b| > rtol * max(|a|, |b|)``;
   NaN must be NaN on both sides; integers, booleans and strings must be equal.
   ``--nsigma 0 --rtol 0`` asks for bit-identical data.
@@ -37,6 +43,12 @@ OBSERVABLE_ERRORS = {
     "T3AMP": "T3AMPERR", "T3PHI": "T3PHIERR", "Q4AMP": "Q4AMPERR", "Q4PHI": "Q4PHIERR",
     "FLUXDATA": "FLUXERR", "RVIS": "RVISERR", "IVIS": "IVISERR",
 }
+#: The error columns, compared in units of themselves.
+ERROR_COLUMNS = frozenset(OBSERVABLE_ERRORS.values())
+#: Columns (name patterns) whose numbers are in units of an error: compared by nsigma.
+SIGMA_UNIT_COLUMNS = ("CORR", "*_Z")
+#: Table EXTNAME -> its per-integration metrics, compared in units of their scatter.
+FRAME_METRICS = {"AMI3_CLIP": ("FLUX", "FRINGE_POWER", "OFFSET")}
 #: Columns holding angles in degrees (differences wrapped into [-180, 180)).
 PHASE_COLUMNS = frozenset({"VISPHI", "T3PHI", "Q4PHI"})
 #: Header keys that must agree (those absent from both sides are ignored).
@@ -146,20 +158,25 @@ def _compare_header(label: str, a: fits.Header, b: fits.Header, tol: Tolerance) 
     return out
 
 
-def _observable(label, name, a, b, err, tol: Tolerance) -> Difference | None:
-    a, b, err = (np.asarray(x, dtype=np.float64) for x in (a, b, err))
+def _scaled(label, name, a, b, scale, tol: Tolerance, *, phase: bool = False,
+            ok_also: np.ndarray | None = None) -> Difference | None:
+    """Rows where ``|a - b| > nsigma * scale`` (and not ``ok_also``); phases modulo 360."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    scale = np.asarray(scale, dtype=np.float64)
     d = a - b
-    if name in PHASE_COLUMNS:
+    if phase:
         with np.errstate(invalid="ignore"):  # wrap only where needed: keeps tiny differences
             d = np.where(np.abs(d) > 180.0, (d + 180.0) % 360.0 - 180.0, d)
     both_nan = np.isnan(a) & np.isnan(b)
     with np.errstate(invalid="ignore"):
-        ok = (a == b) | (np.abs(d) <= tol.nsigma * np.abs(err)) | both_nan
+        ok = (a == b) | (np.abs(d) <= tol.nsigma * np.abs(scale)) | both_nan
+    if ok_also is not None:
+        ok |= ok_also
     rows = _bad_rows(ok)
     if not rows:
         return None
     with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.abs(d) / np.abs(err)
+        z = np.broadcast_to(np.abs(d) / np.abs(scale), ok.shape)
     worst = np.nanmax(np.where(ok, np.nan, z)) if np.isfinite(np.where(ok, np.nan, z)).any() \
         else np.inf
     return Difference(label, name, rows, f"{len(rows)} row(s) differ by more than "
@@ -182,7 +199,27 @@ def _plain(label, name, a, b, tol: Tolerance) -> Difference | None:
     return Difference(label, name, rows, f"{len(rows)} row(s): {what}") if rows else None
 
 
-def _compare_table(label: str, a, b, tol: Tolerance) -> list[Difference]:
+def _compare_column(label: str, extname: str, name: str, a, b, ref_table,
+                    tol: Tolerance) -> Difference | None:
+    """One column by the rule of the module docstring that applies to it."""
+    names = ref_table.columns.names
+    numeric = np.asarray(a).dtype.kind in "fc" and np.asarray(b).dtype.kind in "fc"
+    if np.shape(a) != np.shape(b) or not numeric:
+        return _plain(label, name, a, b, tol)
+    err = OBSERVABLE_ERRORS.get(name)
+    if err in names:
+        return _scaled(label, name, a, b, ref_table[err], tol, phase=name in PHASE_COLUMNS)
+    if name in ERROR_COLUMNS:
+        return _scaled(label, name, a, b, b, tol)
+    if any(fnmatch.fnmatchcase(name, p) for p in SIGMA_UNIT_COLUMNS):
+        return _scaled(label, name, a, b, 1.0, tol)
+    if name in FRAME_METRICS.get(extname, ()) and len(b) > 1:
+        scatter = np.nanstd(np.asarray(b, dtype=np.float64), axis=0)
+        return _scaled(label, name, a, b, scatter, tol, ok_also=_close(a, b, tol.rtol))
+    return _plain(label, name, a, b, tol)
+
+
+def _compare_table(label: str, extname: str, a, b, tol: Tolerance) -> list[Difference]:
     names_a, names_b = list(a.columns.names), list(b.columns.names)
     out = [Difference(label, n, (), f"column only in the {side}")
            for n, side in [(n, "product") for n in names_a if n not in names_b]
@@ -190,11 +227,7 @@ def _compare_table(label: str, a, b, tol: Tolerance) -> list[Difference]:
     if len(a) != len(b):
         return out + [Difference(label, "", (), f"{len(a)} rows != {len(b)} rows")]
     for name in (n for n in names_a if n in names_b):
-        err = OBSERVABLE_ERRORS.get(name)
-        if err in names_b:
-            diff = _observable(label, name, a[name], b[name], b[err], tol)
-        else:
-            diff = _plain(label, name, a[name], b[name], tol)
+        diff = _compare_column(label, extname, name, a[name], b[name], b, tol)
         if diff is not None:
             out.append(diff)
     return out
@@ -243,7 +276,9 @@ def compare_files(product: str | Path, reference: str | Path, *, nsigma: float =
         for label in (k for k in b if k in a):
             result.differences += _compare_header(label, a[label].header, b[label].header, tol)
             if isinstance(b[label], fits.BinTableHDU) and isinstance(a[label], fits.BinTableHDU):
-                result.differences += _compare_table(label, a[label].data, b[label].data, tol)
+                extname = str(b[label].header.get("EXTNAME", ""))
+                result.differences += _compare_table(label, extname, a[label].data,
+                                                     b[label].data, tol)
             elif isinstance(a[label], fits.BinTableHDU) != isinstance(b[label], fits.BinTableHDU):
                 result.differences.append(Difference(label, "", (), "table vs image"))
             else:

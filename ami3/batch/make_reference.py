@@ -26,8 +26,11 @@ CALIBRATOR = "jw09990002001_01101_00001_nis_calints.fits"
 #: Products kept as references: the observables (image products are large; the
 #: regression test still checks them across engines).
 KEEP = ("*_oi.fits", "*_caloi.fits")
-#: Tolerances the regression test uses (observables in sigma; other numbers relative).
-NSIGMA = 0.05
+#: Tolerances the regression test uses: ``NSIGMA`` for the observables and their errors
+#: (in units of the error), correlations, z-scores and frame metrics (in units of their
+#: scatter); ``RTOL`` for other numbers. Another CPU or thread count moves these numbers
+#: by < 1e-3 of their error (float32 sums in another order), 10 x inside NSIGMA.
+NSIGMA = 0.01
 RTOL = 1e-5
 
 

@@ -12,15 +12,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "compare", help="compare two FITS/OIFITS products (or folders) within tolerances",
         description="Compare PRODUCT with REFERENCE table by table and column by column: "
-        "observables by |difference| / error (--nsigma), other numbers by relative "
-        "tolerance (--rtol), headers by a fixed list of keys. Folders are paired by "
+        "observables and their errors by |difference| / error, correlations and "
+        "z-scores by |difference| (--nsigma), other numbers by relative tolerance "
+        "(--rtol), headers by a fixed list of keys. Folders are paired by "
         "product name. Exit status 0 when everything matches, 1 when not. "
         "--nsigma 0 --rtol 0 demands bit-identical data.")
     p.add_argument("product", help="product file or folder to check")
     p.add_argument("reference", help="reference file or folder")
     p.add_argument("--nsigma", type=float, default=1.0,
-                   help="largest allowed |difference| of an observable, in units of its "
-                   "error (default 1.0)")
+                   help="largest allowed |difference| of an observable or its error, in "
+                   "units of the error; of a correlation or z-score (default 1.0)")
     p.add_argument("--rtol", type=float, default=1e-6,
                    help="relative tolerance for every other number (default 1e-6)")
     add_verbose(p)
