@@ -7,7 +7,7 @@ STAMP := $(VENV)/.ami3-installed
 TORCH_SPEC ?= torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: install demo test bench clean reference configs
+.PHONY: install demo test check check-touched bench clean reference configs
 
 install: $(STAMP)
 
@@ -22,6 +22,14 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# The quick tier: every test not marked slow (about a minute on 2 cores).
+check: $(STAMP)
+	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
+
+# The quick tier, failing unless it runs a function of every ami3 module.
+check-touched: $(STAMP)
+	AMI3_TOUCHED=1 $(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

@@ -170,6 +170,7 @@ def test_locked_output_folder_gives_clear_message(tmp_path, fakes, capsys):
 
 
 # -- check 1: a batch of 12, jobs 2, skip, touch ------------------------------------------
+@pytest.mark.slow
 def test_batch_jobs2_products_skip_and_redo(tmp_path, fakes):
     truth = make_archive(tmp_path / "in")
     cfg = load_run_config(write_config(tmp_path / "run.toml", "in", "out", delay=0.3))
@@ -260,6 +261,7 @@ def test_bad_inputs_are_reported_and_the_rest_processed(tmp_path, fakes, capsys)
             calibrated_truth(truth, name), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_a_dead_worker_fails_only_its_tasks(tmp_path, fakes):
     """A worker killed mid-run (as by the OOM killer) fails the tasks it held; this
     process runs the rest, and a rerun completes the batch with the right products."""

@@ -48,7 +48,6 @@ def binary_cp(path: Path, truth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(t3["T3PHI"], float), np.asarray(t3["T3PHIERR"], float), model
 
 
-@pytest.mark.slow
 def test_pipeline_matches_truth_reference_and_engines(tmp_path, monkeypatch):
     from ami3.simulate import read_truth
 

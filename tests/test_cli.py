@@ -91,6 +91,7 @@ def test_info_refuses_bad_file_with_one_line(tmp_path, capsys):
     assert len(err) == 1 and "junk.fits" in err[0]
 
 
+@pytest.mark.slow
 def test_shown_config_runs_as_is_given_inputs(tmp_path, capsys):
     """`ami3 config show` output, unchanged, drives a real run once inputs are named."""
     from ami3.simulate import SimParams, simulate_exposure

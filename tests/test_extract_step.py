@@ -120,6 +120,7 @@ def test_products_round_trip(cut_exposure, tmp_path):
     assert mean.n_frames == 12
 
 
+@pytest.mark.slow
 def test_step_with_crop_centres_and_mask_search(cut_exposure):
     exp, _ = cut_exposure
     from astropy.table import Table

@@ -42,6 +42,7 @@ def _direct_basis(geom, centre, n_wavelengths: int) -> np.ndarray:
     return out * sx * sy / (7 * np.sqrt(3.0) / 2.0 * geom.flat_to_flat**2)
 
 
+@pytest.mark.slow
 def test_basis_is_the_model_psf_and_shifts_exactly():
     geom = splodge_geometry((69, 69), PS, "F480M")
     # envelope + cosines at unit visibility = the extraction's point-source model
@@ -131,6 +132,7 @@ def test_cp_noise_scales_without_floor(point, reach):
     assert np.all(np.abs(scaled / scaled[0] - 1) < 0.2), scaled / scaled[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reach", [0.0, 6.0])
 def test_errors_are_honest(point, reach):
     """Check 3: the scatter of the mean CP over 20 realisations matches its errors."""
@@ -224,6 +226,7 @@ def test_real_data_agrees_with_the_dft(shared_data):
     assert 0.98 < slope < 1.10, slope
 
 
+@pytest.mark.slow
 def test_fit_recovers_a_faint_companion_from_fringe_products(tmp_path):
     """Through the pipeline with ``method = "fringe"`` and ``ami3 fit``: a dmag-5
     companion at 250 mas comes back within 0.03 mag and 1.5 mas (measured 0.013 mag and
@@ -394,6 +397,7 @@ def _direct_centred_basis(geom, n_wavelengths: int) -> np.ndarray:
     return pixel_sum(out, wq) * sx * sy / (7 * np.sqrt(3.0) / 2.0 * geom.flat_to_flat**2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape, filt, rot", [((11, 11), "F277W", 1.5), ((10, 10), "F480M", 0.0)])
 def test_centred_basis_matches_direct_band_sum(shape, filt, rot):
     """The centred basis (half the grid by symmetry, the envelope and each baseline's
@@ -410,6 +414,7 @@ def test_centred_basis_matches_direct_band_sum(shape, filt, rot):
     assert (np.abs(coarse - direct).max(axis=(1, 2)) / peak).max() > 1e-7
 
 
+@pytest.mark.slow
 def test_reach_makes_the_fit_exact_within_it_and_products_say_where_it_stops(tmp_path,
                                                                               caplog):
     """``fringe_reach``: the flux and visibility rows are exact (an ideal Fourier sample,

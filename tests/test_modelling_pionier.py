@@ -18,6 +18,7 @@ def axcir(shared_data):
     return load_fitdata(shared_data / PIONIER)
 
 
+@pytest.mark.slow
 def test_pionier_axcir_matches_published_candid_fouriever(axcir):
     """Flux ratio 0.93 % +- 0.1, sep 29.2 +- 0.5 mas, PA 167.6 +- 1.5 deg, UD ~0.82 mas."""
     r = fit_companion([axcir], FitOptions(sep_range=(5, 50), step=1.5, nrefine=4,
@@ -82,6 +83,7 @@ def test_cli_fit_rejects_bad_observables(shared_data, tmp_path):
     assert rc == 2
 
 
+@pytest.mark.slow
 def test_cli_fit_v2_scale_switch(shared_data, tmp_path):
     """``--v2-scale on`` fits one V2 factor per file (one dof fewer than ``off``; the
     PIONIER default, auto, leaves it off for a resolved primary)."""

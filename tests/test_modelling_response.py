@@ -34,6 +34,7 @@ def _direct(bl: np.ndarray, s: tuple[float, float], nwave: int = 11):
     return np.sum(w * psf * k, axis=(1, 2)), np.sum(w * psf)
 
 
+@pytest.mark.slow
 def test_window_response_is_the_windowed_transform(response):
     """rho_b(s) e^{-2 pi i k_b.s} G-normalised equals the direct windowed transform of a
     source at s divided by that of a centred one, at a map node and between nodes."""

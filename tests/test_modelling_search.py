@@ -71,6 +71,7 @@ def test_one_sigma_intervals_are_honest():
     assert abs(pooled - p) <= 4 * sd / np.sqrt(3), (pooled, cover)
 
 
+@pytest.mark.slow
 def test_single_star_gives_no_false_detections():
     """The search significance (look-elsewhere corrected) of single stars stays below
     3 sigma in >= 95 % of cases. The local one (chi2(3) at the best of the whole grid)
@@ -206,3 +207,23 @@ def test_mcmc_and_limits_run_and_agree_with_least_squares():
     assert np.nanmedian(np.abs(inj - dm)) < 1.0
     sep, _ = radec_to_sep_pa(1.0, 1.0)
     assert sep > 0
+
+
+def test_fit_step_recovers_the_binary_and_writes_its_products(tmp_path):
+    """The pipeline's ``fit`` step on a calibrated (synthetic) product: the simulated
+    companion within 3 sigma, and its JSON and chi2-map products written."""
+    import json
+
+    from ami3.steps.fit import FitStep
+
+    dra, ddec = sep_pa_to_radec(SEP, PA)
+    oif = synthetic_oifits(_truth(), sigma_v2=0.004, sigma_cp_deg=0.25,
+                           rng=np.random.default_rng(14), noise="baseline")
+    step = FitStep(skip=False, output_dir=str(tmp_path), observables="cp",
+                   search_box=[dra - 60, dra + 60, ddec - 60, ddec + 60], step=12.0)
+    b = step.run(oif).best
+    assert abs(b.sep_mas - SEP) < 3 * b.sep_err and abs(b.dmag[0] - DMAG) < 3 * b.dmag_err[0]
+    written = sorted(p.name for p in tmp_path.iterdir())
+    assert [n.split("_", 1)[-1] for n in written] == ["chi2map.png", "fit.json"], written
+    saved = json.loads(next(tmp_path.glob("*_fit.json")).read_text())
+    assert saved["sep_mas"] == pytest.approx(b.sep_mas) and saved["observables"] == ["cp"]

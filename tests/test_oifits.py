@@ -196,6 +196,7 @@ def test_written_file_keywords_and_units(written):
         assert hdul["OI_T3"].header["CORRNAME"] == "CP_COV"
 
 
+@pytest.mark.slow
 def test_byte_identical_with_source_date_epoch(tmp_path, product, monkeypatch):
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
     oi, _ = product

@@ -171,6 +171,7 @@ def test_search_beyond_the_maps_is_flagged(tmp_path, caplog):
         assert flagged()
 
 
+@pytest.mark.slow
 def test_bright_wide_companion_unbiased_through_the_pipeline(tmp_path):
     """A dmag-4 companion at 1300 mas, 1e9 photons x 20 integrations, through the pipeline
     (crop's phase-slope centres, then extract) and fitted through the product's table:

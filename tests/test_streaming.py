@@ -43,6 +43,7 @@ def _config(out, chunk: int | None) -> dict:
     return {"output_dir": str(out), "steps": steps}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("chunk", [7, None])
 def test_streamed_chain_equals_in_memory_steps(calints, tmp_path, monkeypatch, chunk):
     """Every product (badpix, crop, rawoi, oi) byte-identical; no temporary file left."""
@@ -169,6 +170,7 @@ def _traced_peak(path, out) -> int:
         tracemalloc.stop()
 
 
+@pytest.mark.slow
 def test_memory_does_not_grow_with_nints(tmp_path, monkeypatch):
     """4x the integrations: the traced peak grows by far less than the cube (12 MB/160).
 
