@@ -119,7 +119,8 @@ def test_override_still_wins_across_pointings():
 def _calints(path: Path, cube: np.ndarray, **cards) -> Path:
     h = fits.Header()
     for key, value in {"INSTRUME": "NIRISS", "EXP_TYPE": "NIS_AMI", "PUPIL": "NRM",
-                       "FILTER": "F480M", "EFFINTTM": 0.5, **cards}.items():
+                       "FILTER": "F480M", "EFFINTTM": 0.5, "EXPSTART": 59735.5,
+                       **cards}.items():
         h[key] = value
     fits.PrimaryHDU(cube.astype(np.float32), header=h).writeto(path)
     return path

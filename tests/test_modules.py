@@ -6,8 +6,9 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-import ami3
 from touched_modules import module_files
+
+import ami3
 
 
 def test_every_module_imports():

@@ -282,7 +282,8 @@ def _single_hdu(src: Path, dst: Path) -> Path:
     return dst
 
 
-@pytest.fixture(scope="module", params=["extensions", "single-hdu"])
+@pytest.fixture(scope="module", params=[pytest.param("extensions", marks=pytest.mark.slow),
+                                        "single-hdu"])
 def layout_inputs(request, tmp_path_factory):
     """(science, calibrator) small simulated calints files in one layout."""
     from ami3.simulate import SimParams, simulate_exposure

@@ -188,7 +188,8 @@ def _stop(tmp_path: Path, runs, signum: int, group: bool = False, extra: str = "
 
 @pytest.mark.parametrize(("signum", "group"), [
     (signal.SIGTERM, False),  # kill PID: exit status 143
-    (signal.SIGINT, True),  # Ctrl-C at a terminal, to every process of the group: 130
+    pytest.param(signal.SIGINT, True, marks=pytest.mark.slow),  # Ctrl-C at a terminal,
+    # to every process of the group: 130
 ])
 def test_signal_stops_workers_removes_scratch_and_lock(tmp_path, runs, signum, group):
     done = _stop(tmp_path, runs, signum, group)
@@ -204,6 +205,7 @@ def test_sigterm_stops_a_dask_local_cluster(tmp_path, runs):
     _stop(tmp_path, runs, signal.SIGTERM, extra='[execution]\nbackend = "dask"\n')
 
 
+@pytest.mark.slow
 def test_sigkill_leaves_no_orphans_and_the_rerun_sweeps(tmp_path, runs):
     truth, cfg, out = _setup(tmp_path)
     run = Run(cfg, "first")

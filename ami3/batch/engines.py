@@ -34,6 +34,7 @@ from ami3.batch.tasks import (
     clear_product_cache,
     execute,
     progress_sink,
+    set_env,
     set_progress_sink,
     set_threads,
     warm_up,
@@ -77,18 +78,10 @@ def _torch_threads() -> int | None:
 
 
 def _set_thread_env(threads: int) -> dict[str, str | None]:
-    """Set THREAD_VARS to ``threads``; returns what they were (for :func:`_restore_env`)."""
+    """Set THREAD_VARS to ``threads``; returns what they were (for ``set_env``)."""
     saved = {v: os.environ.get(v) for v in THREAD_VARS}
     os.environ.update({v: str(threads) for v in THREAD_VARS})
     return saved
-
-
-def _restore_env(saved: dict[str, str | None]) -> None:
-    for var, value in saved.items():
-        if value is None:
-            os.environ.pop(var, None)
-        else:
-            os.environ[var] = value
 
 
 #: Seconds stopped workers get to exit after SIGTERM before SIGKILL.
@@ -217,7 +210,7 @@ def worker_context(adapter: str, threads: int):
         context.set_forkserver_preload(_preload(adapter))
         forkserver.ensure_running()  # a no-op when it runs already
     finally:
-        _restore_env(saved)
+        set_env(saved)
     return context
 
 
@@ -373,7 +366,7 @@ class ProcessEngine(Engine):
             self._channel = None
         self._starter = None
         clear_product_cache()
-        _restore_env(self._saved_env)
+        set_env(self._saved_env)
         self._saved_env = {}
 
     def _stop_workers(self) -> None:

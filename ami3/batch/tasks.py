@@ -336,7 +336,8 @@ _env_active = 0
 _env_saved: dict[str, str | None] = {}
 
 
-def _set_env(values: dict[str, str | None]) -> None:
+def set_env(values: dict[str, str | None]) -> None:
+    """Set environment variables (a value None removes the variable)."""
     for var, value in values.items():
         if value is None:
             os.environ.pop(var, None)
@@ -354,14 +355,14 @@ def task_env(ctx: WorkerContext):
         if _env_active == 0:
             _env_saved = {var: os.environ.get(var) for var in values}
         _env_active += 1
-        _set_env(values)
+        set_env(values)
     try:
         yield
     finally:
         with _env_lock:
             _env_active -= 1
             if _env_active == 0:
-                _set_env(_env_saved)
+                set_env(_env_saved)
 
 
 def execute(task: ExposureTask | GroupTask, ctx: WorkerContext) -> TaskResult:
