@@ -17,6 +17,7 @@ from pathlib import Path
 import batch_fakes as bf
 import numpy as np
 import pytest
+from astropy.io import fits
 
 from ami3.batch import BatchOptions, RunLock, RunLockedError, run_batch
 from ami3.batch.grouping import make_groups, parse_overrides
@@ -352,3 +353,30 @@ def test_dask_local_cluster_matches_jobs1_bit_for_bit(tmp_path, fakes, monkeypat
     assert len(names) == 18
     for name in names:
         assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "serial" / name).read_bytes()
+
+
+def test_a_batch_run_stamps_through_save_hooks_never_patching_a_step(tmp_path, fakes,
+                                                                    monkeypatch):
+    """The batch takes part in saving through the framework's save hooks: no step's
+    ``save_product`` is replaced, yet every product carries the run's provenance."""
+    from ami3.batch.provenance import CONFIG_KEY, DIGEST_KEY
+    from ami3.stpipe import Step
+
+    patched = []
+    original_setattr = Step.__setattr__
+
+    def guarded(self, name, value):
+        if name in ("save_product", "save_extra", "output_path"):
+            patched.append((type(self).__name__, name))
+        original_setattr(self, name, value)
+
+    monkeypatch.setattr(Step, "__setattr__", guarded)
+    truth = make_archive(tmp_path / "in")
+    cfg = load_run_config(write_config(tmp_path / "run.toml", "in", "out"))
+    result = run_batch(cfg, BatchOptions(jobs=1, adapter=fakes))
+    assert not result.failed and len(result.processed) == 18
+    assert patched == []
+    for name in truth:
+        for suffix in ("oi", "caloi") if "sci_" in name else ("oi",):
+            header = fits.getheader(tmp_path / "out" / name.replace("calints", suffix))
+            assert header[CONFIG_KEY] and header[DIGEST_KEY]

@@ -259,30 +259,35 @@ def _header_of(product: Any):
     return header
 
 
+class ProvenanceStamp:
+    """A save hook: stamps the run's provenance (and DATE) on every product a pipeline
+    saves and records the resolved paths in ``written``."""
+
+    def __init__(self, provenance: Provenance) -> None:
+        self.provenance = provenance
+        self.written: list[str] = []
+
+    def before_save(self, step, product: Any) -> None:
+        from ami3.datamodels.io import file_date
+
+        header = _header_of(product)
+        if header is not None:
+            self.provenance.stamp(header)
+            header["DATE"] = (file_date(), "UTC date this file was written")
+
+    def after_save(self, step, path: Path) -> None:
+        self.written.append(str(Path(path).resolve()))
+
+
 @contextmanager
 def stamping(pipeline, provenance: Provenance):
     """Within the block every step's saved product gets ``provenance``; yields the paths."""
-    from ami3.datamodels.io import file_date
-
-    written: list[str] = []
-    for step in pipeline.steps.values():
-        original = step.save_product
-
-        def save(product, suffix=None, _original=original):
-            header = _header_of(product)
-            if header is not None:
-                provenance.stamp(header)
-                header["DATE"] = (file_date(), "UTC date this file was written")
-            path = _original(product, suffix)
-            written.append(str(Path(path).resolve()))
-            return path
-
-        step.save_product = save
+    hook = ProvenanceStamp(provenance)
+    pipeline.save_hooks.append(hook)
     try:
-        yield written
+        yield hook.written
     finally:
-        for step in pipeline.steps.values():
-            step.__dict__.pop("save_product", None)
+        pipeline.save_hooks.remove(hook)
 
 
 def _run_exposure(task: ExposureTask, ctx: WorkerContext, adapter) -> TaskResult:

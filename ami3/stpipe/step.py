@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 from ami3.errors import ConfigError, os_error
 from ami3.stpipe.config import absolute_paths, load_toml, raise_problems, validate_params
@@ -43,6 +43,18 @@ def product_stem(name: str | os.PathLike) -> str:
         if stem.endswith("_" + suffix):
             return stem[: -len(suffix) - 1]
     return stem
+
+
+class SaveHook(Protocol):
+    """What a caller (a batch run) attaches to a step or pipeline to take part in saving.
+
+    ``before_save`` may add header cards to the product about to be written;
+    ``after_save`` learns where it went. Hooks of a step's parents apply too.
+    """
+
+    def before_save(self, step: "Step", product: Any) -> None: ...
+
+    def after_save(self, step: "Step", path: Path) -> None: ...
 
 
 class Step:
@@ -70,6 +82,8 @@ class Step:
         self.input_name: str | None = None
         #: files this run was given by path (never written over; see protected_inputs)
         self.input_paths: tuple[Path, ...] = ()
+        #: hooks called around every save of this step (and, for a pipeline, its steps')
+        self.save_hooks: list[SaveHook] = []
 
     def __getattr__(self, name: str) -> Any:
         params = self.__dict__.get("params")
@@ -211,11 +225,20 @@ class Step:
         refuse_clashes(output_clashes(self.planned_outputs(input_name),
                                       self.protected_inputs()))
 
+    def active_save_hooks(self) -> list[SaveHook]:
+        """This step's save hooks, then its parents'."""
+        parent = self.parent.active_save_hooks() if self.parent is not None else []
+        return self.save_hooks + parent
+
     def save_product(self, product: Any, suffix: str | None = None) -> Path:
         """Write ``product`` atomically (replacing an earlier product of the same name).
 
-        Never over an input of the run (:meth:`protected_inputs`): ConfigError.
+        Never over an input of the run (:meth:`protected_inputs`): ConfigError. The
+        :meth:`active_save_hooks` see the product before and its path after the write.
         """
+        hooks = self.active_save_hooks()
+        for hook in hooks:
+            hook.before_save(self, product)
         path = self.output_path(product, suffix)
         key = file_key(path)
         for source in self.protected_inputs():
@@ -227,6 +250,8 @@ class Step:
             self.log.info("replacing earlier product %s", path)
         product.write(path, overwrite=True)
         self.log.info("saved %s", path)
+        for hook in hooks:
+            hook.after_save(self, path)
         return path
 
     def save_extra(self, product: Any, suffix: str) -> Path | None:
