@@ -1,14 +1,15 @@
 """Real-data null test: every calibrator against every other calibrator of program 1093.
 
 Usage: ``PYTHONPATH=. .venv/bin/python benchmarks/real_null.py [--data DIR] [--jobs N]
-[--no-limits] [--no-abdor] [--amical]``.
+[--no-limits] [--no-abdor] [--no-null] [--amical] [--out PATH]``.
 
 Both sides are point sources (HD 37093 obs 015/016, HD 36805 obs 018/020), so the
 calibrated closure phases should be zero within their errors. For each pair of the same
 filter (the earlier file calibrated by the later one, each through ami3's default
 pipeline: badpix -> crop -> extract -> clip -> calibrate) the table has: the pointing
 (XOFFSET/YOFFSET) of each side; CP rms (deg); CP chi2_red with the product's covariance
-(OI_CORR; pseudo-inverse on its range, dof = its rank); V2 chi2_red against 1; the
+(OI_CORR; pseudo-inverse on its range, dof = its rank) and with the diagonal errors
+alone; V2 chi2_red against 1; the
 photon floor sigma_CP = 7 sqrt(1.5 / N_p) rad per integration over sqrt(frames used),
 of both sides in quadrature (N_p: the median frame's sum of SCI x EFFINTTM x GAIN, see
 ``ami3.modelling.floor.sigma_cp_photon``); and the 3-sigma contrast limits of
@@ -22,11 +23,17 @@ exactly its offset, by HD 37093 at its pointing only (015, what the nearest-in-t
 took) and across pointings (016), with the calibrator scatter term CALCPSYS and the
 chi2_red of ``ami3 fit`` (binary fit, cp+v2).
 
-AMICAL column: ``--amical`` runs AMICAL on the same pairs in its own venv
-``benchmarks/.venv-amical`` (``benchmarks/real_vs_amical.py`` shows how; it is made on
-first use, which needs the network); without it the column is left out.
+AMICAL columns: ``--amical`` runs AMICAL on the same pairs (A calibrated by B) in a
+separate process in its own venv ``benchmarks/.venv-amical`` (made on first use, which
+needs the network), with the settings of ``benchmarks/real_vs_amical.py`` (its documented
+NIRISS cleaning and extraction, ``calibrate``): CP rms, the floor with the integrations
+it used, CP chi2_red with its diagonal errors (its calibrated product has no
+covariance), V2 chi2_red. Without it the columns are left out.
 
-Products go under ``benchmarks/_work/real_null/``. About 3-4 minutes with --jobs 2.
+The tables are printed and written to ``--out`` (default
+``benchmarks/RESULTS-real_null.md``, with the command, date and commit; ``-``: print
+only). Products go under ``benchmarks/_work/real_null/``. About 3-4 minutes with
+--jobs 2, plus about a minute for AMICAL.
 """
 
 from __future__ import annotations
@@ -112,6 +119,7 @@ def calibrate_pair(sci: Path, cals: list[Path], folder: Path, limits: bool) -> d
     frames = int(str(res.frames).split("/")[0])
     fit = fit_companion([load_fitdata(res.product_path)], FitOptions(limits=limits))
     out = {"cp_rms": float(np.sqrt(np.mean(cp**2))), "chi2_cp": chi2_cp,
+           "chi2_cp_diag": float(np.mean((cp / np.asarray(prod.cp_err, float)) ** 2)),
            "chi2_v2": float(np.mean(((v2 - 1.0) / e2) ** 2)), "frames": frames,
            "fit_chi2": float(fit.chi2_red), "used": res.used, "pointing": res.pointing,
            "cal_frames": [int(o.product.n_frames) for o in outcomes[1:]],
@@ -158,7 +166,11 @@ def main() -> None:
     ap.add_argument("--no-null", action="store_true", help="skip the calibrator pairs")
     ap.add_argument("--amical", action="store_true",
                     help="AMICAL CP rms too (benchmarks/.venv-amical, made on first use)")
+    ap.add_argument("--out", default=str(HERE / "RESULTS-real_null.md"),
+                    help="markdown report to write ('-': print only)")
     args = ap.parse_args()
+    if args.out != "-" and not Path(args.out).resolve().parent.is_dir():
+        sys.exit(f"{args.out}: its folder does not exist")
     _quiet()
     root = Path(args.data)
     files = sorted(p for p in root.glob("corr_jw01093*_calints.fits")
@@ -175,11 +187,16 @@ def main() -> None:
                  / info[a]["filter"], not args.no_limits) for a, b in pairs]
         jobs += [(root / ABDOR, cals, WORK / "abdor" / name, False) for name, cals in abdor]
         results = list(pool.map(_task, jobs))
-    amical = run_amical(pairs, info) if args.amical else None
+    amical = run_amical(pairs, info) if args.amical and pairs else None
+    lines = preamble(sys.argv[1:], amical is not None)
     if pairs:
-        print_null(pairs, info, results[:len(pairs)], amical, not args.no_limits)
+        lines += null_table(pairs, info, results[:len(pairs)], amical, not args.no_limits)
     if abdor:
-        print_abdor(abdor, results[len(pairs):])
+        lines += [""] + abdor_table(abdor, results[len(pairs):])
+    print("\n".join(lines))
+    if args.out != "-":
+        write_results(Path(args.out), lines)
+        print(f"\nwritten: {args.out}")
 
 
 def abdor_cases(root: Path, files: list[Path]) -> list[tuple[str, list[Path]]]:
@@ -200,53 +217,157 @@ def abdor_cases(root: Path, files: list[Path]) -> list[tuple[str, list[Path]]]:
             ("016 only (across pointings)", [p for p in f480 if "93016" in p.name])]
 
 
-def run_amical(pairs, info) -> list[float]:
+def run_amical(pairs, info) -> list[dict]:
+    """AMICAL's calibrated pairs (A by B), in its own venv: CP rms, chi2s, frames used.
+
+    AMICAL's calibrated product has diagonal errors only, so its CP chi2_red is over the
+    35 triangles with its own ``e_cp``; V2 chi2_red as for ami3 (against 1).
+    """
     sys.path.insert(0, str(HERE))
     import real_vs_amical as rva
 
     got = rva.run_amical([(f"{label(a)}-{label(b)}", info[a]["filter"], a, b) for a, b in pairs])
-    return [float(np.sqrt(np.mean(np.asarray(g["cp"]) ** 2))) for g in got]
+    out = []
+    for g in got:
+        cp, e_cp = np.asarray(g["cp"], float), np.asarray(g["e_cp"], float)
+        v2, e_v2 = np.asarray(g["v2"], float), np.asarray(g["e_v2"], float)
+        out.append({"cp_rms": float(np.sqrt(np.mean(cp**2))),
+                    "chi2_cp": float(np.mean((cp / e_cp) ** 2)),
+                    "chi2_v2": float(np.mean(((v2 - 1.0) / e_v2) ** 2)),
+                    "frames": tuple(int(n) for n in g["frames"])})
+    return out
 
 
-def print_null(pairs, info, results, amical, limits: bool) -> None:
+def amical_version() -> str:
+    """The AMICAL version in its venv (``?`` when it cannot be read)."""
+    import subprocess
+
+    py = HERE / ".venv-amical" / "bin" / "python"
+    proc = subprocess.run([str(py), "-c", "import amical; print(amical.__version__)"],
+                          capture_output=True, text=True)
+    return proc.stdout.strip().splitlines()[-1] if proc.returncode == 0 and proc.stdout else "?"
+
+
+def _span(values, digits: int = 2) -> str:
+    """'0.10-0.12' (min-max to ``digits`` decimals), or one value when they round alike."""
+    lo, hi = f"{min(values):.{digits}f}", f"{max(values):.{digits}f}"
+    return lo if lo == hi else f"{lo}-{hi}"
+
+
+def null_table(pairs, info, results, amical, limits: bool) -> list[str]:
+    """Markdown lines: one row per pair (ami3, then AMICAL), then a summary per filter."""
     seps = "/".join(f"{s:.0f}" for s in SEPS_MAS)
     head = ["filter", "pair", "pointing A", "pointing B", "same", "CP rms (deg)",
-            "floor (deg)", "rms/floor", "CP chi2_red", "V2 chi2_red"]
+            "floor (deg)", "rms/floor", "CP chi2_red", "CP chi2_red diag", "V2 chi2_red"]
     if amical is not None:
-        head.append("AMICAL CP rms")
+        head += ["AMICAL CP rms", "AMICAL floor", "AMICAL rms/floor", "AMICAL CP chi2_red diag",
+                 "AMICAL V2 chi2_red"]
     if limits:
         head += [f"3σ Δmag fit @{seps} mas", "3σ Δmag photon floor"]
-    print("Calibrator against calibrator, program 1093 (A calibrated by B; ami3 defaults)\n")
-    print("| " + " | ".join(head) + " |")
-    print("|" + "---|" * len(head))
+    lines = ["Calibrator against calibrator, program 1093 (A calibrated by B; ami3 defaults"
+             + (", AMICAL beside" if amical is not None else "") + ")", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     order = sorted(range(len(pairs)), key=lambda k: (info[pairs[k][0]]["filter"], k))
+    groups: dict[tuple[str, bool], list[int]] = {}
     for k in order:
         (a, b), r = pairs[k], results[k]
         ia, ib = info[a], info[b]
         fl = floor_deg(ia, r["frames"], ib, r["cal_frames"][0])
-        same = np.hypot(*np.subtract(ia["xy"], ib["xy"])) <= 0.05
+        same = bool(np.hypot(*np.subtract(ia["xy"], ib["xy"])) <= 0.05)
+        groups.setdefault((ia["filter"], same), []).append(k)
         row = [ia["filter"], f"{label(a)} / {label(b)}", _where(ia["xy"]), _where(ib["xy"]),
                "yes" if same else "NO", f"{r['cp_rms']:.3f}", f"{fl:.3f}",
-               f"{r['cp_rms'] / fl:.2f}", f"{r['chi2_cp']:.2f}", f"{r['chi2_v2']:.2f}"]
+               f"{r['cp_rms'] / fl:.2f}", f"{r['chi2_cp']:.2f}", f"{r['chi2_cp_diag']:.2f}",
+               f"{r['chi2_v2']:.2f}"]
         if amical is not None:
-            row.append(f"{amical[k]:.3f}")
+            m = amical[k]
+            afl = floor_deg(ia, m["frames"][0], ib, m["frames"][1])
+            m["floor"] = afl
+            row += [f"{m['cp_rms']:.3f}", f"{afl:.3f}", f"{m['cp_rms'] / afl:.2f}",
+                    f"{m['chi2_cp']:.2f}", f"{m['chi2_v2']:.2f}"]
         if limits:
             row.append("/".join(f"{v:.1f}" for v in r.get("limits", [np.nan] * 4)))
             row.append("/".join(f"{v:.1f}" for v in floor_limits(ia, r["frames"], ib,
                                                                  r["cal_frames"][0])))
-        print("| " + " | ".join(row) + " |")
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Summary (min-max over the pairs of each filter and pointing match)", ""]
+    head = ["filter", "same pointing", "pairs", "ami3 CP rms (deg)", "ami3 rms/floor",
+            "ami3 CP chi2_red (cov)", "ami3 V2 chi2_red"]
+    if amical is not None:
+        head += ["AMICAL CP rms (deg)", "AMICAL rms/floor", "AMICAL CP chi2_red diag",
+                 "AMICAL V2 chi2_red"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (filt, same), ks in sorted(groups.items(), key=lambda g: (g[0][0], not g[0][1])):
+        rs = [results[k] for k in ks]
+        floors = [floor_deg(info[pairs[k][0]], results[k]["frames"], info[pairs[k][1]],
+                            results[k]["cal_frames"][0]) for k in ks]
+        row = [filt, "yes" if same else "NO", str(len(ks)), _span([r["cp_rms"] for r in rs], 3),
+               _span([r["cp_rms"] / f for r, f in zip(rs, floors, strict=True)]),
+               _span([r["chi2_cp"] for r in rs]), _span([r["chi2_v2"] for r in rs])]
+        if amical is not None:
+            ms = [amical[k] for k in ks]
+            row += [_span([m["cp_rms"] for m in ms], 3),
+                    _span([m["cp_rms"] / m["floor"] for m in ms]),
+                    _span([m["chi2_cp"] for m in ms]), _span([m["chi2_v2"] for m in ms])]
+        lines.append("| " + " | ".join(row) + " |")
     if amical is None:
-        print("\nAMICAL column: run with --amical (AMICAL in benchmarks/.venv-amical, made on "
-              "first use as in benchmarks/real_vs_amical.py; needs the network once).")
+        lines += ["", "AMICAL columns: run with --amical (AMICAL in benchmarks/.venv-amical, "
+                  "made on first use; needs the network once)."]
+    return lines
 
 
-def print_abdor(cases, results) -> None:
-    print("\nAB Dor (obs 012) F480M 03102 by four calibrator sets; ami3 fit (binary, cp+v2)\n")
-    print("| calibrators | NCALUSED | CALPOINT | CALCPSYS (deg) | fit chi2_red |")
-    print("|---|---|---|---|---|")
+def abdor_table(cases, results) -> list[str]:
+    """Markdown lines of the AB Dor table."""
+    lines = ["AB Dor (obs 012) F480M 03102 by four calibrator sets; ami3 fit (binary, cp+v2)",
+             "", "| calibrators | NCALUSED | CALPOINT | CALCPSYS (deg) | fit chi2_red |",
+             "|---|---|---|---|---|"]
     for (name, _), r in zip(cases, results, strict=True):
         tau = "-" if r["tau"] is None else f"{r['tau']:.3f}"
-        print(f"| {name} | {r['used']} | {r['pointing']} | {tau} | {r['fit_chi2']:.2f} |")
+        lines.append(f"| {name} | {r['used']} | {r['pointing']} | {tau} | "
+                     f"{r['fit_chi2']:.2f} |")
+    return lines
+
+
+def preamble(argv: list[str], amical: bool) -> list[str]:
+    """Title, command, date, commit and (with AMICAL) its version and settings."""
+    import datetime
+    import os
+    import subprocess
+
+    git = ["git", "-C", str(HERE.parent)]
+    commit = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip() or "?"
+    dirty = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no", "--",
+                            "ami3", "benchmarks", ":!benchmarks/RESULTS-*"],
+                           capture_output=True, text=True).stdout.strip()
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    lines = ["# Real-data null test: calibrator against calibrator, program 1093", "",
+             "Written by `benchmarks/real_null.py` (do not edit by hand; run it again).", "",
+             f"- command: `PYTHONPATH=. python benchmarks/real_null.py {' '.join(argv)}`",
+             f"- date: {now}; ami3 commit {commit}" + (" (with local changes)" if dirty else "")
+             + f"; load average {os.getloadavg()[0]:.1f}",
+             "- ami3: default pipeline (badpix, crop, extract, clip, calibrate); CP chi2_red "
+             "with the product's covariance (pseudo-inverse, dof = its rank); diag: "
+             "over the 35 triangles with the diagonal errors alone; V2 chi2_red against 1.",
+             "- floor: photon-noise CP error of the pair, both sides in quadrature, "
+             "7 sqrt(1.5/N_p) rad per integration over sqrt(integrations used).",
+             "- pointing: XOFFSET/YOFFSET (arcsec); same: within 0.05 arcsec."]
+    if amical:
+        lines.append(f"- AMICAL {amical_version()} in its own venv (benchmarks/.venv-amical), "
+                     "as its docs give for NIRISS: `select_clean_data(isz=69, r1=32, dr=2, "
+                     "apod=True, window=32, clip=False)`, `extract_bs(maskname='g7', "
+                     "instrum='NIRISS', peakmethod='fft', fw_splodge=0.7, "
+                     "bs_multi_tri=False)`, `calibrate(A, B)`; its calibrated product has "
+                     "diagonal errors only (chi2 over 35 triangles); floor with the "
+                     "integrations it used.")
+    return lines + [""]
+
+
+def write_results(path: Path, lines: list[str]) -> None:
+    """Write the report whole (a temporary file renamed over ``path``)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)
 
 
 if __name__ == "__main__":

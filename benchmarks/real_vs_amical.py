@@ -45,14 +45,19 @@ import numpy as np
 import amical
 pairs = json.loads(sys.argv[1])
 out = []
+done = {}
 def extract(path, filt):
-    cube = amical.select_clean_data(path, clip=False, isz=69, r1=32, dr=2, apod=True,
-                                    window=32, f_kernel=None, ihdu=0, display=False)
-    return amical.extract_bs(cube, path, maskname="g7", filtname=filt, instrum="NIRISS",
-                             targetname="x", bs_multi_tri=False, peakmethod="fft",
-                             fw_splodge=0.7, display=False)
+    """(raw observables, integrations used) of one file, extracted once per run."""
+    if path not in done:
+        cube = amical.select_clean_data(path, clip=False, isz=69, r1=32, dr=2, apod=True,
+                                        window=32, f_kernel=None, ihdu=0, display=False)
+        bs = amical.extract_bs(cube, path, maskname="g7", filtname=filt, instrum="NIRISS",
+                               targetname="x", bs_multi_tri=False, peakmethod="fft",
+                               fw_splodge=0.7, display=False)
+        done[path] = (bs, int(len(cube)))
+    return done[path]
 for label, filt, sci, cal in pairs:
-    bs_t, bs_c = extract(sci, filt), extract(cal, filt)
+    (bs_t, n_t), (bs_c, n_c) = extract(sci, filt), extract(cal, filt)
     c = amical.calibrate(bs_t, bs_c)
     m = bs_t.mask
     bl = (np.asarray(m.bl2h_ix).T + 1).tolist()
@@ -61,7 +66,8 @@ for label, filt, sci, cal in pairs:
     tri = [[int(h[0, b1]) + 1, int(h[1, b1]) + 1, int(h[1, b2]) + 1] for b1, b2 in b2[:2].T]
     out.append({"label": label, "filter": filt, "cp": np.ravel(c.cp).tolist(),
                 "e_cp": np.ravel(c.e_cp).tolist(), "v2": np.ravel(c.vis2).tolist(),
-                "e_v2": np.ravel(c.e_vis2).tolist(), "bl": bl, "tri": tri})
+                "e_v2": np.ravel(c.e_vis2).tolist(), "bl": bl, "tri": tri,
+                "frames": [n_t, n_c]})
 print("AMICAL_JSON " + json.dumps(out))
 '''
 
