@@ -321,7 +321,7 @@ def test_cpu_threads_restores_torch_and_blas_threads():
     them back afterwards, also when the block raises; None leaves them alone."""
     from threadpoolctl import threadpool_info
 
-    from ami3.core.observables import cpu_threads
+    from ami3.threads import cpu_threads
 
     def blas() -> list[int]:
         return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]

@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from ami3 import __version__
-from ami3.datamodels.io import atomic_output
+from ami3.datamodels.io import atomic_output, atomic_write_text
 
 
 @dataclass
@@ -142,9 +142,7 @@ def _iso(t: float) -> str:
 def write_report(path: Path, result, cfg=None) -> Path:
     """Write the JSON report atomically; returns its path."""
     text = json.dumps(report_dict(result, cfg), indent=2, default=str) + "\n"
-    with atomic_output(path, overwrite=True) as tmp:
-        tmp.write_text(text)
-    return path
+    return atomic_write_text(path, text)
 
 
 def run_report_name(latest: str, when: float | None = None, pid: int | None = None) -> str:

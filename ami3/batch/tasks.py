@@ -20,7 +20,6 @@ import importlib
 import json
 import logging
 import os
-import sys
 import threading
 import time
 import traceback
@@ -34,6 +33,8 @@ from typing import Any
 from ami3.batch.provenance import Provenance
 from ami3.errors import Ami3Error, os_error
 from ami3.stpipe.progress import StepProgress, progress_hook
+from ami3.threads import cpu_threads
+from ami3.threads import set_torch_threads as set_threads
 
 log = logging.getLogger(__name__)
 
@@ -200,18 +201,6 @@ def _pipeline(ctx: WorkerContext):
     return cache[ctx.key]
 
 
-def set_threads(n: int | None) -> int | None:
-    """Fix torch's intra-op threads (when torch is in use) so that reductions run in the
-    same order on every engine; returns the previous number (None without torch)."""
-    torch = sys.modules.get("torch")
-    if torch is None or n is None:
-        return None
-    before = torch.get_num_threads()
-    if before != n:
-        torch.set_num_threads(n)
-    return before
-
-
 def load_product(adapter, path: Path) -> Any:
     """``adapter.load_exposure_product(path)``, parsed once per worker while the file is
     unchanged: every science group of a filter reads the same calibrator products, and
@@ -326,16 +315,6 @@ def _run_group(task: GroupTask, ctx: WorkerContext, adapter) -> TaskResult:
     return result
 
 
-@contextmanager
-def _thread_limits(n: int):
-    """BLAS and OpenMP pools limited to ``n`` threads for the task (threadpoolctl): the
-    same on every engine, and no oversubscription with several workers."""
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=n):
-        yield
-
-
 _env_lock = threading.Lock()
 _env_active = 0
 _env_saved: dict[str, str | None] = {}
@@ -372,7 +351,7 @@ def task_env(ctx: WorkerContext):
 
 def execute(task: ExposureTask | GroupTask, ctx: WorkerContext) -> TaskResult:
     """Run one task; never raises for a bad input (the error goes in the result)."""
-    with task_env(ctx), _thread_limits(ctx.threads):
+    with task_env(ctx), cpu_threads(ctx.threads):
         return _execute(task, ctx)
 
 

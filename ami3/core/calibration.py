@@ -77,16 +77,13 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from scipy.special import ndtri_exp
 
+from ami3.instrument import wrap_phase
+
 log = logging.getLogger(__name__)
 
 RATIO = "ratio"
 PHASE = "phase"
 KINDS = frozenset({RATIO, PHASE})
-
-
-def wrap_phase(x: np.ndarray) -> np.ndarray:
-    """Wrap radians to [-pi, pi)."""
-    return (np.asarray(x, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 @dataclass(frozen=True)

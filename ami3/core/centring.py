@@ -44,13 +44,13 @@ import torch
 
 from ami3.core.cubes import Progress, add_frames, chunks, is_array, nanmedian_frame, scan
 from ami3.errors import ProcessingError
-from ami3.instrument import PIXEL_SCALE_MAS, get_filter
+from ami3.instrument import HOLE_FLAT_TO_FLAT_M, PIXEL_SCALE_MAS, RAD_PER_MAS, get_filter
 
 log = logging.getLogger(__name__)
 
-MAS_TO_RAD = np.pi / 180 / 3.6e6
+MAS_TO_RAD = RAD_PER_MAS
 #: Projected flat-to-flat width of one mask hole (m); sets the window scale.
-HOLE_WIDTH_M = 0.82
+HOLE_WIDTH_M = HOLE_FLAT_TO_FLAT_M
 #: Largest pupil lag (m) used by the phase-slope fit: well inside the central splodge and
 #: short of the nearest baseline splodges (1.32 m baselines, inner edge at 0.50 m).
 MAX_LAG_M = 0.35

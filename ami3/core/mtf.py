@@ -22,9 +22,15 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 from skimage.draw import polygon
 
-from ami3.instrument import Mask, detector_hole_centres, get_filter
+from ami3.instrument import (
+    HOLE_FLAT_TO_FLAT_M,
+    RAD_PER_MAS,
+    Mask,
+    detector_hole_centres,
+    get_filter,
+)
 
-MAS = np.pi / 180 / 3.6e6
+MAS = RAD_PER_MAS
 #: Pupil-plane grid used for autocorrelations: samples and spacing (metres).
 _PUPIL_N = 512
 _PUPIL_DX = 16.0 / _PUPIL_N
@@ -186,8 +192,8 @@ def _mtf_cached(shape, pixel_scale_mas, filter_name, n_wavelengths, flat_to_flat
 
 
 def nrm_mtf(shape: tuple[int, int], pixel_scale_mas: tuple[float, float], filter_name: str,
-            *, n_wavelengths: int = 3, flat_to_flat: float = 0.82, rotation_deg: float = 0.0,
-            scale: float = 1.0) -> np.ndarray:
+            *, n_wavelengths: int = 3, flat_to_flat: float = HOLE_FLAT_TO_FLAT_M,
+            rotation_deg: float = 0.0, scale: float = 1.0) -> np.ndarray:
     """Band-averaged |OTF| (ny, nx) in fft2 order, 1 at zero frequency (read-only, cached).
 
     ``n_wavelengths = 3`` samples the band edges and centre (Ireland 2013).
@@ -219,7 +225,7 @@ def _hole_ac(flat_to_flat: float) -> np.ndarray:
 
 def splodge_mtf(shape: tuple[int, int], pixel_scale_mas: tuple[float, float],
                 baseline_m: tuple[float, float], wavelengths: np.ndarray, weights: np.ndarray,
-                *, flat_to_flat: float = 0.82) -> np.ndarray:
+                *, flat_to_flat: float = HOLE_FLAT_TO_FLAT_M) -> np.ndarray:
     """Band-averaged MTF (ny, nx), fft2 order, of one baseline's splodge at +baseline only.
 
     The single-hole autocorrelation centred on ``baseline_m`` (detector frame, metres),

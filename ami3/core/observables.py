@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import math
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import lru_cache, partial
 
@@ -51,8 +50,9 @@ from ami3.core.splodges import (
     splodge_geometry,
 )
 from ami3.core.windows import WINDOW_KINDS, centred_windows, pixel_coordinates
-from ami3.instrument import get_filter
+from ami3.instrument import HOLE_FLAT_TO_FLAT_M, get_filter
 from ami3.instrument.mask import triangle_baselines
+from ami3.threads import cpu_threads
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +83,7 @@ class ExtractOptions:
     window_order: float = 4.0
     rotation_deg: float = 0.0
     scale: float = 1.0
-    flat_to_flat: float = 0.82
+    flat_to_flat: float = HOLE_FLAT_TO_FLAT_M
     n_noise: int = 16
     pixel_mtf: bool = True
     n_iter: int | None = None
@@ -576,29 +576,6 @@ def _run_chunks(images, plan, *, device, dtype, chunk, centres, window_centre, n
                 tick(sl.stop)
 
     return _collect(rows())
-
-
-@contextmanager
-def cpu_threads(n: int | None):
-    """Run the block with ``n`` torch intra-op threads and BLAS threads (threadpoolctl;
-    None: leave both as they are), then restore.
-
-    The work is many small tensor and matrix operations; on a shared or small machine one
-    thread per process is fastest (several threads spin against each other: the fringe
-    fit's 157 x 157 constraint solve took 44 ms on 2 BLAS threads, 1 ms on one).
-    """
-    if not n:
-        yield
-        return
-    from threadpoolctl import threadpool_limits
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(int(n))
-    try:
-        with threadpool_limits(limits=int(n)):
-            yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,

@@ -37,7 +37,13 @@ from ami3.core.mtf import (
     nrm_mtf,
     splodge_mtf,
 )
-from ami3.instrument import Mask, baseline_pairs, detector_hole_centres, get_filter
+from ami3.instrument import (
+    HOLE_FLAT_TO_FLAT_M,
+    Mask,
+    baseline_pairs,
+    detector_hole_centres,
+    get_filter,
+)
 from ami3.instrument.orientation import exposure_cd
 
 log = logging.getLogger(__name__)
@@ -86,7 +92,7 @@ def detector_frequencies(holes_m: np.ndarray, pixel_scale: tuple[float, float],
 
 def splodge_geometry(shape: tuple[int, int], pixel_scale: tuple[float, float], filter_name: str,
                      *, rotation_deg: float = 0.0, scale: float = 1.0,
-                     flat_to_flat: float = 0.82) -> SplodgeGeometry:
+                     flat_to_flat: float = HOLE_FLAT_TO_FLAT_M) -> SplodgeGeometry:
     """Splodge geometry for an image of ``shape`` with ``pixel_scale`` (x, y) mas/pixel."""
     filt = get_filter(filter_name)
     holes = detector_hole_centres(Mask().hole_centres, rotation_deg=rotation_deg, scale=scale)
@@ -121,7 +127,7 @@ def sky_uv(freq: np.ndarray, wavelength: float, pixel_scale: tuple[float, float]
 
 @lru_cache(maxsize=16)
 def noise_frequencies(shape: tuple[int, int], pixel_scale: tuple[float, float], filter_name: str,
-                      n: int = 16, flat_to_flat: float = 0.82) -> np.ndarray:
+                      n: int = 16, flat_to_flat: float = HOLE_FLAT_TO_FLAT_M) -> np.ndarray:
     """``n`` grid frequencies (n, 2) cycles/pixel well outside the MTF support.
 
     Chosen in one half-plane, at least 2 Fourier pixels from the support and 2 from the

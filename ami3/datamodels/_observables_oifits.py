@@ -8,6 +8,7 @@ import numpy as np
 from astropy.io import fits
 from astropy.table import Table
 
+from ami3.datamodels.observation import RESPONSE_EXTNAME, ObservationInfo
 from ami3.datamodels.oifits import (
     ObsContext,
     OIFits,
@@ -22,6 +23,7 @@ from ami3.datamodels.oifits import (
     make_wavelength_table,
     primary_header,
 )
+from ami3.instrument import HOLE_FLAT_TO_FLAT_M, PIXEL_SCALE_MAS
 from ami3.instrument.mask import baseline_pairs, closure_quads, closure_triangles
 
 CORRNAME = "AMI3_CP"
@@ -76,8 +78,8 @@ def _common(product, mjd, int_time, mjd_end):
     insname = f"NIRISS_{info.filter or 'UNKNOWN'}"
     pos, uvs, sta = _geometry(np.asarray(product.u), np.asarray(product.v))
     fov_arcsec = float(product.header.get("AMI3WRAD", 0.0)) / 1000.0
-    array = make_array_table(pos, diameter_m=float(product.header.get("AMI3HOLE", 0.82)),
-                             fov_arcsec=fov_arcsec)
+    hole_m = float(product.header.get("AMI3HOLE", HOLE_FLAT_TO_FLAT_M))
+    array = make_array_table(pos, diameter_m=hole_m, fov_arcsec=fov_arcsec)
     target = make_target_table(info.target or "UNKNOWN", info.ra if np.isfinite(info.ra) else 0.0,
                                info.dec if np.isfinite(info.dec) else 0.0,
                                category="CAL" if info.is_psf else "SCI")
@@ -131,14 +133,10 @@ def raw_to_oifits(raw) -> OIFits:
 
 def _put_response(oi: OIFits, response) -> None:
     if response is not None:
-        from ami3.datamodels.observables import RESPONSE_EXTNAME
-
         oi.extra[RESPONSE_EXTNAME] = response
 
 
 def _get_response(oi: OIFits):
-    from ami3.datamodels.observables import RESPONSE_EXTNAME
-
     tab = oi.extra.get(RESPONSE_EXTNAME)
     return None if tab is None else Table(tab, copy=True)
 
@@ -152,8 +150,6 @@ def _first(tables: list[Table], what: str, filename) -> Table:
 
 
 def _info_from(oi: OIFits):
-    from ami3.datamodels.observables import ObservationInfo
-
     h = oi.primary
     insname = next(iter(oi.wavelength))
     return ObservationInfo(
@@ -161,7 +157,8 @@ def _info_from(oi: OIFits):
         dec=float(h.get("DEC", np.nan)), mjd=float(h.get("MJD-OBS", np.nan)),
         int_time=float(h.get("AMI3INTT", 0.0)), filter=insname.replace("NIRISS_", ""),
         is_psf=bool(h.get("AMI3PSF", False)), pa_aper=float(h.get("AMI3PAAP", 0.0)),
-        pixel_scale=(float(h.get("AMI3PSCX", 65.3249)), float(h.get("AMI3PSCY", 65.7226))),
+        pixel_scale=(float(h.get("AMI3PSCX", PIXEL_SCALE_MAS[0])),
+                     float(h.get("AMI3PSCY", PIXEL_SCALE_MAS[1]))),
         date_obs=str(h.get("DATE-OBS", "")), program=str(h.get("PROG_ID", "")))
 
 

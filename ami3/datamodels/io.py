@@ -49,6 +49,13 @@ def atomic_output(path: str | os.PathLike, *, overwrite: bool = False,
             os.unlink(tmp)
 
 
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically, replacing an earlier file; returns the path."""
+    with atomic_output(path, overwrite=True) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
 def atomic_write_hdulist(
     hdul: fits.HDUList, path: str | os.PathLike, *, overwrite: bool = False,
     protect: tuple[str | os.PathLike, ...] = (),

@@ -32,6 +32,9 @@ HOLE_CENTRES_M = np.array(
         [1.14315, 1.98],
     ]
 )
+#: Flat-to-flat size of each (hexagonal) hole, metres in the pupil.
+HOLE_FLAT_TO_FLAT_M = 0.82
+
 HOLE_SEGMENTS = ("B4", "C2", "B5", "B2", "C1", "B6", "C6")
 #: Circumscribing pupil diameter used by STScI tools, metres.
 NRM_CIRCUMSCRIBED_DIAMETER_M = 6.559348
@@ -152,7 +155,7 @@ class Mask:
     """The NRM geometry; ``hole_centres`` (nholes, 2) metres in the V2-V3 frame."""
 
     hole_centres: np.ndarray = field(default_factory=lambda: HOLE_CENTRES_M.copy())
-    flat_to_flat: float = 0.82
+    flat_to_flat: float = HOLE_FLAT_TO_FLAT_M
     segments: tuple[str, ...] = HOLE_SEGMENTS
 
     @property

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ami3.instrument.detector import PIXEL_SCALE_MAS
+from ami3.instrument.units import MAS_PER_DEG
 
 NIRISS_V3I_YANG_DEG = 0.5613
 NIRISS_VPARITY = -1
@@ -75,7 +76,7 @@ def cd_matrix(
 ) -> np.ndarray:
     """CD matrix (2, 2) in deg/pixel: (dRA cos dec, dDec) = CD @ (dx, dy)."""
     p = np.deg2rad(pa_aper)
-    xs, ys = (s / 3.6e6 for s in pixel_scale)
+    xs, ys = (s / MAS_PER_DEG for s in pixel_scale)
     return np.array([[-xs * np.cos(p), ys * np.sin(p)], [xs * np.sin(p), ys * np.cos(p)]])
 
 
@@ -94,5 +95,5 @@ def pa_from_cd(cd: np.ndarray, dx: float = 0.0, dy: float = 1.0) -> float:
 
 def pixel_scale_from_cd(cd: np.ndarray) -> tuple[float, float]:
     """Per-axis pixel scale (x, y) in mas/pixel from the column norms of a CD matrix."""
-    cd = np.asarray(cd, dtype=float) * 3.6e6
+    cd = np.asarray(cd, dtype=float) * MAS_PER_DEG
     return float(np.hypot(*cd[:, 0])), float(np.hypot(*cd[:, 1]))

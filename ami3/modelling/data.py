@@ -19,37 +19,15 @@ from typing import Any
 import numpy as np
 
 from ami3.errors import InputDataError
+from ami3.modelling.window import FovWindow, window_from_header
 
 log = logging.getLogger(__name__)
 
-#: Header keywords the ami3 extract step writes to describe its image-plane window.
-WINDOW_KEYS = {"type": "AMI3WTYP", "radius": "AMI3WRAD", "order": "AMI3WORD",
-               "extractor": "AMI3EXTR", "hole": "AMI3HOLE"}
 #: Header keyword (ami3 extract): F when the observables were taken at exact frequencies,
 #: i.e. carry no bandwidth smearing; the model then does not smear either.
 SMEAR_KEY = "AMI3SMR"
 #: Header keyword (ami3): number of integrations averaged (sample size of OI_CORR).
 NFRAMES_KEY = "AMI3NFRM"
-
-
-@dataclass(frozen=True)
-class FovWindow:
-    """Image-plane window an extraction applied around the PSF centre it measured (the
-    scene's windowed photocentre, for ami3's extract step), for the FoV response.
-
-    kind : {"none", "supergauss", "hanning", "tophat"}
-    radius_mas : half-width at which a super-Gaussian falls to 1/e (or the Hanning /
-        top-hat half width), mas.
-    order : super-Gaussian exponent (4 for exp(-(r/R)^4)).
-    envelope : also weight by the single-hole envelope (fringe-fitting extractors).
-    hole_m : hole flat-to-flat size, metres, for the envelope.
-    """
-
-    kind: str = "none"
-    radius_mas: float = 0.0
-    order: float = 4.0
-    envelope: bool = False
-    hole_m: float = 0.82
 
 
 @dataclass
@@ -307,20 +285,6 @@ def _corr_matrix(oif: Any) -> np.ndarray | None:
     return c
 
 
-def window_from_header(header: Any) -> FovWindow:
-    """The extraction window recorded by ami3's extract step, or none for other files."""
-    if header is None or WINDOW_KEYS["type"] not in header:
-        return FovWindow()
-    kind = str(header[WINDOW_KEYS["type"]]).strip().lower()
-    return FovWindow(
-        kind=kind,
-        radius_mas=float(header.get(WINDOW_KEYS["radius"], 0.0)),
-        order=float(header.get(WINDOW_KEYS["order"], 4.0)),
-        envelope=str(header.get(WINDOW_KEYS["extractor"], "")).strip().upper() == "FRINGEFIT",
-        hole_m=float(header.get(WINDOW_KEYS["hole"], 0.82)),
-    )
-
-
 def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = None,
                         fov: bool | None = None) -> FitData:
     """Flatten an ``OIFits`` object (the ``ami3.datamodels.oifits`` contract).
@@ -358,7 +322,7 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
     smeared = bool(header.get(SMEAR_KEY, True)) if header is not None else True
     nframes = header.get(NFRAMES_KEY) if header is not None else None
     from ami3.datamodels.observables import RESPONSE_EXTNAME
-    from ami3.modelling.response import ProductResponse  # imports this module
+    from ami3.modelling.response import ProductResponse
 
     table = getattr(oif, "extra", {}).get(RESPONSE_EXTNAME) if fov is not False else None
     response = None

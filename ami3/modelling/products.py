@@ -12,7 +12,7 @@ import numpy as np
 from astropy.io import fits
 
 import ami3
-from ami3.datamodels.io import atomic_output, atomic_write_hdulist
+from ami3.datamodels.io import atomic_write_hdulist, atomic_write_text
 from ami3.modelling.fit import Companion, FitResult
 from ami3.modelling.limits import LimitsResult
 from ami3.modelling.plots import chi2_map_figure, corner_figure, limits_figure, save_figure
@@ -80,12 +80,6 @@ def result_dict(r: FitResult) -> dict:
     return _clean(out)
 
 
-def _atomic_text(path: Path, text: str) -> Path:
-    with atomic_output(path, overwrite=True) as tmp:
-        tmp.write_text(text)
-    return path
-
-
 def limits_hdulist(lim: LimitsResult) -> fits.HDUList:
     """Radial curves (table CURVES) and the maps (images ABSIL, INJECTION, flux ratio)."""
     cols = [fits.Column("SEP_MAS", "D", unit="mas", array=lim.sep_mas)]
@@ -136,13 +130,13 @@ def write_products(r: FitResult, output_dir: str | os.PathLike, stem: str,
                    *, overwrite: bool = True) -> list[Path]:
     """Write every product of ``r`` into ``output_dir``; returns the paths written."""
     out = Path(output_dir)
-    paths = [_atomic_text(out / f"{stem}_fit.json", json.dumps(result_dict(r), indent=2)),
+    paths = [atomic_write_text(out / f"{stem}_fit.json", json.dumps(result_dict(r), indent=2)),
              save_figure(chi2_map_figure(r), out / f"{stem}_chi2map.png")]
     if r.mcmc is not None:
         paths.append(save_figure(corner_figure(r.mcmc), out / f"{stem}_corner.png"))
     if r.limits is not None:
         paths.append(atomic_write_hdulist(limits_hdulist(r.limits), out / f"{stem}_limits.fits",
                                           overwrite=overwrite))
-        paths.append(_atomic_text(out / f"{stem}_limits.csv", limits_csv(r.limits)))
+        paths.append(atomic_write_text(out / f"{stem}_limits.csv", limits_csv(r.limits)))
         paths.append(save_figure(limits_figure(r.limits), out / f"{stem}_limits.png"))
     return paths

@@ -47,9 +47,10 @@ from functools import lru_cache
 import numpy as np
 from scipy.special import j1
 
-from ami3.modelling.data import FovWindow
+from ami3.instrument import RAD_PER_MAS
+from ami3.modelling.window import FovWindow
 
-MAS = np.pi / 180.0 / 3.6e6  # radians per mas
+MAS = RAD_PER_MAS
 #: Window value below which it counts as zero when sizing the maps.
 WINDOW_EPS = 1e-10
 

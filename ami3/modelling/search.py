@@ -37,6 +37,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter
 from scipy.optimize import least_squares, minimize_scalar
 
+from ami3.instrument import HOLE_FLAT_TO_FLAT_M
 from ami3.instrument.orientation import radec_to_sep_pa
 from ami3.modelling.data import FitData
 from ami3.modelling.models import MAS, SceneModel
@@ -344,7 +345,7 @@ def default_rmax(terms: list[Term]) -> float:
         w = np.concatenate([d.v2_wave, d.cp_wave])
         b = np.concatenate([d.v2_band, d.cp_band])
         r_smear = float(np.median(w / np.maximum(b, 1e-12))) * d.min_wave / d.max_baseline
-        hole = d.window.hole_m if d.window.hole_m > 0 else 0.82
+        hole = d.window.hole_m if d.window.hole_m > 0 else HOLE_FLAT_TO_FLAT_M
         out.append(min(r_smear, 1.2 * float(np.max(w)) / hole) / MAS)
     return float(min(out))
 

@@ -32,6 +32,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.special import ndtri_exp
 from scipy.stats import chi2 as chi2_dist
 
+from ami3.instrument import wrap_phase
 from ami3.modelling.data import FitData
 
 log = logging.getLogger(__name__)
@@ -43,11 +44,6 @@ ALL_OBSERVABLES = frozenset({"v2", "cp", "ca"})
 COV_MODELS = frozenset({"auto", "baseline", "diagonal"})
 #: With ``cov_model="auto"``, groups with at least this many stations use the baseline model.
 AUTO_MIN_STATIONS = 5
-
-
-def wrap_phase(x: np.ndarray) -> np.ndarray:
-    """Wrap radians to [-pi, pi)."""
-    return (np.asarray(x) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def closure_operator(sta: np.ndarray) -> np.ndarray:

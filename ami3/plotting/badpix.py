@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ami3.datamodels.io import atomic_output
+
 
 def plot_badpix(before: np.ndarray, after: np.ndarray, flagged: np.ndarray, new: np.ndarray,
                 path: str | os.PathLike, *, title: str = "") -> Path:
@@ -34,8 +36,6 @@ def plot_badpix(before: np.ndarray, after: np.ndarray, flagged: np.ndarray, new:
             ax.plot(xx, yy, "s", mfc="none", mec=colour, ms=5, mew=0.8, label=label)
     axes[1].legend(loc="upper right", fontsize=8)
     fig.suptitle(title)
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
-    return path
+    with atomic_output(path, overwrite=True, suffix=".tmp.png") as tmp:
+        fig.savefig(tmp, dpi=110)
+    return Path(path)

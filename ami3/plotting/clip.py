@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ami3.core.clipping import CRITERIA, FrameSelection
+from ami3.datamodels.io import atomic_output
 
 _COLOURS = dict(zip(CRITERIA, ("grey", "brown", "red", "orange", "magenta", "blue", "green",
                                "olive", "black")))
@@ -51,11 +52,9 @@ def plot_clip(sel: FrameSelection, path: str | os.PathLike, *, title: str = "") 
     axes[0].legend(fontsize=7, loc="best")
     axes[-1].set_xlabel("integration")
     fig.suptitle(title or f"clip: kept {sel.n_kept} of {m.nints}")
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    os.replace(tmp, path)
-    return path
+    with atomic_output(path, overwrite=True, suffix=".tmp.png") as tmp:
+        fig.savefig(tmp, dpi=100)
+    return Path(path)
 
 
 def _marked(ax, ints: np.ndarray, values: np.ndarray, keep: np.ndarray,

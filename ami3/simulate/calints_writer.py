@@ -41,7 +41,8 @@ from ami3.instrument import NIRISS_VPARITY, SUB80_SHAPE, cd_matrix
 
 if TYPE_CHECKING:  # pragma: no cover
     from ami3.simulate.params import SimParams
-    from ami3.simulate.result import SimResult, SimTruth
+    from ami3.simulate.result import SimResult
+    from ami3.simulate.truth import SimTruth
 
 __all__ = ["build_headers", "read_truth", "truth_table", "write_calints"]
 
@@ -208,8 +209,8 @@ def read_truth(path: str | os.PathLike) -> "SimTruth":
     """The :class:`SimTruth` stored in the TRUTH extension of a simulated calints file."""
     from ami3.simulate.detector import Defects
     from ami3.simulate.params import SimParams
-    from ami3.simulate.result import SimTruth
     from ami3.simulate.scene import SourceTruth
+    from ami3.simulate.truth import SimTruth
 
     with fits.open(path) as hdul:
         if "TRUTH" not in hdul:

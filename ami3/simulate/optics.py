@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ami3.instrument import PIXEL_SCALE_MAS, Mask
+from ami3.instrument import PIXEL_SCALE_MAS, RAD_PER_MAS, Mask
 from ami3.simulate.pupil import Pupil, make_pupil
 
 __all__ = [
@@ -40,7 +40,7 @@ __all__ = [
     "pixel_spectrum", "pixel_transfer", "default_centre", "shift_ramp",
 ]
 
-MAS_TO_RAD = np.pi / (180.0 * 3600.0 * 1000.0)
+MAS_TO_RAD = RAD_PER_MAS
 
 
 def default_centre(shape: tuple[int, int]) -> tuple[float, float]:

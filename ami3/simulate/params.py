@@ -10,6 +10,7 @@ from ami3.errors import ConfigError
 from ami3.instrument import (
     FILTERS,
     GAIN,
+    HOLE_FLAT_TO_FLAT_M,
     NIRISS_V3I_YANG_DEG,
     PIXEL_SCALE_MAS,
     READ_NOISE_E,
@@ -135,7 +136,7 @@ class SimParams:
     tframe: float = TFRAME_SUB80
     noiseless: bool = False
     mask_rotation_deg: float = 0.0
-    flat_to_flat_m: float = 0.82
+    flat_to_flat_m: float = HOLE_FLAT_TO_FLAT_M
     distortion: bool = False
     pixel_scale_mas: tuple[float, float] = field(default=PIXEL_SCALE_MAS)
     charge_migration: bool = False

@@ -1,4 +1,4 @@
-"""Result types of the simulator: the truth of an exposure and the simulated products."""
+"""The simulated product of one exposure (its truth: :mod:`ami3.simulate.truth`)."""
 
 from __future__ import annotations
 
@@ -10,45 +10,10 @@ import numpy as np
 from astropy.io import fits
 
 from ami3.simulate import calints_writer
-from ami3.simulate.detector import Defects
 from ami3.simulate.params import SimParams
-from ami3.simulate.scene import SourceTruth
+from ami3.simulate.truth import SimTruth
 
 __all__ = ["SimResult", "SimTruth"]
-
-
-@dataclass(frozen=True)
-class SimTruth:
-    """What went into an exposure (all pixel positions 0-based, x = column, y = row).
-
-    Attributes
-    ----------
-    params : SimParams
-        Every input parameter (seeds included).
-    sources : tuple of SourceTruth
-        The primary (index 0) and the companions, detector positions before jitter.
-    pa_aper : float
-        ROLL_REF + V3I_YANG, degrees.
-    pistons_nm : (nholes,) float; tilts_nm : (nholes, 2) float
-        Total (static + drift) per-hole wavefront errors, nm, in the detector frame.
-    jitter_px : (nints, 2) float
-        Per-integration pointing offsets (dx, dy), pixels.
-    defects : Defects
-        Bad/hot pixels and cosmic-ray hits.
-    """
-
-    params: SimParams
-    sources: tuple[SourceTruth, ...]
-    pa_aper: float
-    pistons_nm: np.ndarray
-    tilts_nm: np.ndarray
-    jitter_px: np.ndarray
-    defects: Defects
-
-    @property
-    def star_xy(self) -> tuple[float, float]:
-        """Primary position (x, y) pixels, before jitter."""
-        return self.sources[0].x, self.sources[0].y
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from ami3.datamodels.observables import (
     response_table,
 )
 from ami3.errors import InputDataError
-from ami3.instrument import get_filter
+from ami3.instrument import HOLE_FLAT_TO_FLAT_M, MAS_PER_DEG, get_filter
 from ami3.instrument.orientation import exposure_cd
 from ami3.stpipe import Param, Step, torch_device
 
@@ -143,7 +143,7 @@ class ExtractStep(Step):
         Param("scale", float, 1.0, "mask scale (start of the search)", bounds=(0.9, 1.1)),
         Param("rotation_range", float, 2.0, "search half-range, deg", bounds=(0.0, 10.0)),
         Param("scale_range", float, 0.02, "search half-range of the scale", bounds=(0.0, 0.1)),
-        Param("flat_to_flat", float, 0.82, "hole size, m", bounds=(0.5, 1.0)),
+        Param("flat_to_flat", float, HOLE_FLAT_TO_FLAT_M, "hole size, m", bounds=(0.5, 1.0)),
         Param("save_plots", bool, False, "write diagnostic PNGs"),
         Param("save_oi", bool, True, "also write the per-exposure _oi.fits (off in the pipeline, "
               "where the clip step writes the final one)"),
@@ -202,7 +202,7 @@ class ExtractStep(Step):
             cd = exposure_cd(exposure.meta.cd, exposure.meta.pa_aper, exposure.meta.pixel_scale)
             r = m.response
             response = response_table(r.offsets, r.rho, r.gain, r.centring_gain, r.moment,
-                                      cd * 3.6e6, uv[:, 0], uv[:, 1], smooth_px=r.smooth_px)
+                                      cd * MAS_PER_DEG, uv[:, 0], uv[:, 1], smooth_px=r.smooth_px)
         raw = RawObservables(
             vis=m.vis, v2=m.v2, v2_bias=m.v2_bias, bispectrum=m.bispectrum, cp=m.cp, ca=m.ca,
             frames=frames_table(m, _mjd(exposure, info.int_time)), u=uv[:, 0], v=uv[:, 1],
