@@ -27,11 +27,12 @@ of the pixels their window keeps and the photons of those it rejects).
 
 That plain fit attenuates companions: a companion's fringes carry the hole envelope
 centred on the companion, which the star-centred basis does not hold, so their
-projection leaks into the envelope and neighbouring baselines (check 2 of issue 4 missed
-by 4-50x its tolerance at 150-300 mas). With ``reach`` > 0 the flux and visibility rows
-are instead the minimum-variance linear estimator that is unbiased for the basis *and*
-exact, like an ideal Fourier sample of the sky (flux 1, V_b = exp(-2 pi i k_b . d)), for
-point sources at every integer offset d within ``reach`` pixels
+projection leaks into the envelope and neighbouring baselines (noiseless binaries at
+150-300 mas missed the analytic binary model by 4-50x a 1e-3 tolerance). With
+``reach`` > 0 the flux and visibility rows are instead the minimum-variance linear
+estimator that is unbiased for the basis *and* exact, like an ideal Fourier sample of the
+sky (flux 1, V_b = exp(-2 pi i k_b . d)), for point sources at every integer offset d
+within ``reach`` pixels
 (:func:`faithful_projection`); between those offsets the band-limited images interpolate
 it. Six pixels (~390 mas in F480M) cost 9 % in closure-phase noise under 19 e- of read
 noise (0.92 of the DFT's instead of 0.84) and nothing in the photon limit. Beyond the
