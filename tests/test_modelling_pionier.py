@@ -48,32 +48,35 @@ def test_cli_fit_writes_products_with_the_issue_keys(shared_data, tmp_path, caps
     assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temporaries
     printed = capsys.readouterr().out
     assert "sep 29." in printed and "ambiguous" not in printed  # a clear detection
+    assert out["ambiguous"] is False and out["nsigma"] > 10
+    assert all(a["delta_chi2_scaled"] >= 25 for a in out["alternatives"])
 
 
-def test_cli_fit_says_when_minima_compete(tmp_path, capsys, monkeypatch):
-    """Competing minima within delta chi2 9 of the best, scaled by chi2_red as the
-    significances are, are called ambiguous (as for a single F480M file of AB Dor: AB Dor
-    C 0.9 behind ~1 arcsec aliases); here a rival at 0.9 and one at 15 raw (7.2 scaled
-    by chi2_red 2.09) count, one at 21.7 raw (10.4 scaled) does not."""
+def test_cli_fit_says_when_positions_compete(tmp_path, capsys, monkeypatch):
+    """An ambiguous result prints every competing position with its delta chi2 and no
+    significance of one position (as for a single F480M file of AB Dor: AB Dor C 0.9
+    behind ~1 arcsec aliases)."""
     from types import SimpleNamespace
 
     import ami3.modelling
     import ami3.modelling.products as products
+    from ami3.modelling.aliases import Alternative
 
     best = SimpleNamespace(sep_mas=988.0, sep_err=1.5, pa_deg=221.0, pa_err=0.1,
                            dmag=[4.17], dmag_err=[0.03], flux_ratio=[0.0216], nsigma=40.0)
-    minima = [SimpleNamespace(sep_pa=(988.0, 221.0), chi2=73.3),
-              SimpleNamespace(sep_pa=(327.4, 280.8), chi2=74.2),
-              SimpleNamespace(sep_pa=(661.0, 161.5), chi2=88.3),
-              SimpleNamespace(sep_pa=(582.0, 164.0), chi2=95.0)]
-    result = SimpleNamespace(best=best, minima=minima, chi2_red=2.09, ndof=35)
+    c = Alternative(-322.0, 60.0, np.array([0.02]), 74.2, 0.9, 0.9 / 2.09, True)
+    far = Alternative(400.0, -500.0, np.array([0.02]), 140.0, 66.7, 66.7 / 2.09, False)
+    result = SimpleNamespace(best=best, chi2_red=2.09, ndof=35, ambiguous=True,
+                             alternatives=[c, far])
     monkeypatch.setattr(ami3.modelling, "fit_companion", lambda datas, opts: result)
     monkeypatch.setattr(ami3.modelling, "load_fitdata", lambda f: None)
     monkeypatch.setattr(products, "write_products", lambda *a: [])
     assert main(["fit", str(tmp_path / "x.fits"), "--output-dir", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
-    assert "ambiguous: 2 other solution(s)" in printed and "chi2_red 2.09" in printed
-    assert "minimum 2: sep 327.40" in printed
+    assert printed.startswith("ambiguous: the data cannot decide")
+    assert "1 other position(s) within delta chi2 25" in printed
+    assert "2: sep 327.54 mas, PA 280.56 deg, dmag 4.247, delta chi2 0.9 (lattice" in printed
+    assert "sigma" not in printed and "66.7" not in printed  # no position's significance
 
 
 def test_cli_fit_rejects_bad_observables(shared_data, tmp_path):

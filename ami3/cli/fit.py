@@ -3,15 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from ami3.errors import ConfigError
-
-#: Competing minima closer than this in chi2 (scaled by max(1, chi2_red), as the
-#: significances are) make the answer ambiguous: a likelihood ratio under ~90. E.g. a
-#: single F480M file of AB Dor puts AB Dor C (327 mas) third, 0.9 behind ~1 arcsec
-#: aliases, where the three filters together single it out.
-AMBIGUOUS_DCHI2 = 9.0
 
 
 def add_parser(subparsers) -> None:
@@ -74,22 +69,47 @@ def run(args: argparse.Namespace) -> int:
     result = fit_companion(datas, opts)
     stem = args.name or product_stem(args.files[0])
     paths = write_products(result, Path(args.output_dir), stem)
-    b = result.best
-    print(f"companion: sep {b.sep_mas:.2f} +- {b.sep_err:.2f} mas, PA {b.pa_deg:.2f} +- "
-          f"{b.pa_err:.2f} deg, dmag {b.dmag[0]:.3f} +- {b.dmag_err[0]:.3f} "
-          f"(flux ratio {b.flux_ratio[0]:.5f}), {b.nsigma:.1f} sigma, chi2_red "
-          f"{result.chi2_red:.3f} on {result.ndof} dof")
-    scale = max(float(result.chi2_red), 1.0)
-    close = [m for m in result.minima[1:]
-             if (m.chi2 - result.minima[0].chi2) / scale < AMBIGUOUS_DCHI2]
-    if close:
-        scaled = f", chi2 scaled by chi2_red {scale:.2f}" if scale > 1 else ""
-        print(f"  ambiguous: {len(close)} other solution(s) within delta chi2 "
-              f"{AMBIGUOUS_DCHI2:g}{scaled} (the closest below); fit several filters "
-              "together, or narrow --sep-range / --search-box, to decide")
-    for k, m in enumerate(result.minima[1:5], start=2):
-        print(f"  minimum {k}: sep {m.sep_pa[0]:.2f} mas, PA {m.sep_pa[1]:.1f} deg, "
-              f"delta chi2 {m.chi2 - result.minima[0].chi2:.1f}")
+    for line in headline(result):
+        print(line)
     for p in paths:
         print(f"wrote {p}")
     return 0
+
+
+def headline(result) -> list[str]:
+    """The lines ``ami3 fit`` prints: the answer, or the ambiguity with every alternative
+    position (then no significance is given to one position)."""
+    from ami3.modelling.aliases import AMBIGUOUS_DCHI2, UNAMBIGUOUS_NSIGMA
+
+    b = result.best
+    scale = max(float(result.chi2_red), 1.0)
+    scaled = f", delta chi2 scaled by chi2_red {scale:.2f}" if scale > 1 else ""
+    fit = f"chi2_red {result.chi2_red:.3f} on {result.ndof} dof"
+    alts = list(result.alternatives)
+    if not result.ambiguous:
+        lines = [f"companion: sep {b.sep_mas:.2f} +- {b.sep_err:.2f} mas, PA {b.pa_deg:.2f} "
+                 f"+- {b.pa_err:.2f} deg, dmag {b.dmag[0]:.3f} +- {b.dmag_err[0]:.3f} "
+                 f"(flux ratio {b.flux_ratio[0]:.5f}), {b.nsigma:.1f} sigma, {fit}"]
+        if alts:
+            a = min(alts, key=lambda a: a.dchi2_scaled)
+            lines.append(f"  decided: {len(alts)} alternative position(s) (lattice "
+                         f"equivalents, other minima) all >= {AMBIGUOUS_DCHI2:g} behind; "
+                         f"the closest: sep {a.sep_pa[0]:.2f} mas, PA {a.sep_pa[1]:.1f} deg, "
+                         f"delta chi2 {a.dchi2:.1f}{scaled}")
+        return lines
+    close = [a for a in alts if a.dchi2_scaled < AMBIGUOUS_DCHI2]
+    why = (f"the companion signal is {b.nsigma:.1f} sigma, below {UNAMBIGUOUS_NSIGMA:g}"
+           if b.nsigma < UNAMBIGUOUS_NSIGMA else
+           f"{len(close)} other position(s) within delta chi2 {AMBIGUOUS_DCHI2:g}{scaled}")
+    lines = [f"ambiguous: the data cannot decide the companion's position ({why}); "
+             f"candidates, lowest chi2 first ({fit}):",
+             f"  1: sep {b.sep_mas:.2f} mas, PA {b.pa_deg:.2f} deg, dmag {b.dmag[0]:.3f}, "
+             f"delta chi2 0.0"]
+    for k, a in enumerate(sorted(close or alts[:4], key=lambda a: a.chi2), start=2):
+        kind = "lattice equivalent" if a.lattice else "other minimum"
+        where = "" if a.in_search else ", outside the search range"
+        lines.append(f"  {k}: sep {a.sep_pa[0]:.2f} mas, PA {a.sep_pa[1]:.2f} deg, dmag "
+                     f"{-2.5 * math.log10(max(float(a.flux[0]), 1e-12)):.3f}, delta chi2 "
+                     f"{a.dchi2:.1f} ({kind}{where})")
+    lines.append("  fit several filters together (one position, one flux each) to decide")
+    return lines

@@ -9,16 +9,27 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ami3.instrument.orientation import radec_to_sep_pa
+from ami3.modelling.aliases import (
+    AMBIGUOUS_DCHI2,
+    Alternative,
+    effective_wave,
+    is_ambiguous,
+    lattice_vectors,
+)
 from ami3.modelling.data import FitData
 from ami3.modelling.limits import LimitsResult, detection_limits
 from ami3.modelling.mcmc import McmcResult, run_mcmc
 from ami3.modelling.search import (
+    Grid,
     Minimum,
     SearchResult,
     Term,
+    default_rmax,
     make_grid,
     make_terms,
+    refine,
     refine_multi,
+    resolution_mas,
     search,
 )
 from ami3.modelling.stats import OBSERVABLES, nsigma
@@ -110,7 +121,10 @@ class Companion:
 @dataclass
 class FitResult:
     """Everything ``fit_companion`` found. ``minima`` are the competing solutions
-    (aliases), best first, each with chi2 and significance."""
+    (aliases), best first, each with chi2 and significance; ``alternatives`` the refits
+    at every lattice equivalent of the best in the field and the other minima close to
+    it; ``ambiguous`` the verdict of ``aliases.is_ambiguous`` (then no position is the
+    answer: ``best`` is only the lowest chi2 among ``alternatives``)."""
 
     names: list[str]
     observables: list[str]
@@ -127,6 +141,8 @@ class FitResult:
     notes: list[str] = field(default_factory=list)
     #: (nfiles,) best-fit V2 calibration factor of each file (NaN: not profiled)
     v2_scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ambiguous: bool = True
+    alternatives: list[Alternative] = field(default_factory=list)
 
 
 def companion_from_minimum(m: Minimum, ndof: int, npar: int) -> Companion:
@@ -187,6 +203,11 @@ def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> F
     log.info("best: sep %.3f mas, PA %.2f deg, flux ratio %s, %.1f sigma, chi2_red %.3f",
              best.sep_mas, best.pa_deg, np.round(best.flux_ratio, 6), best.nsigma,
              out.chi2_red)
+    out.alternatives = alternatives(terms, res, grid, out.chi2_red, fit_diameter=fit_d)
+    out.ambiguous = is_ambiguous(best.nsigma, out.alternatives)
+    if out.ambiguous:
+        log.info("ambiguous: %d alternative position(s) within reach of the best",
+                 sum(a.dchi2_scaled < AMBIGUOUS_DCHI2 for a in out.alternatives))
     with_comp = _with_companion(terms, res.minima[0])
     out.v2_scale = np.array([float(np.ravel(t.profiled(t.base[None] / t.n0).scale)[0])
                              if t.scaled else np.nan for t in with_comp])
@@ -201,6 +222,57 @@ def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> F
     if options.limits:
         out.limits = _limits(terms, with_comp, best, res, options)
     return out
+
+
+def alternatives(terms: list[Term], res: SearchResult, grid: Grid, chi2_red: float, *,
+                 fit_diameter: bool = False) -> list[Alternative]:
+    """Refits at every lattice equivalent of the best minimum in the field, and the other
+    listed minima, as ``Alternative``s sorted by chi2.
+
+    The field is the default search annulus or the searched one, whichever reaches
+    further: a narrowed search range (a prior) never hides an alias. Lattice vectors come
+    from each file's baselines at its effective wavelength (``aliases``; the union over
+    files: several filters each have their own lattice). A refit that falls back onto
+    the best (within half a resolution element) is dropped.
+    """
+    best = res.minima[0]
+    res_mas = resolution_mas(terms)
+    rr = np.hypot(*np.meshgrid(grid.dra, grid.ddec))[grid.inside]
+    rfield = max(default_rmax(terms), float(rr.max()) if rr.size else 0.0)
+    r_best = float(np.hypot(best.dra, best.ddec))
+    shifts: list[np.ndarray] = []
+    for t in terms:
+        u, v, _, _ = t.data.uv_points()
+        wave = effective_wave(np.concatenate([t.data.v2_wave, t.data.cp_wave]),
+                              np.concatenate([t.data.v2_band, t.data.cp_band]))
+        for sh in lattice_vectors(u, v, wave, rfield + r_best):
+            if all(np.hypot(*(sh - o)) > 0.25 * res_mas for o in shifts):
+                shifts.append(sh)
+    scale = max(float(chi2_red), 1.0)
+    found: list[Alternative] = []
+
+    def add(m, lattice: bool) -> None:
+        near = [a for a in found if np.hypot(a.dra - m.dra, a.ddec - m.ddec) < 0.5 * res_mas]
+        if np.hypot(m.dra - best.dra, m.ddec - best.ddec) < 0.5 * res_mas:
+            return
+        if near:
+            if m.chi2 >= near[0].chi2:
+                near[0].lattice |= lattice
+                return
+            found.remove(near[0])
+            lattice |= near[0].lattice
+        d = m.chi2 - best.chi2
+        found.append(Alternative(m.dra, m.ddec, np.asarray(m.flux, float), m.chi2, d,
+                                 d / scale, lattice, grid.contains(m.dra, m.ddec)))
+
+    for sh in shifts:
+        x, y = best.dra + sh[0], best.ddec + sh[1]
+        if not 0.5 * res_mas <= np.hypot(x, y) <= rfield:
+            continue
+        add(refine(terms, x, y, best.flux, fit_diameter=fit_diameter), True)
+    for m in res.minima[1:]:
+        add(m, False)
+    return sorted(found, key=lambda a: a.chi2)
 
 
 def _second_companion(terms: list[Term], with_comp: list[Term], grid, res: SearchResult,

@@ -10,6 +10,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ami3.datamodels.io import atomic_output
+from ami3.modelling.aliases import AMBIGUOUS_DCHI2
 from ami3.modelling.limits import LimitsResult
 from ami3.modelling.mcmc import McmcResult
 
@@ -24,7 +25,8 @@ def save_figure(fig: Figure, path: str | os.PathLike) -> Path:
 
 
 def chi2_map_figure(result) -> Figure:
-    """Delta chi2 map (east to the left) with the refined minima marked, best = star."""
+    """Delta chi2 map (east to the left): best = star, alternatives (o lattice equivalents,
+    x other minima) labelled with their delta chi2, red where they compete."""
     s = result.search
     fig = Figure(figsize=(6.4, 5.4))
     ax = fig.add_subplot(1, 1, 1)
@@ -36,17 +38,30 @@ def chi2_map_figure(result) -> Figure:
     im = ax.imshow(dchi, origin="lower", extent=extent, cmap="viridis_r",
                    vmax=np.nanpercentile(dchi, 99))
     fig.colorbar(im, ax=ax, label=r"$\chi^2 - \chi^2_{min}$")
-    for k, m in enumerate(result.minima[:10]):
-        ax.plot(m.dra, m.ddec, "w*" if k == 0 else "wx", ms=12 if k == 0 else 7)
-        ax.annotate(str(k + 1), (m.dra, m.ddec), color="w", fontsize=8,
-                    xytext=(4, 4), textcoords="offset points")
+    m0 = result.minima[0]
+    ax.plot(m0.dra, m0.ddec, "w*", ms=12)
+    alts = list(getattr(result, "alternatives", []))
+    ambiguous = bool(getattr(result, "ambiguous", False))
+    for a in alts:
+        close = a.dchi2_scaled < AMBIGUOUS_DCHI2
+        ax.plot(a.dra, a.ddec, "o" if a.lattice else "x", mfc="none",
+                mec="r" if close else "w", ms=9 if close else 6)
+        ax.annotate(f"{a.dchi2:+.1f}", (a.dra, a.ddec), color="r" if close else "w",
+                    fontsize=7, xytext=(4, 4), textcoords="offset points")
     ax.plot(0, 0, "r+", ms=10)
     ax.set_xlim(extent[1], extent[0])  # east left
     ax.set_xlabel("dRA (mas, east left)")
     ax.set_ylabel("dDec (mas)")
     b = result.best
-    ax.set_title(f"sep {b.sep_mas:.2f} mas, PA {b.pa_deg:.1f} deg, "
-                 f"dmag {b.dmag[0]:.2f}, {b.nsigma:.1f} sigma", fontsize=9)
+    if ambiguous:
+        n = 1 + sum(a.dchi2_scaled < AMBIGUOUS_DCHI2 for a in alts)
+        ax.set_title(f"AMBIGUOUS: {n} positions the data cannot tell apart (red; labels: "
+                     f"delta chi2)\nlowest chi2: sep {b.sep_mas:.1f} mas, PA {b.pa_deg:.1f} "
+                     f"deg, dmag {b.dmag[0]:.2f}", fontsize=8, color="r")
+    else:
+        ax.set_title(f"sep {b.sep_mas:.2f} mas, PA {b.pa_deg:.1f} deg, dmag {b.dmag[0]:.2f}, "
+                     f"{b.nsigma:.1f} sigma (alternatives: o lattice, x minima; delta chi2)",
+                     fontsize=8)
     return fig
 
 

@@ -13,6 +13,7 @@ from astropy.io import fits
 
 import ami3
 from ami3.datamodels.io import atomic_output, atomic_write_hdulist
+from ami3.modelling.aliases import Alternative
 from ami3.modelling.fit import Companion, FitResult
 from ami3.modelling.limits import LimitsResult
 from ami3.modelling.plots import chi2_map_figure, corner_figure, limits_figure, save_figure
@@ -42,15 +43,34 @@ def _companion_dict(c: Companion, names: list[str]) -> dict:
     }
 
 
+def alternative_dict(a: Alternative, names: list[str]) -> dict:
+    """One entry of the JSON's ``alternatives``."""
+    sep, pa = a.sep_pa
+    flux = np.maximum(a.flux, 1e-12)
+    return {"sep_mas": sep, "pa_deg": pa, "dra_mas": a.dra, "ddec_mas": a.ddec,
+            "flux_ratio": float(a.flux[0]), "dmag": float(-2.5 * np.log10(flux[0])),
+            "dmag_per_file": dict(zip(names, (-2.5 * np.log10(flux)).tolist(), strict=False)),
+            "delta_chi2": a.dchi2, "delta_chi2_scaled": a.dchi2_scaled,
+            "lattice_equivalent": a.lattice, "in_search_range": a.in_search}
+
+
 def result_dict(r: FitResult) -> dict:
-    """The ``_fit.json`` content (the issue's keys first, then details)."""
+    """The ``_fit.json`` content: the verdict (``ambiguous``, ``alternatives``: every
+    lattice-equivalent position in the field and the other minima, with contrast and
+    delta chi2 to the best) first, then the best position and details."""
     b = r.best
     chi2_best = r.minima[0].chi2
     out = {
+        "ambiguous": bool(r.ambiguous),
+        "alternatives": [alternative_dict(a, r.names) for a in r.alternatives],
         "sep_mas": b.sep_mas, "sep_err_mas": b.sep_err, "pa_deg": b.pa_deg,
         "pa_err_deg": b.pa_err, "flux_ratio": b.flux_ratio[0], "flux_ratio_err": b.flux_err[0],
         "dmag": b.dmag[0], "dmag_err": b.dmag_err[0], "dra_mas": b.dra_mas,
-        "ddec_mas": b.ddec_mas, "nsigma": b.nsigma, "nsigma_global": b.nsigma_global,
+        "ddec_mas": b.ddec_mas,
+        # the significance of one position only where the position is decided
+        "nsigma": None if r.ambiguous else b.nsigma,
+        "nsigma_global": None if r.ambiguous else b.nsigma_global,
+        "nsigma_companion": b.nsigma,
         "n_trials": r.search.n_eff, "chi2_red": r.chi2_red, "ndof": r.ndof,
         "observables": r.observables,
         "dmag_per_file": dict(zip(r.names, b.dmag.tolist(), strict=False)),
