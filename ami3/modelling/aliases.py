@@ -21,7 +21,8 @@ at >= ``UNAMBIGUOUS_NSIGMA`` and every alternative is >= ``AMBIGUOUS_DCHI2`` beh
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -102,6 +103,8 @@ class Alternative:
     dchi2_scaled: float
     lattice: bool
     in_search: bool = True
+    #: the refined ``search.Minimum`` behind it
+    minimum: Any = field(default=None, repr=False, compare=False)
 
     @property
     def sep_pa(self) -> tuple[float, float]:

@@ -32,7 +32,7 @@ from ami3.modelling.search import (
     resolution_mas,
     search,
 )
-from ami3.modelling.stats import OBSERVABLES, nsigma
+from ami3.modelling.stats import OBSERVABLES, nsigma, nsigma_global
 
 log = logging.getLogger(__name__)
 
@@ -193,6 +193,17 @@ def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> F
 
         raise ProcessingError(f"{datas[0].name}: the search found no minimum")
     npar = 2 + len(terms) + int(fit_d)
+    alts = alternatives(terms, res, grid, res.minima[0].chi2 / max(res.ndof - npar, 1),
+                        fit_diameter=fit_d)
+    better = [a.minimum for a in alts if a.in_search and a.dchi2 < 0]
+    if better:  # a lattice refit went deeper than the grid's minima: it is the best
+        m = min(better, key=lambda m: m.chi2)
+        red = m.chi2 / max(res.ndof - npar, 1)
+        m.nsigma = nsigma(res.chi2_single, m.chi2, 2 + len(terms), red)
+        m.nsigma_global = nsigma_global(res.chi2_single, m.chi2, 2 + len(terms), res.n_eff,
+                                        red)
+        res.minima.insert(0, m)
+        alts = alternatives(terms, res, grid, red, fit_diameter=fit_d)
     best = companion_from_minimum(res.minima[0], res.ndof, npar)
     used = sorted({o for t in terms for o, u in (("v2", t.whitener.use_v2),
                                                  ("cp", t.whitener.use_cp),
@@ -203,7 +214,7 @@ def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> F
     log.info("best: sep %.3f mas, PA %.2f deg, flux ratio %s, %.1f sigma, chi2_red %.3f",
              best.sep_mas, best.pa_deg, np.round(best.flux_ratio, 6), best.nsigma,
              out.chi2_red)
-    out.alternatives = alternatives(terms, res, grid, out.chi2_red, fit_diameter=fit_d)
+    out.alternatives = alts
     out.ambiguous = is_ambiguous(best.nsigma, out.alternatives)
     if out.ambiguous:
         log.info("ambiguous: %d alternative position(s) within reach of the best",
@@ -263,7 +274,7 @@ def alternatives(terms: list[Term], res: SearchResult, grid: Grid, chi2_red: flo
             lattice |= near[0].lattice
         d = m.chi2 - best.chi2
         found.append(Alternative(m.dra, m.ddec, np.asarray(m.flux, float), m.chi2, d,
-                                 d / scale, lattice, grid.contains(m.dra, m.ddec)))
+                                 d / scale, lattice, grid.contains(m.dra, m.ddec), m))
 
     for sh in shifts:
         x, y = best.dra + sh[0], best.ddec + sh[1]
