@@ -112,6 +112,52 @@ def test_real_ab_dor_c_detected_and_joint_fit_resolves_aliases(abdor):
     assert np.sum(chi - chi.min() < 3.0) >= 2
 
 
+ABDOR_C = (328.0, 280.5)  # sep mas, PA deg (data README, the three filters jointly)
+
+
+def _is_c(dra: float, ddec: float) -> bool:
+    from ami3.instrument.orientation import sep_pa_to_radec
+
+    c = sep_pa_to_radec(*ABDOR_C)
+    return bool(np.hypot(dra - c[0], ddec - c[1]) < 30.0)
+
+
+@pytest.mark.slow
+def test_real_ab_dor_one_file_says_ambiguous_and_lists_c(abdor, tmp_path, capsys):
+    """One F480M AB Dor file, default ``ami3 fit``: splodge-centre observables put ~1
+    arcsec lattice equivalents level with AB Dor C, so the headline, the JSON and the
+    plot say ambiguous, C is among the listed positions, and no significance is given
+    to one position; the three filters fitted together decide for C."""
+    import json
+
+    from ami3.cli import main
+    from ami3.modelling import FitOptions, fit_companion, load_fitdata
+    from ami3.modelling.plots import chi2_map_figure
+    from ami3.modelling.products import result_dict
+
+    assert main(["fit", str(abdor[0]), "--output-dir", str(tmp_path), "--name", "f"]) == 0
+    out = json.loads((tmp_path / "f_fit.json").read_text())
+    printed = capsys.readouterr().out
+    assert out["ambiguous"] is True and out["nsigma"] is None
+    assert printed.startswith("ambiguous: the data cannot decide")
+    cands = [out] + [a for a in out["alternatives"] if a["delta_chi2_scaled"] < 25]
+    assert any(_is_c(c["dra_mas"], c["ddec_mas"]) for c in cands)
+    c_line = [ln for ln in printed.splitlines() if "sep 32" in ln and "PA 280." in ln]
+    assert c_line and " sigma" not in printed.split("wrote")[0]
+    assert sum(a["lattice_equivalent"] for a in out["alternatives"]) >= 6
+    assert (tmp_path / "f_chi2map.png").stat().st_size > 0
+
+    opts = FitOptions(residual_search=False)
+    single = fit_companion([load_fitdata(abdor[0])], opts)
+    assert chi2_map_figure(single).axes[0].get_title().startswith("AMBIGUOUS")
+    joint = fit_companion([load_fitdata(p) for p in abdor], opts)
+    assert not joint.ambiguous and _is_c(joint.best.dra_mas, joint.best.ddec_mas)
+    assert all(a.dchi2_scaled >= 25 for a in joint.alternatives)
+    d = result_dict(joint)
+    assert d["ambiguous"] is False and d["nsigma"] > 10
+    assert not chi2_map_figure(joint).axes[0].get_title().startswith("AMBIGUOUS")
+
+
 # ------------------------------------------------------------------ issue 7, checks 2-3
 def _simulate_and_reduce(out, sci_params: dict, *, photons: float, nints: int, seed: int):
     """One science exposure and its own calibrator (same visit) through the pipeline;
