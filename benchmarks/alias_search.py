@@ -40,7 +40,11 @@ from ami3.modelling.search import default_rmax, make_terms
 from ami3.pipeline import build_pipeline
 from ami3.simulate import SimParams, simulate_exposure
 
-METHODS = {"dft": {"method": "dft"}, "fringe6": {"method": "fringe", "fringe_reach": 6.0}}
+#: extraction settings; several: one calibrated product each, fitted together (one position,
+#: one flux each); ``dft3``: every splodge sampled at 0.95, 1 and 1.05 times its centre
+#: frequency (the mask scale), three "channels" whose lattices differ
+METHODS = {"dft": [{"method": "dft"}], "fringe6": [{"method": "fringe", "fringe_reach": 6.0}],
+           "dft3": [{"scale": 0.95}, {}, {"scale": 1.05}]}
 
 
 def alias_spacing(filt: str) -> float:
@@ -51,7 +55,7 @@ def alias_spacing(filt: str) -> float:
 
 
 def reduce_case(out: Path, filt: str, sep: float, pa: float, dmag: float, seed: int,
-                methods: list[str]) -> dict[str, Path]:
+                methods: list[str]) -> dict[str, list[Path]]:
     """One binary and its calibrator through the pipeline per extraction."""
     common = dict(filter=filt, nints=10, photons=1e7, visit_seed=seed, piston_rms_nm=10.0,
                   roll_deg=float(seed % 360))
@@ -63,21 +67,24 @@ def reduce_case(out: Path, filt: str, sep: float, pa: float, dmag: float, seed: 
                                 target_name="BIN", **common)).write(sci)
     paths = {}
     for m in methods:
-        prod = out / m
-        build_pipeline({"output_dir": str(prod), "steps": {"extract": METHODS[m],
-                        "calibrate": {"save_results": True}}}).run_inputs(
-            [sci], [cal], progress=False)
-        paths[m] = prod / "jw09999001001_01101_00001_nis_caloi.fits"
+        paths[m] = []
+        for k, ex in enumerate(METHODS[m]):
+            prod = out / f"{m}{k}"
+            build_pipeline({"output_dir": str(prod), "steps": {"extract": ex,
+                            "calibrate": {"save_results": True}}}).run_inputs(
+                [sci], [cal], progress=False)
+            paths[m].append(prod / "jw09999001001_01101_00001_nis_caloi.fits")
     return paths
 
 
-def classify(path: Path, truth: np.ndarray) -> dict:
-    """Verdict of the default fit of one product against the true (dRA, dDec) mas."""
-    data = load_fitdata(path)
+def classify(paths: list[Path], truth: np.ndarray) -> dict:
+    """Verdict of the default fit of the product(s) against the true (dRA, dDec) mas."""
+    datas = [load_fitdata(p) for p in paths]
+    data = datas[0]
     t0 = time.perf_counter()
-    r = fit_companion([data], FitOptions(residual_search=False))
+    r = fit_companion(datas, FitOptions(residual_search=False))
     dt = time.perf_counter() - t0
-    terms = make_terms([data])
+    terms = make_terms(datas)
     tol = 0.1 * float(data.min_wave / data.max_baseline) / (np.pi / 180 / 3.6e6)
     b = r.best
     at_truth = np.hypot(b.dra_mas - truth[0], b.ddec_mas - truth[1]) < max(tol, 3 * b.sep_err)

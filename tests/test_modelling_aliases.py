@@ -109,15 +109,26 @@ def test_faint_companion_near_lambda_over_d_is_ambiguous_not_wrong(tmp_path, cap
 
 
 @pytest.mark.slow
-def test_bright_wide_companion_off_the_lattice_is_decided(tmp_path, capsys):
-    """dmag 2 at 420 mas (no lattice equivalent of it is as good): unambiguous, right."""
+def test_bright_companion_never_wrong_and_scaled_samples_decide(tmp_path, capsys):
+    """dmag 2 at 420 mas, one F480M exposure. Splodge-centre samples (default dft) are
+    lattice-periodic: the fit is right or says ambiguous with the truth listed. The same
+    exposure also sampled at 0.95 and 1.05 times each splodge's centre frequency (the
+    mask scale: triangles still close) and fitted with it breaks the lattice: decided,
+    right, every alternative >= 25 (scaled) behind."""
+    from ami3.modelling import FitOptions, fit_companion, load_fitdata
+
     caloi = _reduce(tmp_path / "sim", 420.0, 300.0, 2.0, seed=5)
     out, printed = _fit_cli(caloi, tmp_path, capsys)
     dra, ddec = sep_pa_to_radec(420.0, 300.0)
-    assert out["ambiguous"] is False, printed
-    assert _near(out, dra, ddec, 5.0) and out["nsigma"] >= 10
-    assert printed.startswith("companion: sep 4")
-    assert all(a["delta_chi2_scaled"] >= 25 for a in out["alternatives"])
+    cands = [out] + [a for a in out["alternatives"] if a["delta_chi2_scaled"] < 25]
+    assert any(_near(c, dra, ddec) for c in (cands if out["ambiguous"] else [out])), printed
+    scaled = [_reduce(tmp_path / f"s{s}", 420.0, 300.0, 2.0, seed=5, extract={"scale": s})
+              for s in (0.95, 1.05)]
+    r = fit_companion([load_fitdata(p) for p in (scaled[0], caloi, scaled[1])],
+                      FitOptions(residual_search=False))
+    assert not r.ambiguous and r.best.nsigma >= 10
+    assert np.hypot(r.best.dra_mas - dra, r.best.ddec_mas - ddec) < 5.0
+    assert all(a.dchi2_scaled >= 25 for a in r.alternatives)
 
 
 @pytest.mark.slow

@@ -139,6 +139,7 @@ def test_real_ab_dor_one_file_says_ambiguous_and_lists_c(abdor, tmp_path, capsys
     out = json.loads((tmp_path / "f_fit.json").read_text())
     printed = capsys.readouterr().out
     assert out["ambiguous"] is True and out["nsigma"] is None
+    assert all(m["nsigma"] is None for m in out["minima"])
     assert printed.startswith("ambiguous: the data cannot decide")
     cands = [out] + [a for a in out["alternatives"] if a["delta_chi2_scaled"] < 25]
     assert any(_is_c(c["dra_mas"], c["ddec_mas"]) for c in cands)

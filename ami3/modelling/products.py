@@ -76,7 +76,8 @@ def result_dict(r: FitResult) -> dict:
         "dmag_per_file": dict(zip(r.names, b.dmag.tolist(), strict=False)),
         "minima": [{"dra_mas": m.dra, "ddec_mas": m.ddec, "sep_mas": m.sep_pa[0],
                     "pa_deg": m.sep_pa[1], "flux_ratio": m.flux.tolist(), "chi2": m.chi2,
-                    "delta_chi2": m.chi2 - chi2_best, "nsigma": m.nsigma}
+                    "delta_chi2": m.chi2 - chi2_best,
+                    "nsigma": None if r.ambiguous else m.nsigma}
                    for m in r.minima],
         "errors": ("*_err keys are formal least-squares errors times sqrt(max(1, chi2_red)) "
                    f"= x{b.error_scale:.3f}; *_err_formal are the formal errors"),
@@ -93,7 +94,9 @@ def result_dict(r: FitResult) -> dict:
         out["second_companion"] = _companion_dict(r.second, r.names)
     if r.mcmc is not None:
         mc = r.mcmc
-        out["mcmc"] = {"nwalkers": mc.nwalkers, "nsteps": mc.nsteps, "burn_in": mc.burn,
+        out["mcmc"] = {"about": ("the lowest-chi2 candidate only: the position is ambiguous"
+                                 if r.ambiguous else "the best position"),
+                       "nwalkers": mc.nwalkers, "nsteps": mc.nsteps, "burn_in": mc.burn,
                        "autocorr_time": mc.tau.tolist(), "acceptance": mc.acceptance,
                        "likelihood_error_scale": math.sqrt(mc.scale),
                        "summary": mc.summary()}
