@@ -175,9 +175,7 @@ def test_locked_output_folder_gives_clear_message(tmp_path, fakes, capsys):
 def test_batch_jobs2_products_skip_and_redo(tmp_path, fakes):
     truth = make_archive(tmp_path / "in")
     cfg = load_run_config(write_config(tmp_path / "run.toml", "in", "out", delay=0.3))
-    t0 = time.perf_counter()
     first = run_batch(cfg, BatchOptions(jobs=2, adapter=fakes))
-    t_first = time.perf_counter() - t0
     assert not first.failed and len(first.processed) == 12 + 6
     out = tmp_path / "out"
     for name in truth:
@@ -191,11 +189,13 @@ def test_batch_jobs2_products_skip_and_redo(tmp_path, fakes):
     report = json.loads((out / "run-report.json").read_text())
     assert report["counts"] == {"processed": 18, "skipped": 0, "failed": 0}
 
-    t0 = time.perf_counter()
+    def identities():
+        return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.glob("*.fits")}
+
+    before = identities()
     second = run_batch(cfg, BatchOptions(jobs=2, adapter=fakes))
-    t_second = time.perf_counter() - t0
     assert len(second.skipped) == 18 and not second.processed and not second.failed
-    assert t_second < 0.1 * t_first, (t_second, t_first)
+    assert identities() == before  # nothing rewritten: the skip did no work
 
     # a touched but unchanged file is unchanged (checksums, not dates, decide)
     os.utime(tmp_path / "in" / "jw00sci_F380M_calints.fits", (time.time() + 60,) * 2)
