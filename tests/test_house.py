@@ -1,5 +1,6 @@
-"""The house rules that code can check: no import circles between ami3 modules, and the
-instrument's facts (hole size, angle units) defined once, in ``ami3.instrument``."""
+"""The house rules that code can check: no import circles between ami3 modules, the
+instrument's facts (hole size, angle units) defined once, in ``ami3.instrument``, and a
+docstring on every public name."""
 
 import ast
 from pathlib import Path
@@ -71,3 +72,25 @@ def test_instrument_facts_are_defined_once():
                 offenders.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno}: "
                                  f"{node.value} (use ami3.instrument.{facts[node.value]})")
     assert offenders == [], "\n".join(offenders)
+
+
+def _undocumented(tree: ast.AST, prefix: str = ""):
+    """Public functions, classes and methods under ``tree`` without a docstring (nested
+    functions are private to their parent and not listed)."""
+    for node in ast.iter_child_nodes(tree):
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            continue
+        if node.name.startswith("_"):
+            continue
+        if ast.get_docstring(node) is None:
+            yield f"{prefix}{node.name}"
+        if isinstance(node, ast.ClassDef):
+            yield from _undocumented(node, f"{prefix}{node.name}.")
+
+
+def test_every_public_name_has_a_docstring():
+    """Every public function, class and method in ami3 says what it is."""
+    missing = [f"{path.relative_to(PACKAGE.parent)}: {name}"
+               for path in sorted(PACKAGE.rglob("*.py"))
+               for name in _undocumented(ast.parse(path.read_text(), str(path)))]
+    assert missing == [], f"{len(missing)} public names without a docstring:\n" + "\n".join(missing)
