@@ -39,16 +39,20 @@ class GroupSummary:
 
 
 def build_pipeline(pipeline_config: dict[str, Any]):
+    """The default pipeline (:class:`ami3.pipeline.Ami3Pipeline`) for ``pipeline_config``, the
+    ``[pipeline]`` table of a run configuration."""
     from ami3.pipeline import build_pipeline as build
 
     return build(pipeline_config)
 
 
 def run_exposure(pipeline, path: Path) -> Any:
+    """Run the exposure steps on the calints file ``path``; returns its exposure product."""
     return pipeline.process_exposure(Path(path))
 
 
 def load_exposure_product(path: Path) -> Any:
+    """Read an exposure product (OIFITS file at ``path``) back as ``MeanObservables``."""
     from ami3.datamodels.observables import MeanObservables
     from ami3.datamodels.oifits import read_oifits
 

@@ -73,6 +73,7 @@ class Difference:
     message: str
 
     def line(self) -> str:
+        """One report line: ``hdu column rows [..]: message`` (at most ten rows shown)."""
         where = f"{self.hdu}" + (f" {self.column}" if self.column else "")
         rows = ""
         if self.rows:
@@ -92,9 +93,11 @@ class Comparison:
 
     @property
     def ok(self) -> bool:
+        """True when the product and the reference show no difference."""
         return not self.differences
 
     def report(self) -> str:
+        """The outcome as text: an OK/FAIL head line, then one line per difference and note."""
         head = f"{'OK  ' if self.ok else 'FAIL'} {self.product} vs {self.reference}"
         lines = [head] + [f"  {d.line()}" for d in self.differences]
         return "\n".join(lines + [f"  note: {n}" for n in self.notes])
@@ -102,6 +105,9 @@ class Comparison:
 
 @dataclass(frozen=True)
 class Tolerance:
+    """How far products may differ: ``nsigma`` (columns in units of an error) and ``rtol``
+    (relative, every other number); both 0 ask for bit-identical data."""
+
     nsigma: float = 1.0
     rtol: float = 1e-6
 

@@ -61,6 +61,7 @@ class EngineSpec:
 
     @property
     def label(self) -> str:
+        """The engine in words, for logs and the report, e.g. ``local (4 jobs)``."""
         if self.backend == "dask":
             return f"dask ({self.scheduler or f'LocalCluster of {self.jobs}'})"
         return f"local ({self.jobs} job{'s' if self.jobs != 1 else ''})"
@@ -274,6 +275,7 @@ class Engine:
         return result
 
     def run(self, tasks: Sequence, progress: Progress | None = None) -> list[TaskResult]:
+        """Run ``tasks`` one after the other in this process; results in task order."""
         return [self.run_here(task, progress) for task in tasks]
 
 
@@ -346,6 +348,8 @@ class ProcessEngine(Engine):
         self._starter.start()
 
     def close(self, abort: bool = False) -> None:
+        """Shut the worker pool down (``abort``: stop the workers first) and restore the
+        environment and caches as they were before :meth:`start`."""
         if self._starter is not None:
             self._starter.join()
         if self.pool is not None:
@@ -382,6 +386,8 @@ class ProcessEngine(Engine):
                 process.join(STOP_GRACE)
 
     def run(self, tasks: Sequence, progress: Progress | None = None) -> list[TaskResult]:
+        """Run ``tasks`` on the workers and in this process; results in task order (a task
+        lost with its worker fails alone, the rest run here)."""
         if not tasks:
             return []
         self.start()
@@ -456,6 +462,7 @@ class DaskEngine(Engine):
         return self.client
 
     def close(self, abort: bool = False) -> None:
+        """Close the client and any LocalCluster this engine started (``abort`` changes nothing)."""
         if self.client is not None:
             self.client.close()
             self.client = None
@@ -464,6 +471,7 @@ class DaskEngine(Engine):
             self.cluster = None
 
     def run(self, tasks: Sequence, progress: Progress | None = None) -> list[TaskResult]:
+        """Submit ``tasks`` to the cluster; results in task order (a lost task fails alone)."""
         if not tasks:
             return []
         from distributed import as_completed as dask_completed

@@ -73,6 +73,9 @@ class ScienceGroup:
 
 @dataclass(frozen=True)
 class GroupOverride:
+    """One ``[[inputs.groups]]`` table: file-name globs of the science exposures and of the
+    calibrators they must be calibrated with."""
+
     science: tuple[str, ...]
     calibrators: tuple[str, ...]
 

@@ -76,6 +76,7 @@ class InputRecord:
 
     @property
     def name(self) -> str:
+        """The input's file name (without folders)."""
         return self.path.name
 
     @property

@@ -147,6 +147,7 @@ class RunLock:
         return True
 
     def release(self) -> None:
+        """Remove the lock file and drop the lock (nothing when not held)."""
         if self.fd is None:
             return
         try:

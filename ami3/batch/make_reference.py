@@ -65,6 +65,8 @@ def run_reference(inputs: Path, out: Path, *, jobs: int = 1):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Command line entry: simulate the inputs, run them and copy the kept products to
+    ``--out``; returns the exit status (1 when a task failed)."""
     parser = argparse.ArgumentParser(prog="python -m ami3.batch.make_reference",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="tests/reference", help="reference folder")

@@ -26,6 +26,8 @@ from ami3.stpipe.step import NamedInput
 
 @dataclass
 class PlannedExposure:
+    """One input's exposure task, and whether it runs or is skipped (``action``) and why."""
+
     record: InputRecord
     task: ExposureTask
     action: str  # "run" or "skip"
@@ -34,6 +36,9 @@ class PlannedExposure:
 
 @dataclass
 class PlannedGroup:
+    """One science group's task (None when it cannot run), its ``action`` ("run", "skip",
+    "fail") and why."""
+
     group: ScienceGroup
     task: GroupTask | None
     action: str  # "run", "skip" or "fail"
@@ -54,6 +59,7 @@ class BatchPlan:
     records: list[InputRecord] = field(default_factory=list)
 
     def exposure_for(self, name: str) -> PlannedExposure:
+        """The planned exposure of the input file named ``name`` (StopIteration when none)."""
         return next(e for e in self.exposures if e.record.name == name)
 
 

@@ -62,10 +62,12 @@ class ReportItem:
 
     @classmethod
     def unusable(cls, record) -> "ReportItem":
+        """The item of an input that failed before processing (an unreadable or invalid file)."""
         return cls("input", record.name, "failed", reason=record.error or "", role=record.role)
 
     @classmethod
     def skipped(cls, task, reason: str) -> "ReportItem":
+        """The item of a task skipped because its products are up to date (``reason``: why)."""
         cals = [Path(raw).name for raw, _ in task.inputs[1:]] if task.kind == "group" else []
         return cls(task.kind, task.name, "skipped", reason=reason, products=[task.product],
                    role=getattr(task, "role", "science"), calibrators=cals,
@@ -73,11 +75,13 @@ class ReportItem:
 
     @classmethod
     def group_failed(cls, name: str, reason: str) -> "ReportItem":
+        """The item of a science group that could not be formed or run."""
         return cls("group", name, "failed", reason=reason, role="science")
 
     @classmethod
     def from_result(cls, result, *, role: str = "science", calibrators: list[str] = (),
                     uncalibrated: str = "") -> "ReportItem":
+        """The item of a task that ran: processed, or failed with the task's error."""
         summary = asdict(result.summary) if result.summary is not None else {}
         return cls(result.kind, result.name, "failed" if result.error else "processed",
                    reason=result.error or "", seconds=round(result.seconds, 3),
@@ -97,6 +101,8 @@ class ReportItem:
 
 
 def report_dict(result, cfg=None) -> dict[str, Any]:
+    """The run report (``report.json``) of a BatchResult: version, engine, times, counts, the
+    items by status, uncalibrated products and every input's role."""
     finished = time.time()
     out: dict[str, Any] = {
         "ami3_version": __version__,

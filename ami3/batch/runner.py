@@ -80,6 +80,9 @@ class BatchOptions:
 
 @dataclass
 class BatchResult:
+    """What a batch run did: its plan, one ReportItem per task or unusable input, the engine
+    label, the wall time in seconds and where the report was written."""
+
     plan: BatchPlan
     items: list[ReportItem] = field(default_factory=list)
     engine: str = ""
@@ -93,14 +96,17 @@ class BatchResult:
 
     @property
     def processed(self) -> list[ReportItem]:
+        """The items that ran and succeeded."""
         return self._of("processed")
 
     @property
     def skipped(self) -> list[ReportItem]:
+        """The items skipped as up to date."""
         return self._of("skipped")
 
     @property
     def failed(self) -> list[ReportItem]:
+        """The items that failed (unusable inputs included)."""
         return self._of("failed")
 
     @property

@@ -64,6 +64,7 @@ class WorkerContext:
 
     @property
     def key(self) -> str:
+        """The identity of the pipeline this context builds (adapter and configuration, as JSON)."""
         return json.dumps([self.adapter, self.pipeline_config], sort_keys=True, default=str)
 
 
@@ -82,6 +83,7 @@ class ExposureTask:
 
     @property
     def name(self) -> str:
+        """The calints file name (the task's name in logs and the report)."""
         return Path(self.path).name
 
 
@@ -105,6 +107,7 @@ class GroupTask:
 
     @property
     def name(self) -> str:
+        """The science calints file name (the task's name in logs and the report)."""
         return Path(self.inputs[0][0]).name
 
 
@@ -187,6 +190,7 @@ def default_adapter() -> str:
 
 
 def load_adapter(name: str):
+    """Import the adapter module named ``name`` (see :mod:`ami3.batch.adapter`)."""
     return importlib.import_module(name)
 
 
@@ -257,6 +261,7 @@ class ProvenanceStamp:
         self.written: list[str] = []
 
     def before_save(self, step, product: Any) -> None:
+        """Stamp the run's provenance and DATE on ``product``'s header before ``step`` saves it."""
         from ami3.datamodels.io import file_date
 
         header = _header_of(product)
@@ -265,6 +270,7 @@ class ProvenanceStamp:
             header["DATE"] = (file_date(), "UTC date this file was written")
 
     def after_save(self, step, path: Path) -> None:
+        """Record the resolved ``path`` that ``step`` has just written."""
         self.written.append(str(Path(path).resolve()))
 
 
