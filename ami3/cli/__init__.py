@@ -32,6 +32,7 @@ log = logging.getLogger("ami3")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``ami3`` argument parser: global options and one sub-command per name in COMMANDS."""
     parser = argparse.ArgumentParser(
         prog="ami3",
         description="Stage-3 pipeline for JWST NIRISS Aperture Masking Interferometry.",

@@ -9,6 +9,7 @@ from ami3.errors import ConfigError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``ami3 compare PRODUCT REFERENCE`` (and its tolerances) with ``sub``."""
     p = sub.add_parser(
         "compare", help="compare two FITS/OIFITS products (or folders) within tolerances",
         description="Compare PRODUCT with REFERENCE table by table and column by column: "
@@ -28,6 +29,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Compare the product (file or folder) with the reference and print the report; exit
+    status 0 when every pair agrees within the tolerances, else 1."""
     from ami3.batch.compare import compare, format_report
 
     if args.nsigma < 0 or args.rtol < 0:

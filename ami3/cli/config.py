@@ -7,6 +7,7 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``ami3 config show`` and ``ami3 config validate`` with ``sub``."""
     p = sub.add_parser("config", help="show or validate configurations",
                        description="Show the complete configuration (the default, or the one "
                        "in effect for a file) or validate one.")
@@ -31,6 +32,8 @@ def _add_sets(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Print the complete configuration as TOML (``show``) or check a run configuration
+    (``validate``; a ConfigError lists every problem); returns 0."""
     from ami3.pipeline import default_config_text, render_effective_config, validate_config
 
     if args.verb == "show":

@@ -22,6 +22,7 @@ DEMO_CONFIG = "ami3-demo.toml"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``ami3 demo`` with ``sub``."""
     p = sub.add_parser("demo", help="run the default pipeline end to end on demo data",
                        description=__doc__.split("\n\n")[1] if __doc__ else None)
     p.add_argument("--output-dir", default="demo-output", help="where products go")
@@ -74,6 +75,8 @@ def write_run_config(path: Path, science: list[Path], calibrators: list[Path],
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the default pipeline on the commissioning data (AB Dor, HD 37093) when present, else
+    on a simulated binary and calibrator; returns ``ami3 run``'s exit status."""
     from ami3.cli import build_parser
     from ami3.cli import run as run_command
 

@@ -10,6 +10,7 @@ from ami3.errors import ConfigError
 
 
 def add_parser(subparsers) -> None:
+    """Register ``ami3 fit FILE.oifits ...`` and its search, MCMC and limits options."""
     p = subparsers.add_parser(
         "fit", help="fit a binary (companion) model to OIFITS files; several files: joint fit",
         description="Grid search + least squares for one companion (one position, one flux "
@@ -50,6 +51,8 @@ def _observables(text: str) -> frozenset[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Fit a companion to the OIFITS files (jointly when several), print the headline and
+    write the products to ``--output-dir``; returns 0."""
     from ami3.modelling import FitOptions, fit_companion, load_fitdata
     from ami3.modelling.fit import V2_SCALE_CHOICES
     from ami3.modelling.products import write_products

@@ -13,6 +13,7 @@ from ami3.errors import InputDataError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``ami3 info FILE ...`` with ``sub``."""
     p = sub.add_parser("info", help="summarise a calints or OIFITS file",
                        description="Summarise a calints/image product (layout, target, filter, "
                        "pupil, NINTS, roll, pixel scale, simulation truth) or an OIFITS file "
@@ -112,6 +113,8 @@ def _primary_header(path: Path):
 
 
 def run(args: argparse.Namespace) -> int:
+    """Print a summary of each calints or OIFITS file, with its provenance; returns 0
+    (InputDataError for a missing file)."""
     status = 0
     for name in args.files:
         path = Path(name)

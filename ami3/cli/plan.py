@@ -10,6 +10,7 @@ from ami3.instrument import TFRAME_SUB80
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``ami3 plan`` (a contrast or dmag goal, count rate, NGROUPS, filter)."""
     p = sub.add_parser(
         "plan", help="photons and integrations needed for a contrast (photon-noise floor)",
         description="Photons needed to reach a binary contrast from the closure-phase "
@@ -33,6 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Print the photons and SUB80 integrations a contrast needs at the photon-noise floor,
+    and whether the brightest pixel stays below its limit; returns 0."""
     from ami3.instrument import get_filter
     from ami3.simulate.planning import plan
 

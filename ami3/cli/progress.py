@@ -78,6 +78,7 @@ class RunProgress:
                            f" [{len(self.done)}/{self.total}]")
 
     def close(self) -> None:
+        """Close the progress bar (nothing when printing lines)."""
         with self._lock:
             self._close_bar()
 

@@ -29,6 +29,7 @@ EXIT_UNCALIBRATED = 4
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``ami3 run CONFIG`` and its overrides, engine and progress options."""
     p = sub.add_parser("run", help="run the pipeline on the inputs of a configuration",
                        description="Run badpix -> crop -> extract -> clip -> calibrate (-> fit) "
                        "on the [inputs] of CONFIG.toml and print a summary table. Products "
@@ -128,6 +129,9 @@ def _logging_beside(shown: RunProgress | None):
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the batch of a run configuration (or only show its plan with ``--dry-run``);
+    returns 0, 1 when a task failed, EXIT_UNCALIBRATED when a product is UNCALIBRATED
+    (and that is not allowed)."""
     from ami3.batch import BatchOptions, format_plan, run_batch
     from ami3.batch.tasks import default_adapter, load_adapter
     from ami3.pipeline import validate_config

@@ -67,6 +67,7 @@ def _config_help() -> str:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``ami3 simulate`` (configuration files, or ``--out`` with scene flags)."""
     p = sub.add_parser(
         "simulate",
         help="simulate NIRISS AMI calints files (point, binary, extended; noise, defects)",
@@ -140,6 +141,8 @@ def _params_from_flags(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    """Write simulated calints files (from CONFIG.toml files, or one from the flags) and print
+    what each holds; returns 0."""
     from ami3.simulate import read_truth, run_config, simulate_exposure
 
     used = [f"--{flag.replace('_', '-')}" for flag in _FLAGS if getattr(args, flag) is not None]

@@ -25,6 +25,8 @@ HIDDEN = ("skip", "save_results")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``ami3 step NAME INPUT [options]`` with ``sub`` (the step's own parser reads
+    the options)."""
     p = sub.add_parser("step", add_help=False, help="run one step on one input (like strun)",
                        description=__doc__.split("\n\n")[1] if __doc__ else None,
                        usage="ami3 step NAME INPUT [--PARAM VALUE ...] [--config FILE.toml] "
@@ -145,6 +147,8 @@ def _guard_inputs(step, inputs: list[Path], written: list[Path]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run one step on one input with the given options and print the files it wrote; without
+    a step name, list the steps (exit status 2 unless ``--help``)."""
     if args.step_name is None:
         print(_step_list(), file=sys.stdout if args.help else sys.stderr)
         return 0 if args.help else 2
