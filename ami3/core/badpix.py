@@ -59,6 +59,7 @@ class NullRegion:
 
     @property
     def shape(self) -> tuple[int, int]:
+        """The working window's shape (ny, nx)."""
         return tuple(self.mask.shape)
 
     @property
@@ -612,6 +613,8 @@ class BadPixCorrector:
 
     @property
     def noise_scale(self) -> float:
+        """Robust scale of the noise-normalised residual (1 when the expected noise is right;
+        1.0 before the first block sets the threshold)."""
         return 1.0 if self.threshold is None else self.threshold / self.options.n_sigma
 
     def __call__(self, images: np.ndarray, bad: np.ndarray) -> BadPixResult:

@@ -135,10 +135,12 @@ class Combined:
 
     @property
     def ncal(self) -> int:
+        """Number of calibrators combined."""
         return int(self.weights.shape[0])
 
     @property
     def sum_w2(self) -> np.ndarray:
+        """Sum over calibrators of the squared weights, shape of one calibrator's values."""
         return np.sum(self.weights**2, axis=0)
 
     @property

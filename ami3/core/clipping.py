@@ -93,6 +93,7 @@ class FrameMetrics:
 
     @property
     def nints(self) -> int:
+        """Number of integrations."""
         return int(np.asarray(self.flux).shape[0])
 
 
@@ -125,6 +126,7 @@ class FrameSelection:
 
     @property
     def n_kept(self) -> int:
+        """Number of integrations kept."""
         return int(self.keep.sum())
 
     def reasons(self) -> list[str]:

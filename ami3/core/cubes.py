@@ -34,6 +34,7 @@ Progress = Callable[[int, int], None]
 
 
 def is_array(cube) -> bool:
+    """True when ``cube`` is an in-memory numpy array (not a streamed cube)."""
     return isinstance(cube, np.ndarray)
 
 

@@ -124,6 +124,7 @@ class ExtractionPlan:
 
     @property
     def n_splodge_cols(self) -> int:
+        """DFT columns for the 21 splodges: 21 for the ``dft`` method, else 0."""
         return 21 if self.options.method == "dft" else 0
 
     def kernel(self, device, dtype, window_centre: tuple[float, float] | None = None
