@@ -93,6 +93,7 @@ class Exposure:
 
     @property
     def nints(self) -> int:
+        """Number of integrations (the first axis of ``sci``)."""
         return int(self.sci.shape[0])
 
     @property
@@ -531,6 +532,7 @@ class NonFiniteDQ(IntegrationCube):
         return self._flag(dq, sci)
 
     def section(self, i0: int, i1: int, rows: slice, cols: slice) -> np.ndarray:
+        """``dq[i0:i1, rows, cols]``, DO_NOT_USE set where SCI is not finite (reads only that)."""
         sci = self.sci.section(i0, i1, rows, cols)
         dq = (self.dq.section(i0, i1, rows, cols) if self.dq is not None
               else np.zeros(sci.shape, np.uint32))

@@ -80,18 +80,22 @@ class RawObservables:
 
     @property
     def nints(self) -> int:
+        """Number of integrations."""
         return int(self.vis.shape[0])
 
     @property
     def baselines(self) -> tuple[tuple[int, int], ...]:
+        """The 21 hole pairs (m, n), m < n, in the order of the baseline axis."""
         return baseline_pairs(7)
 
     @property
     def triangles(self) -> tuple[tuple[int, int, int], ...]:
+        """The 35 hole triples (i, j, k), i < j < k, in the order of the closure-phase axis."""
         return closure_triangles(7)
 
     @property
     def quads(self) -> tuple[tuple[int, int, int, int], ...]:
+        """The 35 hole quadruples (i, j, k, l) in the order of the closure-amplitude axis."""
         return closure_quads(7)
 
     @property

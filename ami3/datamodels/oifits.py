@@ -498,6 +498,7 @@ class ObsContext:
 
     @property
     def nints(self) -> int:
+        """Number of integrations (rows) ``mjd`` describes (1 for an averaged product)."""
         return int(np.size(self.mjd))
 
     @property

@@ -85,6 +85,7 @@ class IntegrationCube:
 
     @property
     def nints(self) -> int:
+        """Number of integrations (``shape[0]``)."""
         return self.shape[0]
 
     def __len__(self) -> int:
@@ -133,6 +134,7 @@ class RawCube(IntegrationCube):
 
     @property
     def frame_bytes(self) -> int:
+        """Bytes of one stored integration (ny * nx * item size in the file)."""
         return self.shape[1] * self.shape[2] * self.codec.raw.itemsize
 
     def _read(self, i0: int, i1: int) -> np.ndarray:
@@ -216,6 +218,7 @@ class BandMajor:
                           start + i0 * (p1 - p0) * item)
 
     def columns(self, p0: int, p1: int) -> np.ndarray:
+        """Pixels ``p0:p1`` (one of the bands) of every flattened frame, (nints, p1 - p0) array."""
         out = np.empty((self.n, p1 - p0), self.dtype)
         got = os.preadv(self._fh.fileno(), [memoryview(out).cast("B")], self.offsets[(p0, p1)])
         if got != out.nbytes:  # pragma: no cover
@@ -223,6 +226,7 @@ class BandMajor:
         return out
 
     def close(self) -> None:
+        """Close (and so delete) the temporary band file."""
         self._fh.close()
 
 
@@ -269,12 +273,14 @@ class SpillCube(RawCube):
         self.written += len(chunk)
 
     def section(self, i0: int, i1: int, rows: slice, cols: slice) -> np.ndarray:
+        """``cube[i0:i1, rows, cols]`` of the integrations written so far (IndexError beyond)."""
         if i1 > self.written:
             raise IndexError(f"integrations {i0}:{i1} not written yet ({self.written})")
         self._fh.flush()
         return super().section(i0, i1, rows, cols)
 
     def columns(self, p0: int, p1: int) -> np.ndarray:
+        """Pixels ``p0:p1`` of the flattened frames, (nints, p1 - p0) array (after a flush)."""
         self._fh.flush()
         return super().columns(p0, p1)
 
@@ -294,6 +300,7 @@ class SpillCube(RawCube):
         fh.seek(0, os.SEEK_END)
 
     def close(self) -> None:
+        """Close and delete the temporary file."""
         if not self._fh.closed:
             self._fh.close()
         if self.path.exists():
