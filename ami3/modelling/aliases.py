@@ -108,6 +108,7 @@ class Alternative:
 
     @property
     def sep_pa(self) -> tuple[float, float]:
+        """(separation mas, position angle deg east of north in [0, 360)) of (dra, ddec)."""
         s, p = radec_to_sep_pa(self.dra, self.ddec)
         return float(s), float(p)
 

@@ -81,14 +81,17 @@ class FitData:
 
     @property
     def nv2(self) -> int:
+        """Number of squared visibilities."""
         return int(self.v2.size)
 
     @property
     def ncp(self) -> int:
+        """Number of closure phases."""
         return int(self.cp.size)
 
     @property
     def nca(self) -> int:
+        """Number of (log) closure amplitudes."""
         return int(self.lca.size)
 
     @property
@@ -101,6 +104,7 @@ class FitData:
 
     @property
     def min_wave(self) -> float:
+        """Shortest wavelength of the V2 and CP points, metres."""
         w = np.concatenate([self.v2_wave, self.cp_wave])
         return float(w.min())
 

@@ -103,18 +103,22 @@ class Companion:
 
     @property
     def sep_err(self) -> float:
+        """Separation error, mas (formal times ``error_scale``)."""
         return self.sep_err_formal * self.error_scale
 
     @property
     def pa_err(self) -> float:
+        """Position-angle error, deg (formal times ``error_scale``)."""
         return self.pa_err_formal * self.error_scale
 
     @property
     def flux_err(self) -> np.ndarray:
+        """Flux-ratio errors (nfiles,) (formal times ``error_scale``)."""
         return self.flux_err_formal * self.error_scale
 
     @property
     def dmag_err(self) -> np.ndarray:
+        """Magnitude-difference errors (nfiles,) (formal times ``error_scale``)."""
         return self.dmag_err_formal * self.error_scale
 
 

@@ -68,6 +68,7 @@ class PhotonLimit:
 
     @property
     def dmag_median(self) -> float:
+        """Median over position angle of the contrast limit, magnitudes."""
         return float(np.median(self.dmag))
 
 

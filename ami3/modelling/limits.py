@@ -44,6 +44,7 @@ class LimitsResult:
 
     @staticmethod
     def dmag(flux: np.ndarray) -> np.ndarray:
+        """Flux ratios -> magnitude differences ``-2.5 log10(flux)`` (flux clipped at 1e-12)."""
         return -2.5 * np.log10(np.clip(flux, 1e-12, None))
 
 

@@ -45,6 +45,8 @@ class McmcResult:
     scale: float
 
     def summary(self) -> dict[str, dict[str, float]]:
+        """Per derived parameter: its median and the distances to the 16th (``minus``) and 84th
+        (``plus``) percentiles."""
         return {n: {"median": float(m), "minus": float(m - lo), "plus": float(hi - m)}
                 for n, m, lo, hi in zip(self.derived_names, self.median, self.lo, self.hi,
                                         strict=True)}

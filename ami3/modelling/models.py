@@ -154,6 +154,7 @@ class SceneModel:
 
     @property
     def npoints(self) -> int:
+        """Number of model (u, v) points."""
         return int(self.u.size)
 
     def primary(self, diameter_mas: float = 0.0) -> np.ndarray:

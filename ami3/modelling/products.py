@@ -127,6 +127,8 @@ def limits_hdulist(lim: LimitsResult) -> fits.HDUList:
 
 
 def limits_csv(lim: LimitsResult) -> str:
+    """The radial limit curves as CSV text: ``sep_mas``, then the Absil and injection limits
+    (dmag) of each file."""
     head = ["sep_mas"] + [f"{t}_{k}" for k in range(len(lim.names))
                           for t in ("dmag_absil", "dmag_injection")]
     rows = [",".join(head)]

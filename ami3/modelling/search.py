@@ -99,6 +99,7 @@ class Term:
         return self.whitener.ndof - int(self.scaled)
 
     def observables(self, vis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's (V2 (..., nv2), CP (..., ncp) rad) of a complex visibility (..., nuv)."""
         return self.model.split(vis)
 
     def _pad_v2(self, v2: np.ndarray) -> np.ndarray:
@@ -136,6 +137,8 @@ class Term:
 
     def residual(self, v2: np.ndarray, cp: np.ndarray, lca: np.ndarray | None = None
                  ) -> np.ndarray:
+        """Residuals (..., n) data minus model in the residual layout [V2, CP (rad, wrapped into
+        [-pi, pi]), log CA], the observables used only."""
         parts = []
         if self.whitener.use_v2:
             parts.append((self.data.v2 if self.v2 is None else self.v2) - v2)
@@ -148,6 +151,7 @@ class Term:
         return np.concatenate(parts, axis=-1)
 
     def chi2_base(self) -> float:
+        """chi2 of the scene so far (``base / n0``, without the companion being fitted)."""
         w = self.whitened(self.base / self.n0)
         return float(np.sum(w * w))
 
@@ -269,6 +273,7 @@ class Grid:
 
     @property
     def step(self) -> float:
+        """Grid spacing, mas (1.0 for a one-column grid)."""
         return float(abs(self.dra[1] - self.dra[0])) if self.dra.size > 1 else 1.0
 
     def contains(self, dra: float, ddec: float, margin: float = 1.0) -> bool:
@@ -366,6 +371,7 @@ class Minimum:
 
     @property
     def sep_pa(self) -> tuple[float, float]:
+        """(separation mas, position angle deg east of north in [0, 360)) of (dra, ddec)."""
         s, p = radec_to_sep_pa(self.dra, self.ddec)
         return float(s), float(p)
 

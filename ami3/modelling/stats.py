@@ -118,6 +118,7 @@ class Whitener:
 
     @property
     def ndof(self) -> int:
+        """Number of whitened residuals (the rank of the covariance kept)."""
         return int(self.matrix.shape[0])
 
     def residual(self, data: FitData, v2: np.ndarray | None, cp: np.ndarray | None,
