@@ -35,6 +35,7 @@ class Interrupted(KeyboardInterrupt):
 
     @property
     def exit_code(self) -> int:
+        """The process exit status for this stop: 128 + the signal's number."""
         return 128 + self.signum
 def os_error(exc: OSError, path: object, action: str,
              kind: type[Ami3Error] = ProcessingError) -> Ami3Error:

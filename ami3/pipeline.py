@@ -73,11 +73,15 @@ class ScienceOutcome:
 
 @dataclass
 class RunResult:
+    """What :meth:`Ami3Pipeline.run_inputs` did: one outcome per exposure, one per science
+    product."""
+
     exposures: list[ExposureOutcome] = field(default_factory=list)
     science: list[ScienceOutcome] = field(default_factory=list)
 
     @property
     def failed(self) -> list[str]:
+        """``name: error`` of every exposure or science product that failed."""
         return [f"{o.path.name}: {o.error}" for o in self.exposures + self.science if o.error]
 
 
@@ -171,6 +175,8 @@ class Ami3Pipeline(Pipeline):
 
     def run_inputs(self, science: list[Path], calibrators: list[Path],
                    progress: bool = True) -> RunResult:
+        """Process every science and calibrator calints file, then calibrate each science
+        exposure with the calibrators (``progress``: show a progress bar)."""
         outcomes = self.run_exposures(science, calibrators, progress)
         return RunResult(exposures=outcomes, science=self.calibrate_all(outcomes))
 

@@ -160,6 +160,7 @@ class Mask:
 
     @property
     def n_holes(self) -> int:
+        """Number of holes (7 for the NIRISS NRM)."""
         return len(self.hole_centres)
 
     @property
