@@ -180,10 +180,12 @@ class SimParams:
 
     @property
     def effective_visit_seed(self) -> int:
+        """The seed of the static wavefront and flat error: ``visit_seed``, else ``seed``."""
         return self.seed if self.visit_seed is None else int(self.visit_seed)
 
     @property
     def effective_flat_seed(self) -> int:
+        """The seed of the flat-field error map: ``flat_seed``, else the visit seed."""
         return self.effective_visit_seed if self.flat_seed is None else int(self.flat_seed)
 
     @property
@@ -210,6 +212,7 @@ class SimParams:
 
     @property
     def effective_drift_nm(self) -> float:
+        """Per-exposure piston drift rms, nm: ``drift_rms_nm``, else 10 % of ``piston_rms_nm``."""
         return 0.1 * self.piston_rms_nm if self.drift_rms_nm is None else float(self.drift_rms_nm)
 
     @property

@@ -110,6 +110,7 @@ class Pupil:
 
     @property
     def n_holes(self) -> int:
+        """Number of holes."""
         return len(self.centres)
 
     @property

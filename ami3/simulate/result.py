@@ -46,6 +46,7 @@ class SimResult:
 
     @property
     def params(self) -> SimParams:
+        """The simulation parameters (``truth.params``)."""
         return self.truth.params
 
     @property
