@@ -102,10 +102,12 @@ class BadPixCounts:
     usable: list = field(default_factory=list)
 
     def add(self, result: BadPixResult) -> None:
+        """Append one block's per-integration counts and usability."""
         for name in ("n_flagged", "n_corrected", "n_new", "usable"):
             getattr(self, name).append(getattr(result, name))
 
     def array(self, name: str) -> np.ndarray:
+        """The named count over every block so far, (nints,) int (``usable``: bool)."""
         parts = getattr(self, name)
         return np.concatenate(parts) if parts else np.zeros(0, bool if name == "usable" else int)
 
@@ -226,9 +228,12 @@ class BadPixStep(Step):
     )
 
     def plot_names(self) -> tuple[str, ...]:
+        """``badpix_int*`` (one integration's before/after PNG) with ``save_plots``, else none."""
         return ("badpix_int*",) if self.save_plots else ()
 
     def process(self, exposure: Exposure) -> Exposure:
+        """Find and correct the bad pixels of ``exposure`` in a window around the PSF, block by
+        block; returns the corrected exposure with its BADPIX table."""
         name = exposure.meta.filename
         if not exposure.meta.filter:
             raise InputDataError(f"{name}: FILTER keyword absent; the null region needs it")

@@ -74,10 +74,12 @@ class CalibrationInput:
 
     @property
     def filename(self) -> str:
+        """The target's file name ("" when it has none)."""
         return getattr(self.target, "filename", "") or ""
 
     @property
     def header(self) -> fits.Header | None:
+        """The target's header (None when it has none)."""
         return getattr(self.target, "header", None)
 
 
@@ -268,6 +270,7 @@ class CalibrateStep(Step):
     )
 
     def output_path(self, product: Any, suffix: str | None = None) -> Path:
+        """Where ``product`` goes (:func:`calibrate_output_path`: an uncalibrated one apart)."""
         return calibrate_output_path(self, product, suffix)
 
     def run_with(self, target: Any, calibrators: Any) -> MeanObservables:
@@ -275,10 +278,14 @@ class CalibrateStep(Step):
         return self.run(CalibrationInput(target, tuple(calibrators)))
 
     def run(self, input: Any) -> Any:
+        """Run on ``input`` (see :meth:`resolve_input`); returns the calibrated observables."""
         product = super().run(input)
         return product.target if isinstance(product, CalibrationInput) else product
 
     def resolve_input(self, input: Any) -> CalibrationInput:
+        """A CalibrationInput from ``input``: one already, a (target, calibrators) pair, or a
+        target alone (calibrators from the ``calibrators`` parameter); the target is read if a
+        path."""
         if isinstance(input, tuple) and len(input) == 2 and isinstance(input[1], (list, tuple)):
             input = CalibrationInput(input[0], tuple(input[1]))
         if not isinstance(input, CalibrationInput):
@@ -289,6 +296,8 @@ class CalibrateStep(Step):
         return CalibrationInput(target, tuple(input.calibrators))
 
     def process(self, bundle: CalibrationInput) -> MeanObservables:
+        """Calibrate the target by the calibrators (the UNCALIBRATED product when there are
+        none); the header records the calibrators used and whether their pointing matches."""
         target = load_observables(bundle.target)
         cals = [load_observables(c) for c in bundle.calibrators]
         for cal in cals:

@@ -42,6 +42,7 @@ class ClippedObservables(MeanObservables):
     clip_table: Table = field(default_factory=Table)
 
     def to_oifits(self):
+        """The OIFITS data of the mean observables, plus the AMI3_CLIP frame-selection table."""
         from ami3.datamodels.oifits import make_extra_table
 
         oi = super().to_oifits()
@@ -131,6 +132,7 @@ class ClipStep(Step):
     )
 
     def plot_names(self) -> tuple[str, ...]:
+        """``clip`` (the metrics per integration) with ``save_plots``, else none."""
         return ("clip",) if self.save_plots else ()
 
     def _options(self) -> ClipOptions:
@@ -147,6 +149,8 @@ class ClipStep(Step):
                               f"{', '.join(OBSERVABLES)})") from None
 
     def process(self, raw: RawObservables) -> ClippedObservables:
+        """Select the integrations (flux, fringe power, centring, bad pixels, outlying
+        observables) and average the kept ones; ProcessingError when too few survive."""
         name = raw.filename or "input"
         opts = self._options()
         few = too_few_integrations(raw.nints)

@@ -58,6 +58,8 @@ class CutCube(IntegrationCube):
         return cut(np.asarray(self.cube[sl]), sub)
 
     def columns(self, p0: int, p1: int) -> np.ndarray:
+        """Pixels ``p0:p1`` of the flattened cut-outs, (nints, p1 - p0), cut 256 integrations at a
+        time."""
         return np.concatenate([self[sl].reshape(sl.stop - sl.start, -1)[:, p0:p1]
                                for sl in chunks(self.shape[0], 256)])
 
@@ -112,6 +114,9 @@ class CropStep(Step):
     )
 
     def process(self, exposure: Exposure) -> Exposure:
+        """Find the PSF centre of each integration and cut ``size`` x ``size`` pixels around
+        the median centre (each its own with ``per_integration``); returns the cropped
+        exposure with its CENTRES table."""
         name = exposure.meta.filename
         try:
             centres = find_centres(exposure.sci, filter_name=exposure.meta.filter,

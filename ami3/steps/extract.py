@@ -150,9 +150,11 @@ class ExtractStep(Step):
     )
 
     def extra_suffixes(self) -> tuple[str, ...]:
+        """``oi`` (the per-exposure mean observables) with ``save_oi``, else none."""
         return ("oi",) if self.save_oi else ()
 
     def plot_names(self) -> tuple[str, ...]:
+        """The diagnostic plots (power spectrum, V2, closure phases) with ``save_plots``."""
         return tuple(f"extract_{tag}" for tag in PLOT_TAGS) if self.save_plots else ()
 
     def _options(self, exposure: Exposure) -> ExtractOptions:
@@ -173,6 +175,9 @@ class ExtractStep(Step):
                                  "scale": fit.scale})
 
     def process(self, exposure: Exposure) -> RawObservables:
+        """Measure the per-integration observables (visibilities, V2, bispectrum, closure phases
+        and amplitudes) of ``exposure``; returns them as RawObservables with the sky (u, v)
+        and the response table."""
         name = exposure.meta.filename
         if self.input_name in (None, "input"):  # an Exposure has no ``filename`` attribute
             self.input_name = name

@@ -59,6 +59,7 @@ class FitStep(Step):
     )
 
     def options(self) -> FitOptions:
+        """The FitOptions these parameters ask for."""
         from ami3.modelling import FitOptions
         from ami3.modelling.fit import V2_SCALE_CHOICES
 
@@ -70,6 +71,8 @@ class FitStep(Step):
                           mcmc=self.mcmc, limits=self.limits)
 
     def process(self, product: Any) -> FitResult:
+        """Fit a companion to the calibrated observables ``product`` (an OIFITS product or
+        object); returns the FitResult."""
         from ami3.modelling import fit_companion, fitdata_from_oifits
 
         oif = product.to_oifits() if hasattr(product, "to_oifits") else product
@@ -78,6 +81,8 @@ class FitStep(Step):
         return fit_companion([data], self.options())
 
     def planned_outputs(self, input_name: str) -> list[tuple[Path, str]]:
+        """(path, "steps.fit") of every product the fit would write for ``input_name`` (none when
+        skipped or not saving)."""
         if self.skip or not self.save_results:
             return []
         from ami3.modelling.products import product_names
@@ -86,6 +91,8 @@ class FitStep(Step):
         return [(self.resolved_output_dir / n, "steps.fit") for n in names]
 
     def save_product(self, product: FitResult, suffix: str | None = None) -> Path:
+        """Write the fit's products (``_fit.json``, plots, limits) under the input's stem; returns
+        the first path."""
         from ami3.modelling.products import write_products
 
         stem = product_stem(self.input_name or product.names[0])
