@@ -56,6 +56,7 @@ class Pipeline(Step):
         return steps + super().planned_outputs(input_name)
 
     def process(self, input: Any) -> Any:
+        """Run each step in order, each on the product of the one before; returns the last."""
         product = input
         for step in self.steps.values():
             product = step.run(product)

@@ -22,6 +22,7 @@ def status_key(alias: str) -> str:
 
 
 def hash_key(alias: str) -> str:
+    """``P_<ALIAS>`` truncated to the 8-character FITS limit: the key of a step's parameter hash."""
     return ("P_" + alias.upper())[:8]
 
 

@@ -52,9 +52,11 @@ class SaveHook(Protocol):
     ``after_save`` learns where it went. Hooks of a step's parents apply too.
     """
 
-    def before_save(self, step: "Step", product: Any) -> None: ...
+    def before_save(self, step: "Step", product: Any) -> None:
+        """Called with the ``product`` ``step`` is about to write (header cards may be added)."""
 
-    def after_save(self, step: "Step", path: Path) -> None: ...
+    def after_save(self, step: "Step", path: Path) -> None:
+        """Called with the ``path`` ``step`` has just written."""
 
 
 class Step:
@@ -100,6 +102,7 @@ class Step:
 
     @classmethod
     def defaults(cls) -> dict[str, Any]:
+        """Every parameter's default (common ones included), by name."""
         return {p.name: p.default for p in cls.full_spec()}
 
     @classmethod
@@ -147,6 +150,8 @@ class Step:
         return product
 
     def process(self, input: Any) -> Any:  # pragma: no cover - abstract
+        """The step's work on one input (read already); returns the product. Subclasses implement
+        it; the framework saves the product (``process`` saves only extras and plots)."""
         raise NotImplementedError(f"{type(self).__name__}.process")
 
     def progress(self, done: int, total: int) -> None:
