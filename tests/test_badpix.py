@@ -1,5 +1,6 @@
-"""Bad-pixel correction (issue 5): projector, exact solves, and the four checks on
-simulated data against the simulator's noiseless truth and defect lists."""
+"""Bad-pixel correction: projector, exact solves, and on simulated data (against the
+simulator's noiseless truth and defect lists) corrected values, closure phases, detection
+and impossible integrations."""
 
 from __future__ import annotations
 
@@ -150,7 +151,7 @@ def test_cuda_matches_cpu(sims, region):
     assert np.allclose(cpu.images, gpu.images, rtol=1e-6, atol=1e-6 * np.nanmax(sci))
 
 
-# -- check 1: corrected values against the noiseless truth ------------------------------------
+# -- corrected values against the noiseless truth ---------------------------------------------
 def test_core_bad_pixels_within_3_sigma(sims, corrected):
     sim = sims[0]
     _, _, dq, truth = _window(sim)
@@ -161,7 +162,7 @@ def test_core_bad_pixels_within_3_sigma(sims, corrected):
     assert np.isfinite(corrected.images).all()
 
 
-# -- check 2: closure phases --------------------------------------------------------------
+# -- closure phases -----------------------------------------------------------------------
 def _extract_cp(images, pixel_scale, filter_name):
     """Closure phases from the pipeline's own extraction (frame-averaged bispectrum)."""
     observables = pytest.importorskip("ami3.core.observables")
@@ -185,7 +186,7 @@ def test_closure_phases_match_defect_free_data(sims, corrected, estimator):
     assert rms_fix < rms_gauss / 10
 
 
-# -- check 3: detection ---------------------------------------------------------------------
+# -- detection ------------------------------------------------------------------------------
 def test_detects_unflagged_hot_pixels_and_hits(region):
     p = SimParams(**BASE, hot_pixels=12, unflagged_cosmic_rays=25, defect_radius_px=22.0,
                   hot_pixel_e=1500.0, cosmic_ray_e=2500.0)
@@ -222,7 +223,7 @@ def test_clean_data_few_false_flags(sims, region):
     assert 0.8 < res.noise_scale < 1.5
 
 
-# -- check 4: impossible integrations ---------------------------------------------------------
+# -- impossible integrations ------------------------------------------------------------------
 def test_impossible_integrations_flagged(sims, region, caplog):
     sci, err, dq, _ = _window(sims[1])
     sci = sci.copy()

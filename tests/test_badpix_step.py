@@ -1,4 +1,4 @@
-"""The badpix step end to end: calints file in, *_badpix.fits out (issue 5)."""
+"""The badpix step end to end: calints file in, *_badpix.fits out."""
 
 from __future__ import annotations
 

@@ -94,7 +94,7 @@ def test_grouping_same_filter_program_nearest_visit(caplog):
     by = {g.science.name: g for g in groups}
     assert [c.name for c in by["s1"].calibrators] == ["c_near1", "c_near2"]
     assert [c.name for c in by["s2"].calibrators] == ["c_480"]
-    # issue 6: no calibrator of its filter -> an uncalibrated product, said loudly, no failure
+    # no calibrator of its filter -> an uncalibrated product, said loudly, no failure
     with caplog.at_level(logging.WARNING):
         lonely = make_groups([_rec("s3", "science", "F430M")] + records[2:])[1][0]
     assert lonely.error is None and not lonely.calibrators
@@ -170,7 +170,7 @@ def test_locked_output_folder_gives_clear_message(tmp_path, fakes, capsys):
     assert "another ami3 run" in capsys.readouterr().err
 
 
-# -- check 1: a batch of 12, jobs 2, skip, touch ------------------------------------------
+# -- a batch of 12, jobs 2, skip, touch ---------------------------------------------------
 @pytest.mark.slow
 def test_batch_jobs2_products_skip_and_redo(tmp_path, fakes):
     truth = make_archive(tmp_path / "in")
@@ -239,7 +239,7 @@ def test_dry_run_prints_plan_and_writes_nothing(tmp_path, fakes, capsys):
     assert not (tmp_path / "out").exists()
 
 
-# -- check 3: a truncated file and a wrong-mode file ----------------------------------------
+# -- a truncated file and a wrong-mode file -------------------------------------------------
 def test_bad_inputs_are_reported_and_the_rest_processed(tmp_path, fakes, capsys):
     truth = make_archive(tmp_path / "in")
     src = tmp_path / "in" / "jw00sci_F380M_calints.fits"
@@ -288,7 +288,7 @@ def test_a_dead_worker_fails_only_its_tasks(tmp_path, fakes):
             calibrated_truth(truth, name), atol=1e-4)
 
 
-# -- check 2: SIGKILL halfway, rerun -------------------------------------------------------
+# -- SIGKILL halfway, rerun ----------------------------------------------------------------
 LAUNCH = ("import sys; sys.path.insert(0, {tests!r}); import ami3.batch.tasks as t; "
           "t.DEFAULT_ADAPTER = 'batch_fakes'; from ami3.cli import main; "
           "sys.exit(main(sys.argv[1:]))")
@@ -330,7 +330,7 @@ def test_sigkill_halfway_then_rerun_completes(tmp_path, fakes):
                                    calibrated_truth(truth, name), atol=1e-4)
 
 
-# -- check 4: Dask LocalCluster == --jobs 1 -------------------------------------------------
+# -- Dask LocalCluster == --jobs 1 ----------------------------------------------------------
 @pytest.mark.slow
 def test_dask_local_cluster_matches_jobs1_bit_for_bit(tmp_path, fakes, monkeypatch):
     distributed = pytest.importorskip("distributed")

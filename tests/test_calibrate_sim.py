@@ -1,4 +1,4 @@
-"""Issue 6, check 1: a simulated point source calibrated by another point source of the
+"""A simulated point source calibrated by another point source of the
 same visit (same static wavefront, a different piston drift) is a point source within
 the reported errors and closure-phase covariance."""
 

@@ -236,4 +236,4 @@ def test_real_calibrator_keeps_nearly_every_frame(shared_data):
     product = ClipStep.call(raw)
     # HD 37093 is a clean, stable point source: the selection must not throw data away
     assert product.n_frames >= 0.95 * raw.nints
-    assert np.sqrt(np.mean(product.cp ** 2)) < 1.0  # issue 4 check 6 (|mean CP| rms)
+    assert np.sqrt(np.mean(product.cp ** 2)) < 1.0  # |mean CP| rms of a point source, deg

@@ -1,4 +1,5 @@
-"""Extraction against the simulator's truth (issue 4 checks 1-5) and the extract step."""
+"""Extraction against the simulator's truth (point source, binaries, photon noise, baseline
+lengths) and the extract step."""
 
 from __future__ import annotations
 
@@ -58,7 +59,7 @@ def _uv(exp, plan):
     return uv[:, 0], uv[:, 1]
 
 
-# -- check 1 -------------------------------------------------------------------------------
+# -- a noiseless point source off the pixel centre -----------------------------------------
 @pytest.mark.parametrize("method", ["dft", "fft"])
 def test_point_source_noiseless_offset(tmp_path, method):
     res, exp, clean = _sim(tmp_path, "pt", nints=2, noiseless=True, offset_px=(0.3, -0.2),
@@ -90,7 +91,7 @@ def test_point_source_transfer_is_exact(tmp_path, method):
     assert np.allclose(np.abs(m.vis), 1.0, atol=1e-4)
 
 
-# -- check 2 -------------------------------------------------------------------------------
+# -- binaries against the analytic model ---------------------------------------------------
 BINARIES = [(150.0, 2.0, 30.0, 0.0), (300.0, 4.0, 120.0, 75.0), (300.0, 2.0, 250.0, 200.0),
             (150.0, 4.0, 300.0, 310.0)]
 
@@ -98,7 +99,7 @@ BINARIES = [(150.0, 2.0, 30.0, 0.0), (300.0, 4.0, 120.0, 75.0), (300.0, 2.0, 250
 @pytest.mark.parametrize("method", ["dft", "fringe"])
 @pytest.mark.parametrize("sep,dmag,pa,roll", BINARIES)
 def test_binary_cp_matches_analytic_model(tmp_path, point, sep, dmag, pa, roll, method):
-    """Check 2 against the bare analytic binary at the product's u, v: the exact-frequency
+    """Binary CP against the bare analytic binary at the product's u, v: the exact-frequency
     DFT and the fringe fit made exact for sources within 6 pixels (``fringe_reach``;
     the plain fit misses by 2-13x the tolerance here: measured 0.85 of it at worst)."""
     common = dict(nints=1, noiseless=True, photons=1e7, roll_deg=roll, offset_px=(0.2, 0.1))
@@ -158,7 +159,7 @@ def test_binary_grid_methods_match_enveloped_model(tmp_path, point, method):
     assert dev.max() < 0.08, dev.max()
 
 
-# -- checks 3 and 4: photon noise added to the simulator's noiseless image ----------------
+# -- photon noise added to the simulator's noiseless image --------------------------------
 def _noisy(clean: np.ndarray, photons: float, nints: int, seed: int, read_e: float = 0.0):
     rng = np.random.default_rng(seed)
     lam = clean[0] / clean[0].sum() * photons
@@ -202,7 +203,7 @@ def test_cp_noise_reaches_photon_floor(point):
     assert 0.95 <= ratio <= 1.08, ratio
 
 
-# -- check 5 -------------------------------------------------------------------------------
+# -- baseline lengths ----------------------------------------------------------------------
 @pytest.mark.parametrize("roll", [0.0, 137.0])
 def test_baseline_lengths_match_the_paper(tmp_path, roll):
     _, exp, clean = _sim(tmp_path, "pt", nints=1, noiseless=True, photons=1e7, roll_deg=roll)

@@ -1,4 +1,4 @@
-"""Issue 4 check 6 on the real commissioning data of program 1093 (F480M)."""
+"""Extraction on the real commissioning data of program 1093 (F480M)."""
 
 from __future__ import annotations
 

@@ -64,8 +64,8 @@ def test_basis_is_the_model_psf_and_shifts_exactly():
 
 @pytest.mark.parametrize("reach", [0.0, 6.0])
 def test_point_source_noiseless_offset(tmp_path, reach):
-    """Check 1 for the fringe fit, plain and exact within 6 pixels: a point source off the
-    pixel centre gives CP ~ 0 and closure amplitudes ~ 1 (measured <= 1e-4 deg, and
+    """The fringe fit, plain and exact within 6 pixels, on a noiseless point source off the
+    pixel centre: it gives CP ~ 0 and closure amplitudes ~ 1 (measured <= 1e-4 deg, and
     2.7e-4 plain, 6.3e-4 with the reach: the simulator's 11 band samples against the
     basis's 41), its centre to 1e-5 pixel and |V| ~ 1 by construction."""
     _, _, clean = _sim(tmp_path, "pt", nints=2, noiseless=True, offset_px=(0.3, -0.2),
@@ -121,7 +121,7 @@ def test_cp_noise_reaches_photon_floor(point):
 
 @pytest.mark.parametrize("reach", [0.0, 6.0])
 def test_cp_noise_scales_without_floor(point, reach):
-    """Check 4: per-integration CP scatter falls as 1/sqrt(photons) from 1e6 to 1e9."""
+    """Per-integration CP scatter of the fringe fit falls as 1/sqrt(photons) from 1e6 to 1e9."""
     photons = np.array([1e6, 1e7, 1e8, 1e9])
     opts = ExtractOptions(method="fringe", fringe_reach=reach)
     rms = []
@@ -135,7 +135,7 @@ def test_cp_noise_scales_without_floor(point, reach):
 @pytest.mark.slow
 @pytest.mark.parametrize("reach", [0.0, 6.0])
 def test_errors_are_honest(point, reach):
-    """Check 3: the scatter of the mean CP over 20 realisations matches its errors."""
+    """The scatter of the fringe fit's mean CP over 20 realisations matches its errors."""
     means, errs = [], []
     for k in range(20):
         m = extract_raw(_noisy(point, 1e6, 25, seed=k, read_e=18.3), PS, "F480M",
@@ -203,7 +203,7 @@ def test_header_says_fringe_fit(tmp_path):
 
 
 def test_real_data_agrees_with_the_dft(shared_data):
-    """Check 6 with the fringe fit, on program 1093 (F480M): HD 37093's closure phases are
+    """The fringe fit on the real data of program 1093 (F480M): HD 37093's closure phases are
     small, AB Dor minus HD 37093 shows AB Dor C, and that signal is the DFT's: the two
     methods' calibrated closure phases correlate (measured 0.994), with a slope of about
     the plain fit's hole-envelope attenuation of a 325 mas companion (0.90 in F480M;
@@ -321,11 +321,11 @@ def test_response_maps_are_exact():
     *(b + (0.0,) for b in BINARIES), (350.0, 5.0, 60.0, 40.0, 0.0),
     (600.0, 4.0, 150.0, 40.0, 0.0), (300.0, 2.0, 250.0, 200.0, 6.0)])
 def test_binary_cp_matches_the_products_response(tmp_path, sep, dmag, pa, roll, reach):
-    """Check 2 for the fringe fit, against the analytic binary seen through the product's
+    """Fringe-fit CP of a simulated binary against the analytic binary seen through the product's
     own response (``ami3.modelling``'s SceneModel with the AMI3_RESPONSE maps): target CP
     minus the point source's within max(0.02 deg, 3 % of |CP|): the plain fit out to 600
     mas, where the maps record its attenuation, and the fit made exact within 6 pixels
-    inside that reach. Against the bare analytic model this is test_extract's check 2."""
+    inside that reach. Against the bare analytic model: test_extract's binary test."""
     from dataclasses import replace
 
     from ami3.instrument.orientation import sep_pa_to_radec

@@ -1,4 +1,5 @@
-"""Check 1 of issue 7 on the real PIONIER AX Cir file, and the ``ami3 fit`` command."""
+"""The binary fit on the real PIONIER AX Cir file (against the published solution), and the
+``ami3 fit`` command."""
 
 from __future__ import annotations
 

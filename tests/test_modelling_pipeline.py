@@ -1,4 +1,4 @@
-"""Issue 7 checks through the real pipeline: simulated NIRISS binaries (simulator ->
+"""Binary fits through the real pipeline: simulated NIRISS binaries (simulator ->
 badpix -> crop -> extract -> clip -> calibrate) fitted by ami3.modelling, with the
 field-of-view attenuation of the extraction window modelled from the product header."""
 
@@ -91,7 +91,7 @@ def abdor(shared_data, tmp_path_factory):
 
 @pytest.mark.slow
 def test_real_ab_dor_c_detected_and_joint_fit_resolves_aliases(abdor):
-    """Check 4: AB Dor C (~4-4.5 mag, data README) > 10 sigma in the F480M pair, the
+    """AB Dor C (~4-4.5 mag, data README) > 10 sigma in the F480M pair, the
     alias ambiguity reported there; the joint three-filter fit selects one solution."""
     from ami3.modelling import FitOptions, fit_companion, load_fitdata
 
@@ -159,7 +159,7 @@ def test_real_ab_dor_one_file_says_ambiguous_and_lists_c(abdor, tmp_path, capsys
     assert not chi2_map_figure(joint).axes[0].get_title().startswith("AMBIGUOUS")
 
 
-# ------------------------------------------------------------------ issue 7, checks 2-3
+# -------------------------------------------------- simulated binaries and single stars
 def _simulate_and_reduce(out, sci_params: dict, *, photons: float, nints: int, seed: int):
     """One science exposure and its own calibrator (same visit) through the pipeline;
     returns the paths of the calibrated and the uncalibrated science products."""
@@ -182,7 +182,7 @@ def _simulate_and_reduce(out, sci_params: dict, *, photons: float, nints: int, s
 
 @pytest.mark.slow
 def test_single_star_errors_and_limit_at_the_photon_floor(tmp_path):
-    """Check 3 at the issue's 1e7 x 100 photons, one realisation: the closure-phase errors
+    """A single star at 1e7 photons x 100 integrations, one realisation: the closure-phase errors
     sit at (or just above) the facts-page floor, the search finds nothing above 3 sigma,
     and the Absil 3-sigma CP limit at 200 mas is within 0.5 mag of the photon-noise
     estimate of ``floor`` (formula + mask geometry, no fitting code)."""
@@ -219,7 +219,7 @@ def test_single_star_errors_and_limit_at_the_photon_floor(tmp_path):
 
 @pytest.mark.slow
 def test_bright_binary_unbiased_through_the_window(tmp_path):
-    """Check 2's dmag-3 binary at 300 mas, 40x more photons than the issue's (errors then
+    """The dmag-3 binary at 300 mas with 40x more photons than 1e7 x 100 (errors then
     ~20x below its ~0.07 mas and ~0.001 mag): the fit is unbiased at the 1e-4 level only
     with the extraction window's per-baseline response and photocentre centring modelled
     (the scalar attenuation alone gave -0.09 mas and -0.0015 mag)."""

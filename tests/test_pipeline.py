@@ -1,4 +1,5 @@
-"""Issue 6 checks 1-3 and the ``ami3 run`` contract, through the whole pipeline.
+"""Calibrated products against the simulator's truth (point source, binaries, defects) and
+the ``ami3 run`` contract, through the whole pipeline.
 
 Every exposure is simulated (``ami3.simulate``), written as calints and run through
 badpix -> crop -> extract -> clip -> calibrate (``build_pipeline(...).run_inputs`` or
@@ -12,8 +13,8 @@ the measured PSF centre (radius and order in the AMI3W* header cards). An off-ax
 companion is weighted less than the primary (to first order by int w(x + r) P(x) dx /
 int w(x) P(x) dx, P the single-hole envelope: 1.8 % at 300 mas in F480M, 0.5 % at 150
 mas), so the calibrated CP are those of the analytic binary *seen through that window*.
-ami3.modelling models this from the header (``FovWindow``, ``SceneModel``); check 2
-compares with that model (``windowed_binary_cp_deg``), as any fit of these products must.
+ami3.modelling models this from the header (``FovWindow``, ``SceneModel``); the binary
+tests compare with that model (``windowed_binary_cp_deg``), as any fit of these products must.
 On noiseless simulations of the two binaries below, calibrated CP minus the windowed model
 leave rms < 0.011 deg (300 mas / dmag 3; 0.077 deg without the window) and < 0.0003 deg
 (150 mas / dmag 5), against errors of 0.025 deg at 1e7 x 100 photons.
@@ -25,7 +26,7 @@ n_sci + n_cal - 2 degrees of freedom), so with p = 15 and a few tens of integrat
 d^T C^-1 d is Hotelling-inflated: E = p nu / (nu - p - 1) (1.26 for 40 + 40 frames). The
 tests divide that factor out (``hotelling``).
 
-Noise scale: the issue's 1e7 photons x 100 integrations are scaled down to 1.8e6 x 40
+Noise scale: the nominal 1e7 photons x 100 integrations are scaled down to 1.8e6 x 40
 (14x fewer photons; calibrated CP errors ~0.10 deg); the dmag-5 binary still shows CP of
 up to 1.3 deg, >10x the errors, so a wrong model (sign, orientation, wavelength) fails.
 
@@ -33,7 +34,7 @@ Wavefront: 30 nm rms static pistons (+5 nm tilts) per visit, and a per-exposure 
 drift of 1 nm rms ("slightly different"). The simulator's default drift (10 %, 3 nm) leaves
 a real calibration error in the CP (polychromatic piston residual): for visit 5 the point
 source's reduced chi2 is 2.4 with 3 nm drift and 0.5 with none, so 3 nm is not a
-"consistent with 0" case at these errors - it is the kind of floor check 5 measures.
+"consistent with 0" case at these errors - it is a calibration floor, not photon noise.
 """
 
 from __future__ import annotations
@@ -193,10 +194,10 @@ class _Records(logging.Handler):
         self.records.append(record)
 
 
-# --------------------------------------------------------------------------- check 1
+# ---------------------------------------------------------------------- point source
 @pytest.mark.slow
 def test_point_source_calibrated_by_point_source_is_a_point_source(visit, tmp_path):
-    """Check 1: CP consistent with 0 (reduced chi2 0.6-1.6, pooled over 3 visits, 45 dof,
+    """CP consistent with 0 (reduced chi2 0.6-1.6, pooled over 3 visits, 45 dof,
     Hotelling-corrected) and V2 consistent with 1."""
     folder, paths, result = visit
     pairs = [(folder, paths["point"], paths["cal"], result)]
@@ -226,10 +227,10 @@ def test_point_source_calibrated_by_point_source_is_a_point_source(visit, tmp_pa
     assert 0.5 < chi2_v2 / n_v2 < 1.8, f"V2 reduced chi2 {chi2_v2 / n_v2:.2f} ({n_v2} dof)"
 
 
-# --------------------------------------------------------------------------- check 2
+# -------------------------------------------------------------------------- binaries
 @pytest.mark.parametrize("key", list(BINARIES))
 def test_binary_closure_phases_match_the_analytic_model(visit, key):
-    """Check 2: calibrated CP vs the analytic binary seen through the documented extraction
+    """Calibrated CP against the analytic binary seen through the documented extraction
     window (``windowed_binary_cp_deg``), reduced chi2 <= 1.6 pooled over two noise
     realisations (30 dof: one realisation's 15 dof would fail a true model ~8 % of the
     time); the model is not trivially satisfied (a point source is rejected)."""
@@ -251,9 +252,9 @@ def test_binary_closure_phases_match_the_analytic_model(visit, key):
     assert red0 > 20 * max(red, 1.0), f"{key}: no CP signal (chi2 vs 0: {red0:.1f})"
 
 
-# --------------------------------------------------------------------------- check 3
+# --------------------------------------------------------------------------- defects
 def test_defects_do_not_change_the_calibrated_products(visit):
-    """Check 3: bad (NaN, DO_NOT_USE) and unflagged hot pixels near the PSF core; the same
+    """Bad (NaN, DO_NOT_USE) and unflagged hot pixels near the PSF core; the same
     exposure without them (same noise) gives the same CP and V2 within the errors."""
     folder, paths, _ = visit
     clean, dirty = caloi(folder, paths["b300_r0"]), caloi(folder, paths["b300_defects"])
@@ -351,11 +352,11 @@ def test_pipeline_without_calibrator_of_the_filter_writes_uncalibrated_product(v
         r.getMessage() for r in result.log_records]
 
 
-# ----------------------------------------------------- check 2 at the issue's photon count
+# ---------------------------------------------- binaries at 1e7 photons x 100 integrations
 @pytest.mark.slow
 @pytest.mark.parametrize("key", list(BINARIES))
 def test_binaries_at_the_issue_photon_count_match_the_analytic_model(tmp_path, key):
-    """Check 2 exactly as the issue states it: 1e7 photons x 100 integrations (calibrated CP
+    """The binaries at the full 1e7 photons x 100 integrations (calibrated CP
     errors ~0.025 deg); the model is the analytic binary seen through the documented
     extraction window (``windowed_binary_cp_deg``), reduced chi2 <= 1.6 over 30 dof.
     Measured: 1.27 (b150) and 0.91-0.96 (b300). The test has teeth: without the window the

@@ -1,4 +1,4 @@
-"""Issue 6 check 4: ``ami3 run`` on the real commissioning data of program 1093.
+"""``ami3 run`` on the real commissioning data of program 1093.
 
 AB Dor (obs 012) calibrated by HD 37093 (obs 015) in F480M, F430M and F380M: one caloi
 per filter, each science exposure calibrated by the calibrator of its own filter, each

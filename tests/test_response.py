@@ -107,7 +107,7 @@ def test_coarse_band_sampling_of_the_maps():
     ("dft", 1300.0, 60.0, 40.0, 0.01), ("fft", 700.0, 60.0, 40.0, 0.02)])
 def test_wide_binary_cp_matches_the_products_response(tmp_path, method, sep, pa, roll,
                                                       worst):
-    """Check 2 beyond the issue's separations, through the product's own response
+    """Binary CP at wide separations (500-1300 mas), through the product's own response
     (SceneModel with the AMI3_RESPONSE maps): noiseless dmag-4 binaries, target CP minus
     the point source's, within max(0.02 deg, 3 % of |CP|) (measured 0.01-0.4 % of the
     largest |CP| for ``dft``, 0.8 % for ``fft`` at 700 mas). The first-principles window
