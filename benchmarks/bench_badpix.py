@@ -1,4 +1,4 @@
-"""Benchmark of the badpix core (issue 5): per-integration time on 69x69 windows.
+"""Benchmark of the badpix core: per-integration time on 69x69 windows.
 
 Three cases, each timed for the whole ``correct_bad_pixels`` call (solve + detection
 pass) and divided by the number of integrations:

@@ -1,6 +1,6 @@
 """Batch throughput: N simulated exposures, ``--jobs 1`` against ``--jobs 2``.
 
-Target (issue 8): 50 exposures x 60 integrations, ``--jobs 2`` >= 1.7x ``--jobs 1`` on
+Target: 50 exposures x 60 integrations, ``--jobs 2`` >= 1.7x ``--jobs 1`` on
 2 cores. Prints exposures per minute for each job count and the speed-up.
 
     python benchmarks/bench_batch.py                      # 50 x 60, jobs 1 and 2

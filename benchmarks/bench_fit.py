@@ -1,4 +1,4 @@
-"""Benchmark of ``ami3.modelling`` (issue 7): grid search and detection-limit maps.
+"""Benchmark of ``ami3.modelling``: grid search and detection-limit maps.
 
 Cases (wall-clock and CPU seconds; the machine may be shared, so CPU is the steadier guide):
 

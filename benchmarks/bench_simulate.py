@@ -1,6 +1,6 @@
 """Benchmark of ``ami3 simulate``: 100 SUB80 F480M integrations, 11 wavelengths, oversample 4.
 
-Target (issue 3): under 10 s on 2 cores. Prints one row per case: the best of ``REPEAT``
+Target: under 10 s on 2 cores. Prints one row per case: the best of ``REPEAT``
 wall-clock times of :func:`ami3.simulate.simulate_exposure` (file writing excluded) and
 of the whole thing including writing the calints file.
 

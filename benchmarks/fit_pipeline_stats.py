@@ -1,4 +1,4 @@
-"""Issue 7 checks 2 and 3 through the pipeline: binary recovery, honest errors, single-star
+"""Binary fits through the pipeline: binary recovery, honest errors, single-star
 false detections and detection limits against the photon-noise floor.
 
 For every noise realisation a science exposure and its own point-source calibrator
@@ -188,10 +188,10 @@ def _z(o: Outcome) -> np.ndarray:
 
 
 def report(outcomes: list[Outcome]) -> None:
-    """Print the tables of checks 2 and 3."""
+    """Print the tables: binary recovery and coverage, then single-star false detections."""
     from ami3.modelling.floor import photon_noise_limit, sigma_cp_photon
 
-    print("\nCheck 2: binaries (coverage of the reported 1-sigma intervals; 55-80 % wanted)")
+    print("\nBinaries (coverage of the reported 1-sigma intervals; 55-80 % wanted)")
     print(f"{'case':7s} {'n':>3s} {'cov sep':>8s} {'cov PA':>7s} {'cov dmag':>9s} "
           f"{'pooled':>7s} {'all<2sig':>9s} {'med chi2r':>9s} {'bias sep/PA/dmag (sig)':>24s}")
     for case in (c for c in CASES if CASES[c][0] == "binary"):
@@ -214,7 +214,7 @@ def report(outcomes: list[Outcome]) -> None:
     singles = [o for o in outcomes if o.case == "single"]
     if not singles:
         return
-    print(f"\nCheck 3: single stars, n = {len(singles)} (full search)")
+    print(f"\nSingle stars, n = {len(singles)} (full search)")
     for label, key in (("search significance (look-elsewhere corrected)", "nsigma_global"),
                        ("local significance, chi2(3) at the best position", "nsigma")):
         ns = np.array([getattr(o, key) for o in singles])

@@ -1,4 +1,4 @@
-"""Issue 6 check 4 (readers): ami3's caloi files through third-party OIFITS loaders.
+"""Readers: ami3's caloi files through third-party OIFITS loaders.
 
 Usage: ``PYTHONPATH=. .venv/bin/python benchmarks/oifits_loaders.py [FILE_OR_DIR ...]``
 (default: the ``*_caloi.fits`` under ``benchmarks/_work/real/ami3``, as written by

@@ -14,7 +14,7 @@ also what the three filters fitted together give); a best position within 30 mas
 is "C".
 
 Verdicts: ``C`` (unambiguous and C), ``ambig`` (ambiguous; ``+``: C among the candidates
-within the ambiguity margin), ``WRONG`` (unambiguous and not C: the issue's failure).
+within the ambiguity margin), ``WRONG`` (unambiguous and not C: the failure to avoid).
 Columns: the best position, its significance, the delta chi2 (raw, to the best) of the
 candidate nearest C and of the closest lattice equivalent, and the fit's time.
 

@@ -1,4 +1,4 @@
-"""Issue 6 check 5: ami3 and AMICAL side by side on the real program-1093 pairs.
+"""ami3 and AMICAL side by side on the real program-1093 pairs.
 
 Usage: ``PYTHONPATH=. .venv/bin/python benchmarks/real_vs_amical.py [--data DIR]
 [--filters F480M,F430M,F380M]``.
