@@ -16,7 +16,7 @@ from ami3.simulate.params import (
 
 #: flag -> SimParams field
 _FLAGS = {
-    "filter": "filter", "nints": "nints", "photons": "photons", "scene": "scene",
+    "filter": "filter", "pupil": "pupil", "nints": "nints", "photons": "photons", "scene": "scene",
     "sep": "sep_mas", "pa": "pa_deg", "dmag": "dmag", "size": "size_mas", "roll": "roll_deg",
     "offset": "offset_px", "jitter": "jitter_px", "piston_rms": "piston_rms_nm",
     "visit_seed": "visit_seed", "bad_pixels": "bad_pixels", "hot_pixels": "hot_pixels",
@@ -79,6 +79,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="configuration files with [[exposure]] tables (instead of --out)")
     p.add_argument("--out", metavar="FILE", help="output calints file")
     p.add_argument("--filter", help="F277W, F380M, F430M or F480M (default F480M)")
+    p.add_argument("--pupil", type=str.upper, choices=["NRM", "CLEARP"],
+                   help="NRM (the mask, default) or CLEARP (the full pupil, for kernel phase)")
     p.add_argument("--nints", type=int, help="integrations (default 50)")
     p.add_argument("--photons", type=float, help="scene photons per integration (default 1e7)")
     p.add_argument("--scene", choices=["point", "binary", "disk", "gaussian", "ring"],

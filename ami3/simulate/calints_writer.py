@@ -57,7 +57,7 @@ def build_headers(params: "SimParams", truth: "SimTruth") -> tuple[fits.Header, 
     for key, val, com in [
         ("TELESCOP", "JWST", "telescope"), ("INSTRUME", "NIRISS", "instrument"),
         ("DETECTOR", "NIS", "detector"), ("EXP_TYPE", "NIS_AMI", "exposure type"),
-        ("PUPIL", "NRM", "pupil wheel element"), ("FILTER", p.filter, "filter wheel element"),
+        ("PUPIL", p.pupil, "pupil wheel element"), ("FILTER", p.filter, "filter wheel element"),
         ("SUBARRAY", "SUB80", "subarray"), ("SUBSIZE1", SUB80_SHAPE[1], "columns"),
         ("SUBSIZE2", SUB80_SHAPE[0], "rows"), ("NINTS", p.nints, "integrations"),
         ("NGROUPS", p.ngroups, "groups per integration"), ("NFRAMES", 1, "frames per group"),

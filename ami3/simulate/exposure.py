@@ -29,7 +29,7 @@ from ami3.simulate.optics import (
     shift_ramp,
 )
 from ami3.simulate.params import SimParams
-from ami3.simulate.pupil import Pupil, make_pupil, wavefront_errors
+from ami3.simulate.pupil import FullPupil, Pupil, make_full_pupil, make_pupil, wavefront_errors
 from ami3.simulate.result import SimResult, SimTruth
 from ami3.simulate.scene import EXTENDED_KINDS, SourceTruth, extended_visibility, place_sources
 
@@ -38,13 +38,21 @@ __all__ = ["scene_light", "simulate_exposure", "simulate_point_and_binary"]
 log = logging.getLogger(__name__)
 
 
-def _pupil(params: SimParams) -> Pupil:
+#: Segments of the full pupil (CLEARP), each with its own piston and tilt.
+N_SEGMENTS = 18
+
+
+def _pupil(params: SimParams) -> Pupil | FullPupil:
     mask = Mask(flat_to_flat=params.flat_to_flat_m)
+    n = N_SEGMENTS if params.pupil == "CLEARP" else mask.n_holes
     pist, tilt = wavefront_errors(
-        mask.n_holes, visit_seed=params.effective_visit_seed, seed=params.seed,
+        n, visit_seed=params.effective_visit_seed, seed=params.seed,
         piston_rms_nm=params.piston_rms_nm, tilt_rms_nm=params.tilt_rms_nm,
         drift_rms_nm=params.effective_drift_nm,
     )
+    if params.pupil == "CLEARP":
+        return make_full_pupil(rotation_deg=params.mask_rotation_deg, pistons_nm=pist,
+                               tilts_nm=tilt, samples=4 * params.pupil_samples)
     return make_pupil(mask, rotation_deg=params.mask_rotation_deg, distortion=params.distortion,
                       pistons_nm=pist, tilts_nm=tilt, samples=params.pupil_samples)
 
@@ -55,7 +63,8 @@ NEAR_COMPANION_PX = 12.0
 
 
 def scene_light(
-    pupil: Pupil, params: SimParams, sources: tuple[SourceTruth, ...], jitter: np.ndarray,
+    pupil: Pupil | FullPupil, params: SimParams, sources: tuple[SourceTruth, ...],
+    jitter: np.ndarray,
 ) -> np.ndarray:
     """Pixel-integrated scene (nints, 80, 80): fraction of the scene photons per pixel.
 
@@ -114,7 +123,7 @@ def _candidates(params: SimParams, star_xy: tuple[float, float]) -> np.ndarray:
 
 
 def simulate_exposure(params: SimParams) -> SimResult:
-    """Simulate one SUB80 NRM exposure; deterministic for given parameters.
+    """Simulate one SUB80 NRM or CLEARP exposure; deterministic for given parameters.
 
     Units: SCI and ERR in DN/s = electrons / ``gain`` / (``ngroups`` * ``tframe``); see
     :class:`ami3.simulate.SimParams` for every parameter and

@@ -10,9 +10,9 @@ Conventions
   frame (:func:`ami3.instrument.detector_hole_centres`). With this sign a piston phi_n on
   hole n gives the visibility at spatial frequency +(x_n - x_m)/lambda the phase
   ``phi_m - phi_n``.
-- Intensity per steradian ``I = |E|^2 / (lambda^2 * n_holes * hole_area)`` integrates to 1
-  over the whole plane, so every image below is a *fraction of the photons* entering the
-  holes.
+- Intensity per steradian ``I = |E|^2 / (lambda^2 * area)`` (area: the holes', or the
+  CLEARP pupil's transmitting area) integrates to 1 over the whole plane, so every image
+  below is a *fraction of the photons* entering the holes (or the full pupil).
 - The image is computed on an oversampled grid (``oversample`` samples per pixel axis,
   with pixel centres on samples) padded by ``margin`` pixels; the intensity is band-limited
   well below that grid's Nyquist frequency, so pixel integration (multiplication of its
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ami3.instrument import PIXEL_SCALE_MAS, Mask
-from ami3.simulate.pupil import Pupil, make_pupil
+from ami3.simulate.pupil import FullPupil, Pupil, make_pupil
 
 __all__ = [
     "MAS_TO_RAD", "OversampledImage", "field", "oversampled_psf", "pixelate", "psf",
@@ -48,8 +48,11 @@ def default_centre(shape: tuple[int, int]) -> tuple[float, float]:
     return float(shape[1] // 2), float(shape[0] // 2)
 
 
-def field(pupil: Pupil, wavelength: float, theta_x: np.ndarray, theta_y: np.ndarray) -> np.ndarray:
+def field(pupil: Pupil | FullPupil, wavelength: float, theta_x: np.ndarray,
+          theta_y: np.ndarray) -> np.ndarray:
     """Complex field E (ny, nx), m^2, at angles ``theta_y`` (ny,) x ``theta_x`` (nx,) rad.
+
+    A :class:`FullPupil` (CLEARP) is transformed cell by cell (:func:`full_field`).
 
     Separable matrix Fourier transform of one hole tile (real, as the hexagon is
     centrally symmetric), placed at every hole centre by a phase factor; the tile's pixel
@@ -57,6 +60,8 @@ def field(pupil: Pupil, wavelength: float, theta_x: np.ndarray, theta_y: np.ndar
     first order. A per-hole tip/tilt shifts that hole's transform (one transform per
     hole); without tilts one transform serves all holes.
     """
+    if isinstance(pupil, FullPupil):
+        return full_field(pupil, wavelength, theta_x, theta_y)
     s = pupil.tile_coords
     dp = pupil.pitch
     u = np.asarray(theta_x, float) / wavelength
@@ -80,6 +85,27 @@ def field(pupil: Pupil, wavelength: float, theta_x: np.ndarray, theta_y: np.ndar
         ax = np.exp(-k * np.outer(s, uh)) * (ex[h] * phase[h] / np.sinc(uh * dp))[None, :]
         right.append(ax)
     return np.concatenate(left, axis=1) @ np.concatenate(right, axis=0)
+
+
+def full_field(pupil: FullPupil, wavelength: float, theta_x: np.ndarray,
+               theta_y: np.ndarray) -> np.ndarray:
+    """Complex field E (ny, nx), m^2, of the gridded full pupil: ``Ay (T e^{i phi}) Ax^T``.
+
+    Complex separable matrix Fourier transform of the cell transmissions times the
+    wavefront phase (the pupil is not centrally symmetric: struts); each cell's box is
+    divided out (sinc), as for the NRM tile.
+    """
+    s = pupil.coords
+    dp = pupil.pitch
+    u = np.asarray(theta_x, float) / wavelength
+    v = np.asarray(theta_y, float) / wavelength
+    k = 2j * np.pi
+    amp = pupil.transmission * dp * dp
+    if np.any(pupil.pistons_nm) or np.any(pupil.tilts_nm):
+        amp = amp * np.exp(k * pupil.wavefront_nm() * 1e-9 / wavelength)
+    ay = np.exp(-k * np.outer(v, s)) / np.sinc(v * dp)[:, None]
+    ax = np.exp(-k * np.outer(s, u)) / np.sinc(u * dp)[None, :]
+    return (ay @ amp) @ ax
 
 
 def _tile_transform(tile: np.ndarray, s: np.ndarray, u: np.ndarray, v: np.ndarray,
@@ -117,9 +143,9 @@ class OversampledImage:
 
 
 def oversampled_psf(
-    pupil: Pupil, wavelengths: np.ndarray, weights: np.ndarray, position: tuple[float, float],
-    *, pixel_scale: tuple[float, float] = PIXEL_SCALE_MAS, oversample: int = 4,
-    shape: tuple[int, int] = (80, 80), margin: int = 8,
+    pupil: Pupil | FullPupil, wavelengths: np.ndarray, weights: np.ndarray,
+    position: tuple[float, float], *, pixel_scale: tuple[float, float] = PIXEL_SCALE_MAS,
+    oversample: int = 4, shape: tuple[int, int] = (80, 80), margin: int = 8,
 ) -> OversampledImage:
     """Polychromatic PSF of a point source at ``position`` (x, y) pixels, oversampled.
 
@@ -133,7 +159,7 @@ def oversampled_psf(
     sx, sy = (p * MAS_TO_RAD for p in pixel_scale)
     tx = (OversampledImage.axis(shape[1], oversample, margin) - position[0]) * sx
     ty = (OversampledImage.axis(shape[0], oversample, margin) - position[1]) * sy
-    norm_area = pupil.n_holes * pupil.hole_area
+    norm_area = pupil.area
     out = np.zeros((len(ty), len(tx)))
     for wl, w in zip(np.asarray(wavelengths, float), np.asarray(weights, float), strict=True):
         e = field(pupil, wl, tx, ty)

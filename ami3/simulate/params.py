@@ -18,8 +18,11 @@ from ami3.instrument import (
 from ami3.simulate.detector import FLAT_MARGIN
 from ami3.simulate.scene import SCENE_KINDS
 
-__all__ = ["SimParams", "NIRISS_IPC_EDGE", "NIRISS_IPC_DIAGONAL", "NIRISS_INTRAPIXEL_EDGE",
-           "NIRISS_MIGRATION_STRENGTH"]
+__all__ = ["PUPILS", "SimParams", "NIRISS_IPC_EDGE", "NIRISS_IPC_DIAGONAL",
+           "NIRISS_INTRAPIXEL_EDGE", "NIRISS_MIGRATION_STRENGTH"]
+
+#: Pupil-wheel elements the simulator knows.
+PUPILS = ("NRM", "CLEARP")
 
 #: Detector-physics defaults, near measured NIRISS values (sources in the SimParams docs).
 NIRISS_MIGRATION_STRENGTH = 0.02
@@ -65,6 +68,12 @@ class SimParams:
         ``hot_pixels`` (``hot_pixel_e`` x U(0.5, 1.5) e- in every integration) and
         ``unflagged_cosmic_rays``. ``defect_radius_px``: put defects within this radius of
         the primary (None: anywhere in the illuminated rows).
+    Pupil
+        ``pupil``: 'NRM' (the 7-hole mask) or 'CLEARP' (the full JWST pupil with the
+        pupil alignment reference's obscuration, :mod:`ami3.instrument.clearp`; for kernel
+        phase). With CLEARP, ``photons`` counts the photons entering the full pupil, the
+        wavefront errors are per segment (18), ``pupil_samples`` * 4 cells span the 6.8 m
+        pupil grid, and ``flat_to_flat_m`` / ``distortion`` do not apply.
     Optics
         ``n_wavelengths`` (>= 11 recommended), ``oversample`` (>= 2; 4 default),
         ``pupil_samples`` (tile points per hole), ``mask_rotation_deg``,
@@ -99,6 +108,7 @@ class SimParams:
     """
 
     filter: str = "F480M"
+    pupil: str = "NRM"
     nints: int = 50
     photons: float = 1e7
     scene: str = "point"
@@ -162,6 +172,7 @@ class SimParams:
     def __post_init__(self) -> None:
         object.__setattr__(self, "filter", str(self.filter).strip().upper())
         object.__setattr__(self, "scene", str(self.scene).strip().lower())
+        object.__setattr__(self, "pupil", str(self.pupil).strip().upper())
         object.__setattr__(self, "offset_px", tuple(float(v) for v in self.offset_px))
         object.__setattr__(self, "pixel_scale_mas", tuple(float(v) for v in self.pixel_scale_mas))
         object.__setattr__(self, "pointing_arcsec", tuple(float(v) for v in self.pointing_arcsec))
@@ -247,6 +258,8 @@ def _problems(p: SimParams) -> list[str]:
     out = []
     if p.filter not in FILTERS:
         out.append(f"filter {p.filter!r} not one of {', '.join(FILTERS)}")
+    if p.pupil not in PUPILS:
+        out.append(f"pupil {p.pupil!r} not one of {', '.join(PUPILS)}")
     if p.scene not in SCENE_KINDS:
         out.append(f"scene {p.scene!r} not one of {', '.join(sorted(SCENE_KINDS))}")
     if p.scene == "multiple" and not p.companions:

@@ -21,7 +21,10 @@ import numpy as np
 from ami3.instrument import Mask, detector_hole_centres
 from ami3.instrument.mask import COMMISSIONING_DISTORTION
 
-__all__ = ["Pupil", "hexagon_coverage", "hexagon_vertices", "make_pupil", "wavefront_errors"]
+__all__ = [
+    "FullPupil", "Pupil", "hexagon_coverage", "hexagon_vertices", "make_full_pupil", "make_pupil",
+    "wavefront_errors",
+]
 
 
 def hexagon_vertices(flat_to_flat: float, rotation_deg: float = 0.0) -> np.ndarray:
@@ -123,6 +126,11 @@ class Pupil:
         """Analytic hexagon area sqrt(3)/2 * flat_to_flat**2, m^2."""
         return float(np.sqrt(3.0) / 2.0 * self.flat_to_flat**2)
 
+    @property
+    def area(self) -> float:
+        """Transmitting area of all holes, m^2."""
+        return self.n_holes * self.hole_area
+
 
 def make_pupil(
     mask: Mask | None = None, *, rotation_deg: float = 0.0, distortion: bool = False,
@@ -168,3 +176,92 @@ def wavefront_errors(
     ratio = tilt_rms_nm / piston_rms_nm if piston_rms_nm > 0 else 0.0
     tilt = tilt + drift_rms_nm * ratio * drift.standard_normal((n_holes, 2))
     return pist - pist.mean(), tilt
+
+
+#: Side of the square grid that holds the full pupil, metres (the segments reach ~3.3 m).
+FULL_PUPIL_EXTENT_M = 6.8
+
+
+@dataclass(frozen=True)
+class FullPupil:
+    """The full JWST pupil through CLEARP, sampled on a square grid in the detector frame.
+
+    Attributes
+    ----------
+    transmission : (n, n) float
+        Transmitted fraction of each grid cell (anti-aliased edges; struts and PAR
+        included); cell (i, j) is centred at ``coords[j], coords[i]`` metres (x, y).
+    pitch : float
+        Grid cell size, metres.
+    segment : (n, n) int
+        Index of the segment (0..17) under each cell, -1 where none.
+    segment_centres : (18, 2) float, metres
+        Segment centres in the detector frame.
+    pistons_nm, tilts_nm : (18,), (18, 2) float, nm
+        Per-segment piston and tip/tilt (wavefront at the segment's flat edge).
+    """
+
+    transmission: np.ndarray
+    pitch: float
+    segment: np.ndarray
+    segment_centres: np.ndarray
+    pistons_nm: np.ndarray
+    tilts_nm: np.ndarray
+
+    @property
+    def coords(self) -> np.ndarray:
+        """Cell-centre coordinates (n,) metres along either axis."""
+        n = self.transmission.shape[0]
+        return (np.arange(n) - (n - 1) / 2.0) * self.pitch
+
+    @property
+    def area(self) -> float:
+        """Transmitting area, m^2."""
+        return float(self.transmission.sum() * self.pitch**2)
+
+    def wavefront_nm(self) -> np.ndarray:
+        """Wavefront (n, n) nm: each segment's piston plus its tilt across the segment."""
+        from ami3.instrument.clearp import SEGMENT_FLAT_TO_FLAT_M
+
+        c = self.coords
+        xx, yy = np.meshgrid(c, c)
+        w = np.zeros(self.transmission.shape)
+        r = SEGMENT_FLAT_TO_FLAT_M / 2.0
+        for k, (cx, cy) in enumerate(self.segment_centres):
+            on = self.segment == k
+            w[on] = (self.pistons_nm[k] + self.tilts_nm[k, 0] * (xx[on] - cx) / r
+                     + self.tilts_nm[k, 1] * (yy[on] - cy) / r)
+        return w
+
+
+def make_full_pupil(
+    *, rotation_deg: float = 0.0, pistons_nm: np.ndarray | None = None,
+    tilts_nm: np.ndarray | None = None, samples: int = 256, supersample: int = 3,
+) -> FullPupil:
+    """The CLEARP pupil (:mod:`ami3.instrument.clearp`) on ``samples`` x ``samples`` cells.
+
+    The detector frame is the point reflection of the V2-V3 frame, rotated
+    counter-clockwise by ``rotation_deg`` (as :func:`ami3.instrument.detector_hole_centres`).
+    """
+    from ami3.instrument.clearp import clearp_inside, segment_centres
+
+    pitch = FULL_PUPIL_EXTENT_M / samples
+    c = (np.arange(samples) - (samples - 1) / 2.0) * pitch
+    sub = (np.arange(supersample) + 0.5) / supersample - 0.5
+    fine = (c[:, None] + sub[None, :] * pitch).ravel()
+    xx, yy = np.meshgrid(fine, fine)
+    t = np.deg2rad(rotation_deg)
+    # detector (x, y) -> V2-V3: undo the rotation, then the point reflection
+    u = -(np.cos(t) * xx + np.sin(t) * yy)
+    v = -(-np.sin(t) * xx + np.cos(t) * yy)
+    ins = clearp_inside(u, v).astype(float)
+    trans = ins.reshape(samples, supersample, samples, supersample).mean(axis=(1, 3))
+    seg_v2v3 = segment_centres()
+    centres = detector_hole_centres(seg_v2v3, rotation_deg=rotation_deg)
+    cx, cy = np.meshgrid(c, c)
+    d2 = (cx[..., None] - centres[:, 0]) ** 2 + (cy[..., None] - centres[:, 1]) ** 2
+    seg = np.where(trans > 0, np.argmin(d2, axis=-1), -1)
+    ns = len(centres)
+    p = np.zeros(ns) if pistons_nm is None else np.asarray(pistons_nm, float).reshape(ns)
+    tl = np.zeros((ns, 2)) if tilts_nm is None else np.asarray(tilts_nm, float).reshape(ns, 2)
+    return FullPupil(trans, pitch, seg, centres, p, tl)
