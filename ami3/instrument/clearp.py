@@ -23,13 +23,16 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "CLEARP_PAR_RADIUS_M", "CLEARP_STRUTS", "SEGMENT_FLAT_TO_FLAT_M", "SEGMENT_PITCH_M",
-    "TELESCOPE_STRUTS", "ClearPupil", "clearp_coverage", "clearp_inside", "segment_centres",
+    "CLEARP_PAR_RADIUS_M", "CLEARP_STRUTS", "PUPIL_RADIUS_M", "SEGMENT_FLAT_TO_FLAT_M",
+    "SEGMENT_PITCH_M", "TELESCOPE_STRUTS", "ClearPupil", "clearp_coverage", "clearp_inside",
+    "segment_centres",
 ]
 
 #: Segment lattice pitch and segment flat-to-flat width, metres.
 SEGMENT_PITCH_M = 1.32
 SEGMENT_FLAT_TO_FLAT_M = 1.313
+#: Outer radius of the pupil (a ring-2 segment's far corner), metres.
+PUPIL_RADIUS_M = 2 * SEGMENT_PITCH_M + SEGMENT_FLAT_TO_FLAT_M / np.sqrt(3.0)
 #: Radius of the PAR's central disc, metres (hides 3.8 % of the segments' area).
 CLEARP_PAR_RADIUS_M = 0.9015
 #: (angle deg from +V2 towards +V3, full width m) of the secondary-mirror struts.
