@@ -37,6 +37,7 @@ bench: $(STAMP)
 # Regenerate the shipped default configuration from the step parameter specs.
 configs: $(STAMP)
 	$(PY) -c "from ami3.pipeline import render_default_config as r; open('ami3/configs/ami3.toml', 'w').write(r())"
+	$(PY) -c "from ami3.pipeline import render_kernel_config as r; open('ami3/configs/kernel.toml', 'w').write(r())"
 
 # Regenerate the reference products of tests/reference/ (explain why in CHANGELOG.md).
 reference: $(STAMP)

@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from ami3.datamodels.calints import Exposure, open_calints
-from ami3.errors import Ami3Error, ConfigError
+from ami3.datamodels.kpfits import KernelPhaseProduct
+from ami3.errors import Ami3Error, ConfigError, InputDataError
 from ami3.runconfig import (
     EXECUTION_SPEC,
     GROUP_SPEC,
@@ -35,12 +36,26 @@ from ami3.steps.clip import ClipStep
 from ami3.steps.crop import CropStep
 from ami3.steps.extract import ExtractStep
 from ami3.steps.fit import FitStep
+from ami3.steps.kpcalibrate import KernelCalibrateStep
+from ami3.steps.kpextract import KernelPhaseStep
 from ami3.stpipe import Pipeline, merge
 from ami3.stpipe.config import problems_of, raise_problems, render_section, validate_params
 
 log = logging.getLogger(__name__)
 
 EXPOSURE_STEPS = ("badpix", "crop", "extract", "clip")
+#: Exposure steps of full-pupil (CLEARP) exposures: kernel phase.
+KP_EXPOSURE_STEPS = ("badpix", "crop", "kpextract")
+
+
+def exposure_steps_for(pupil: str) -> tuple[str, ...]:
+    """The exposure steps of an exposure whose PUPIL is ``pupil`` (CLEARP: kernel phase)."""
+    return KP_EXPOSURE_STEPS if str(pupil).strip().upper() == "CLEARP" else EXPOSURE_STEPS
+
+
+def calibrate_step_for(pupil: str) -> str:
+    """The calibration step of a science exposure whose PUPIL is ``pupil``."""
+    return "kpcalibrate" if str(pupil).strip().upper() == "CLEARP" else "calibrate"
 
 
 @dataclass
@@ -86,7 +101,8 @@ class Ami3Pipeline(Pipeline):
 
     class_alias = "pipeline"
     step_defs = {"badpix": BadPixStep, "crop": CropStep, "extract": ExtractStep,
-                 "clip": ClipStep, "calibrate": CalibrateStep, "fit": FitStep}
+                 "clip": ClipStep, "kpextract": KernelPhaseStep, "calibrate": CalibrateStep,
+                 "kpcalibrate": KernelCalibrateStep, "fit": FitStep}
 
     def process_exposure(self, path: Path) -> Any:
         """calints -> per-exposure observables through the four exposure steps, streamed.
@@ -112,7 +128,10 @@ class Ami3Pipeline(Pipeline):
         product: Any = open_calints(path)
         exposures = [product]
         try:
-            for alias in EXPOSURE_STEPS:
+            steps = exposure_steps_for(product.meta.pupil)
+            if steps is KP_EXPOSURE_STEPS:
+                check_kernel_input(path, product)
+            for alias in steps:
                 product = self.steps[alias].run(product)
                 if isinstance(product, Exposure):
                     exposures.append(product)
@@ -150,8 +169,12 @@ class Ami3Pipeline(Pipeline):
         for sci in (o for o in outcomes if o.role == "science"):
             if sci.product is None:
                 continue
+            if isinstance(sci.product, KernelPhaseProduct):
+                results.append(self._calibrate_kernel(sci, cals))
+                continue
             f = sci.product.info.filter
-            matching = [c for c in cals if c.product.info.filter == f]
+            matching = [c for c in cals if not isinstance(c.product, KernelPhaseProduct)
+                        and c.product.info.filter == f]
             try:
                 caloi = self.steps["calibrate"].run((sci.product, [c.product for c in matching]))
                 fit = None if self.steps["fit"].skip else self.steps["fit"].run(caloi)
@@ -169,10 +192,51 @@ class Ami3Pipeline(Pipeline):
                                               [], None, error=str(exc)))
         return results
 
+    def _calibrate_kernel(self, sci: ExposureOutcome,
+                          cals: list[ExposureOutcome]) -> ScienceOutcome:
+        """Calibrate one kernel-phase product by the kernel-phase calibrators of its filter."""
+        f = sci.product.filter
+        matching = [c for c in cals if isinstance(c.product, KernelPhaseProduct)
+                    and c.product.filter == f]
+        frames = str(sci.product.header.get("KPNFRAME", "?"))
+        try:
+            step = self.steps["kpcalibrate"]
+            calkp = step.run((sci.product, [c.product for c in matching]))
+            fit = None if self.steps["fit"].skip else self.steps["fit"].run(calkp)
+            return ScienceOutcome(
+                path=sci.path, filter=f, frames=frames, cp_rms_deg=float(
+                    np.degrees(np.sqrt(np.mean(calkp.kp ** 2)))),
+                calibrators=[c.path.name for c in matching],
+                product_path=step.output_path(calkp) if step.save_results else None, fit=fit,
+                used=int(calkp.header.get("NCALUSED", 0)))
+        except Ami3Error as exc:
+            log.error("%s", exc)
+            return ScienceOutcome(sci.path, f, frames, float("nan"), [], None, error=str(exc))
+
     def run_inputs(self, science: list[Path], calibrators: list[Path],
                    progress: bool = True) -> RunResult:
         outcomes = self.run_exposures(science, calibrators, progress)
         return RunResult(exposures=outcomes, science=self.calibrate_all(outcomes))
+
+
+def check_kernel_input(path: Path, exposure: Exposure) -> None:
+    """InputDataError naming ``path`` when the PSF core is saturated (DQ SATURATED within
+    2 pixels of the brightest pixel of the first integration), before anything is written:
+    the kernel phases of a clipped core are meaningless."""
+    from ami3.core.kpextract import saturated_core
+    from ami3.instrument import DQ
+
+    if exposure.dq is None:
+        return
+    frame = np.asarray(exposure.sci[0], float)
+    if not np.isfinite(frame).any():
+        return
+    y, x = np.unravel_index(np.nanargmax(frame), frame.shape)
+    sat = saturated_core(exposure.dq, (float(x), float(y)), bit=int(DQ.SATURATED))
+    if sat.any():
+        raise InputDataError(f"{path}: saturated PSF core in {int(sat.sum())} of {len(sat)} "
+                             f"integrations (DQ SATURATED within 2 px of ({x}, {y})); kernel "
+                             "phase needs an unsaturated core")
 
 
 def release_free_memory() -> None:
@@ -248,6 +312,19 @@ def render_default_config() -> str:
               "(-> fit)\n" + _HEADER + _render_inputs({}, [], {}))
     saved = {alias: {"save_results": True} for alias in Ami3Pipeline.step_defs}
     saved["extract"]["save_oi"] = False  # the clip step writes the final _oi.fits
+    return Ami3Pipeline.render_defaults(header, saved)
+
+
+def render_kernel_config() -> str:
+    """The kernel-phase default configuration (``configs/kernel.toml``): the same keys as
+    the default, so one file drives both roads, with the full-pupil steps' choices."""
+    header = ("# ami3 kernel-phase default configuration: CLEARP exposures take badpix -> crop "
+              "-> kpextract -> kpcalibrate (-> fit); NRM ones the AMI steps, as in ami3.toml\n"
+              + _HEADER + _render_inputs({}, [], {}))
+    saved: dict[str, dict[str, Any]] = {alias: {"save_results": True}
+                                        for alias in Ami3Pipeline.step_defs}
+    saved["extract"]["save_oi"] = False
+    saved["crop"]["size"] = 71  # the largest centred cut clear of SUB80's reference rows
     return Ami3Pipeline.render_defaults(header, saved)
 
 

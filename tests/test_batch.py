@@ -245,13 +245,13 @@ def test_bad_inputs_are_reported_and_the_rest_processed(tmp_path, fakes, capsys)
     trunc = tmp_path / "in" / "jw09trunc_F380M_calints.fits"
     trunc.write_bytes(src.read_bytes()[: src.stat().st_size // 2])
     bf.write_calints(tmp_path / "in" / "jw09clear_F380M_calints.fits", seed=5,
-                     target="SCI0", pupil="CLEARP")
+                     target="SCI0", pupil="GR700XD")
     cfg = write_config(tmp_path / "run.toml", "in", "out")
     assert main(["run", str(cfg), "--jobs", "2"]) == 1
     err = capsys.readouterr().err
     failed = [line for line in err.splitlines() if line.startswith("FAILED")]
     assert len(failed) == 2, err
-    assert any("jw09clear" in line and "PUPIL is 'CLEARP'" in line for line in failed)
+    assert any("jw09clear" in line and "PUPIL is 'GR700XD'" in line for line in failed)
     assert any("jw09trunc" in line and "not a readable FITS file" in line for line in failed)
     report = json.loads((tmp_path / "out/run-report.json").read_text())
     assert report["counts"] == {"processed": 18, "skipped": 0, "failed": 2}

@@ -60,7 +60,7 @@ def test_cd_matrix_gives_pixel_scale(tmp_path):
 
 @pytest.mark.parametrize("cards,msg", [({"INSTRUME": "NIRCAM"}, "not NIRISS"),
                                        ({"EXP_TYPE": "NIS_IMAGE"}, "not an AMI exposure"),
-                                       ({"PUPIL": "CLEARP"}, "needs the NRM")])
+                                       ({"PUPIL": "GR700XD"}, "needs NRM .* or CLEARP")])
 def test_wrong_mode_refused(tmp_path, cards, msg):
     path = _write(tmp_path / "d.fits", **cards)
     with pytest.raises(InputDataError, match=f"d.fits.*{msg}"):

@@ -32,7 +32,8 @@ def test_config_show_is_complete_toml_and_matches_shipped(capsys):
     assert main(["config", "show"]) == 0
     text = capsys.readouterr().out
     data = tomllib.loads(text)
-    assert set(data["steps"]) == {"badpix", "crop", "extract", "clip", "calibrate", "fit"}
+    assert set(data["steps"]) == {"badpix", "crop", "extract", "clip", "kpextract", "calibrate",
+                                  "kpcalibrate", "fit"}
     assert text == render_default_config(), "ami3/configs/ami3.toml is out of date"
 
 

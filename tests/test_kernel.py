@@ -114,14 +114,12 @@ def test_binary_kernel_phases_match_the_analytic_binary(model, plan):
     prim, comp = res.truth.sources
     dx, dy = comp.x - prim.x, comp.y - prim.y
     ratio = comp.flux_fraction / prim.flux_fraction
-    wls, ws = get_filter(F).transmission(5)
-    vis = sum(w * (1 + ratio * np.exp(-2j * np.pi * (uv_frequencies(model.uv, wl,
-                                                                     PIXEL_SCALE_MAS)
-                                                     @ np.array([dx, dy]))))
-              for wl, w in zip(wls, ws))
+    # at a fixed frequency the binary multiplies the OTF by 1 + r e^{-2 pi i f.d}
+    f = uv_frequencies(model.uv, get_filter(F).pivot, PIXEL_SCALE_MAS)
+    vis = 1 + ratio * np.exp(-2j * np.pi * (f @ np.array([dx, dy])))
     expected = model.K @ np.angle(vis)
     got = kernel_phases(img, plan).kp[0]
-    assert np.std(got - expected) < 0.03 * np.std(expected)
+    assert np.std(got - expected) < 0.01 * np.std(expected)
 
 
 def test_covariance_matches_monte_carlo_noise(model, plan):

@@ -10,7 +10,10 @@ An adapter is a module with these names (tests use a module of fakes with the sa
 - ``load_exposure_product(path) -> product``: read such a product back from disk;
 - ``calibrate(pipeline, science, calibrators) -> GroupSummary``: ``science`` and
   ``calibrators`` are (input path, exposure product) pairs;
-- optionally ``PRELOAD``: modules worth importing once before worker processes fork.
+- optionally ``PRELOAD``: modules worth importing once before worker processes fork;
+- optionally ``steps_for(pupil) -> (exposure steps, group steps)`` when exposures take
+  different roads by their PUPIL (here CLEARP: kernel phase), and ``OTHER_STEPS``: the
+  aliases of the other roads' steps.
 """
 
 from __future__ import annotations
@@ -21,6 +24,17 @@ from typing import Any
 
 EXPOSURE_STEPS = ("badpix", "crop", "extract", "clip")
 GROUP_STEPS = ("calibrate", "fit")
+#: The kernel-phase road of full-pupil (CLEARP) exposures.
+KP_EXPOSURE_STEPS = ("badpix", "crop", "kpextract")
+KP_GROUP_STEPS = ("kpcalibrate", "fit")
+OTHER_STEPS = ("kpextract", "kpcalibrate")
+
+
+def steps_for(pupil: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(exposure steps, group steps) of an exposure whose PUPIL is ``pupil``."""
+    if str(pupil).strip().upper() == "CLEARP":
+        return KP_EXPOSURE_STEPS, KP_GROUP_STEPS
+    return EXPOSURE_STEPS, GROUP_STEPS
 #: Imported once by the local engine's fork server, so workers start without re-importing
 #: (scipy.special: imported by the clip step's first call).
 PRELOAD = ("ami3.pipeline", "scipy.special")
@@ -49,9 +63,12 @@ def run_exposure(pipeline, path: Path) -> Any:
 
 
 def load_exposure_product(path: Path) -> Any:
+    from ami3.datamodels.kpfits import is_kpfits, read_kpfits
     from ami3.datamodels.observables import MeanObservables
     from ami3.datamodels.oifits import read_oifits
 
+    if is_kpfits(path):
+        return read_kpfits(path)
     return MeanObservables.from_oifits(read_oifits(path))
 
 

@@ -57,6 +57,18 @@ class BatchPlan:
         return next(e for e in self.exposures if e.record.name == name)
 
 
+def road(adapter, pupil: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(exposure steps, group steps) the adapter runs for an exposure with PUPIL ``pupil``."""
+    steps_for = getattr(adapter, "steps_for", None)
+    return steps_for(pupil) if steps_for else (adapter.EXPOSURE_STEPS, adapter.GROUP_STEPS)
+
+
+def all_steps(adapter) -> tuple[str, ...]:
+    """Every step alias of every road of the adapter, once each."""
+    return tuple(dict.fromkeys(adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS
+                               + tuple(getattr(adapter, "OTHER_STEPS", ()))))
+
+
 def _final_exposure_step(pipeline, exposure_steps: tuple[str, ...]) -> str:
     active = [a for a in exposure_steps if not pipeline.steps[a].skip]
     if not active:
@@ -96,7 +108,7 @@ def planned_outputs(cfg, pipeline, adapter) -> list[tuple[Path, str]]:
     roles, _ = distinct_inputs(cfg.science, cfg.calibrators)
     out = []
     for name in sorted({p.name for p in roles}):
-        for alias in adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS:
+        for alias in all_steps(adapter):
             out += [(p, f"{who} of {name}")
                     for p, who in pipeline.steps[alias].planned_outputs(name)]
     return out
@@ -157,12 +169,14 @@ def make_plan(cfg, pipeline, adapter, *, force: bool = False,
                                        __version__)
     plan.group_config = config_hash(
         _step_params(pipeline, adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS), __version__)
-    saved = [a for a in adapter.EXPOSURE_STEPS
-             if pipeline.steps[a].save_results and not pipeline.steps[a].skip]
     for r in (r for r in records if r.error is None):
+        steps = road(adapter, r.pupil)[0]
+        last = exp_alias if steps == adapter.EXPOSURE_STEPS else key_steps(pipeline, steps)[0]
+        saved = [a for a in steps
+                 if pipeline.steps[a].save_results and not pipeline.steps[a].skip]
         prov = Provenance(((r.name, r.checksum),), plan.exposure_config, __version__)
         products = tuple(str(product_path(pipeline, a, r.name)) for a in saved)
-        task = ExposureTask(str(r.path), r.role, str(product_path(pipeline, exp_alias, r.name)),
+        task = ExposureTask(str(r.path), r.role, str(product_path(pipeline, last, r.name)),
                             prov, products)
         plan.exposures.append(PlannedExposure(r, task, *_decide(products, prov, force)))
     if pipeline.steps[grp_alias].skip:
@@ -171,10 +185,16 @@ def make_plan(cfg, pipeline, adapter, *, force: bool = False,
         if g.error:
             plan.groups.append(PlannedGroup(g, None, "fail", g.error))
             continue
-        task = group_task(plan, g, pipeline, grp_alias)
+        task = group_task(plan, g, pipeline, _group_alias(adapter, g, grp_alias))
         plan.groups.append(PlannedGroup(g, task, *_decide((task.product,), task.provenance,
                                                           force)))
     return plan
+
+
+def _group_alias(adapter, group: ScienceGroup, default: str) -> str:
+    """The calibration step of ``group``'s road (its science exposure's PUPIL)."""
+    steps = road(adapter, group.science.pupil)[1]
+    return default if steps == adapter.GROUP_STEPS else steps[0]
 
 
 def group_task(plan: BatchPlan, group: ScienceGroup, pipeline, alias: str,

@@ -33,6 +33,7 @@ from ami3.batch.lock import LOCK_NAME, RunLock, remove_stale_temporaries
 from ami3.batch.plan import (
     BatchPlan,
     PlannedGroup,
+    all_steps,
     group_task,
     key_steps,
     make_plan,
@@ -134,8 +135,10 @@ def batch_pipeline_config(cfg, adapter) -> tuple[dict[str, Any], Any]:
     config["output_dir"] = str(out)
     pipeline = adapter.build_pipeline(merge(config))
     exp_alias, grp_alias = key_steps(pipeline, adapter.EXPOSURE_STEPS)
-    config = merge(config, {"steps": {exp_alias: {"save_results": True},
-                                      grp_alias: {"save_results": True}}})
+    keys = {exp_alias: {"save_results": True}, grp_alias: {"save_results": True}}
+    if hasattr(adapter, "steps_for"):  # the other roads' key products too
+        keys.update({a: {"save_results": True} for a in getattr(adapter, "OTHER_STEPS", ())})
+    config = merge(config, {"steps": keys})
     return config, adapter.build_pipeline(merge(config))
 
 
@@ -180,7 +183,7 @@ def check_outputs(cfg, pipeline, adapter, out: Path) -> None:
     """ConfigError, before anything is written, when a step would write outside the
     output folder ``out`` (the folder the run locks), or a product of the run would land
     on an input (the configuration file included) or on another product."""
-    folders = step_folders(pipeline, adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS)
+    folders = step_folders(pipeline, all_steps(adapter))
     outside = [f"steps.{a}.output_dir: {f} is outside the run's output folder {out}; in a "
                "batch run every step writes there or in a folder below it (which the run "
                "locks)" for a, f in folders.items() if not f.is_relative_to(out)]
@@ -212,7 +215,7 @@ def run_batch(cfg, options: BatchOptions | None = None) -> BatchResult:
         return BatchResult(plan, engine=spec.label, allow_uncalibrated=allow)
     make_folder(out)
     with RunLock(out):
-        folders = step_folders(pipeline, adapter.EXPOSURE_STEPS + adapter.GROUP_STEPS)
+        folders = step_folders(pipeline, all_steps(adapter))
         for folder in sorted({out, *folders.values()}):
             remove_stale_temporaries(folder)
         ctx = WorkerContext(options.adapter, config, spec.threads)

@@ -90,7 +90,8 @@ def region_from_support(support: np.ndarray) -> NullRegion:
 
 def aliased_support(shape: tuple[int, int], pixel_scale_mas: tuple[float, float],
                     filter_name: str, *, threshold: float = 1e-3, dilate: int = 0,
-                    n_wavelengths: int = 3, oversample: int = 3) -> np.ndarray:
+                    n_wavelengths: int = 3, oversample: int = 3,
+                    pupil: str = "NRM") -> np.ndarray:
     """MTF support (ny, nx), fft2 order, folded back from beyond the Nyquist frequency.
 
     An undersampled band (F277W) puts signal at frequencies above Nyquist, which the
@@ -101,7 +102,7 @@ def aliased_support(shape: tuple[int, int], pixel_scale_mas: tuple[float, float]
     big = mtf_support((oversample * ny, oversample * nx),
                       (pixel_scale_mas[0] / oversample, pixel_scale_mas[1] / oversample),
                       filter_name, threshold=threshold, dilate=dilate,
-                      n_wavelengths=n_wavelengths)
+                      n_wavelengths=n_wavelengths, pupil=pupil)
     folded = np.zeros(shape, bool)
     rows = np.arange(oversample * ny) % ny
     cols = np.arange(oversample * nx) % nx
@@ -112,16 +113,19 @@ def aliased_support(shape: tuple[int, int], pixel_scale_mas: tuple[float, float]
 @lru_cache(maxsize=16)
 def _null_region_cached(shape: tuple[int, int], pixel_scale: tuple[float, float],
                         filter_name: str, threshold: float, dilate: int,
-                        n_wavelengths: int) -> NullRegion:
+                        n_wavelengths: int, pupil: str) -> NullRegion:
     return region_from_support(aliased_support(shape, pixel_scale, filter_name,
                                                threshold=threshold, dilate=dilate,
-                                               n_wavelengths=n_wavelengths))
+                                               n_wavelengths=n_wavelengths, pupil=pupil))
 
 
 def null_region(shape: tuple[int, int], pixel_scale_mas: tuple[float, float],
                 filter_name: str, *, threshold: float = 1e-3, dilate: int = 0,
-                n_wavelengths: int = 3) -> NullRegion:
+                n_wavelengths: int = 3, pupil: str = "NRM") -> NullRegion:
     """Z for a window ``shape`` (ny, nx), pixel scales (x, y) mas, filter; cached.
+
+    ``pupil``: "NRM" (the mask's MTF) or "CLEARP" (the full pupil's transfer-function
+    support, :func:`ami3.core.mtf.clearp_support`).
 
     The support is where the band-averaged MTF (``ami3.core.mtf``, ``n_wavelengths``
     across the band) exceeds ``threshold``, grown by ``dilate`` Fourier pixels, including
@@ -130,7 +134,7 @@ def null_region(shape: tuple[int, int], pixel_scale_mas: tuple[float, float],
     return _null_region_cached(tuple(int(s) for s in shape),
                                tuple(round(float(s), 4) for s in pixel_scale_mas),
                                str(filter_name).upper(), float(threshold), int(dilate),
-                               int(n_wavelengths))
+                               int(n_wavelengths), str(pupil).strip().upper() or "NRM")
 
 
 def bad_pixel_mask(sci: np.ndarray, dq: np.ndarray | None, bits: int = int(AMI_BAD_BITS)

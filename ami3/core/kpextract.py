@@ -18,7 +18,8 @@ import numpy as np
 from ami3.core.kernel import KernelModel
 
 __all__ = [
-    "KPPlan", "KPResult", "fourier_at_uv", "kernel_phases", "kp_covariance", "kp_plan",
+    "ExposureKP", "KPPlan", "KPResult", "calibrate_kernel_phases", "exposure_kernel_phases",
+    "saturated_core", "fourier_at_uv", "frame_chi2", "kernel_phases", "kp_covariance", "kp_plan",
     "phase_covariance", "uv_frequencies",
 ]
 
@@ -41,9 +42,9 @@ class KPPlan:
     shape : (ny, nx)
     freqs : (n_uv, 2) float, cycles per pixel
     window : (ny, nx) float
-    ex : (nx, 2 n_i) float; ey : (n_j, ny) complex
-        Separable transform factors onto the lattice columns i (real and imaginary parts
-        side by side) and rows j.
+    ex : (nx, 2 n_i) float; ey : (2 n_j, ny) float
+        Separable transform factors onto the lattice columns i and rows j, real and
+        imaginary parts stacked (all real matrix products).
     gather : (n_uv,) int
         Flat index of each uv point in the (n_j, n_i) lattice grid.
     K : (n_kp, n_uv) float
@@ -87,6 +88,7 @@ def kp_plan(model: KernelModel, shape: tuple[int, int], wavelength: float,
     ex = np.exp(-2j * np.pi * np.outer(x, i_vals * step[0]))
     ex = np.concatenate([ex.real, ex.imag], axis=1)  # real image @ real matrix, then combined
     ey = np.exp(-2j * np.pi * np.outer(j_vals * step[1], y))
+    ey = np.concatenate([ey.real, ey.imag], axis=0)
     gather = (j - j_vals[0]) * len(i_vals) + (i - i_vals[0])
     freqs = model.uv_index * step[None, :]
     return KPPlan((ny, nx), freqs, win, ex, ey, gather, model.K, float(wavelength), step)
@@ -100,9 +102,15 @@ def fourier_at_uv(images: np.ndarray, plan: KPPlan,
     """
     window = plan.window if windows is None else windows
     img = np.asarray(images, float) * window
-    both = img @ plan.ex  # (nints, ny, 2 n_i)
-    n_i = both.shape[-1] // 2
-    grid = plan.ey @ (both[..., :n_i] + 1j * both[..., n_i:])  # (nints, n_j, n_i)
+    n_j, n_i = plan.ey.shape[0] // 2, plan.ex.shape[1] // 2
+    n, ny, nx = img.shape
+    # two large products (all frames at once) rather than one small product per frame
+    cols = (img.reshape(n * ny, nx) @ plan.ex).reshape(n, ny, 2 * n_i)
+    both = plan.ey @ cols.transpose(1, 0, 2).reshape(ny, n * 2 * n_i)
+    blocks = both.reshape(2 * n_j, n, 2 * n_i).transpose(1, 0, 2)  # rows (re, im) x (re, im)
+    rr, ri = blocks[:, :n_j, :n_i], blocks[:, :n_j, n_i:]
+    ir, ii = blocks[:, n_j:, :n_i], blocks[:, n_j:, n_i:]
+    grid = (rr - ii) + 1j * (ri + ir)  # (nints, n_j, n_i)
     return grid.reshape(len(img), -1)[:, plan.gather]
 
 
@@ -135,9 +143,12 @@ def _fit_shift(fourier: np.ndarray, freqs: np.ndarray, fmax: float) -> np.ndarra
     ph = np.angle(fourier[:, use])
     w = np.abs(fourier[:, use]) ** 2
     a = -2.0 * np.pi * f  # (nu, 2)
-    ata = np.einsum("nu,ua,ub->nab", w, a, a)
-    atb = np.einsum("nu,ua,nu->na", w, a, ph)
-    return np.linalg.solve(ata + 1e-30 * np.eye(2), atb[..., None])[..., 0]
+    m = w @ np.stack([a[:, 0] ** 2, a[:, 0] * a[:, 1], a[:, 1] ** 2], axis=1)  # (n, 3)
+    b = (w * ph) @ a  # (n, 2)
+    det = m[:, 0] * m[:, 2] - m[:, 1] ** 2
+    det = np.where(det > 0, det, np.inf)
+    return np.stack([(m[:, 2] * b[:, 0] - m[:, 1] * b[:, 1]) / det,
+                     (m[:, 0] * b[:, 1] - m[:, 1] * b[:, 0]) / det], axis=1)
 
 
 def kernel_phases(images: np.ndarray, plan: KPPlan, *, start: np.ndarray | None = None,
@@ -196,3 +207,84 @@ def kp_covariance(fourier: np.ndarray, variance: np.ndarray, plan: KPPlan) -> np
     """Covariance (n_kp, n_kp) rad^2 of one frame's kernel phases: ``K C_phase K^T``."""
     c = phase_covariance(fourier, variance, plan)
     return plan.K @ c @ plan.K.T
+
+
+@dataclass(frozen=True)
+class ExposureKP:
+    """Kernel phases of every integration of an exposure and what their errors need.
+
+    Attributes
+    ----------
+    kp : (nints, n_kp) float, rad
+    shifts : (nints, 2) float, pixels (re-centring)
+    fourier : (nints, n_uv) complex, re-centred transforms
+    variance_sum : (ny, nx) float
+        Sum over the usable integrations of the per-pixel noise variance (ERR squared).
+    usable : (nints,) bool
+        Integrations without missing pixels under the window.
+    """
+
+    kp: np.ndarray
+    shifts: np.ndarray
+    fourier: np.ndarray
+    variance_sum: np.ndarray
+    usable: np.ndarray
+
+
+def exposure_kernel_phases(images, errors, plan: KPPlan, *, start: np.ndarray | None = None,
+                           chunk: int = 256) -> ExposureKP:
+    """:func:`kernel_phases` of a cube (nints, ny, nx), chunk by chunk (file-backed cubes
+    stream); ``errors`` (same shape, or None) gives the per-pixel variance. Frames with a
+    non-finite pixel where the window exceeds 1e-3 are marked unusable (their pixels are
+    zeroed so the numbers stay finite)."""
+    n = len(images)
+    kp = np.empty((n, plan.K.shape[0]))
+    shifts = np.empty((n, 2))
+    four = np.empty((n, len(plan.freqs)), complex)
+    usable = np.ones(n, bool)
+    var_sum = np.zeros(plan.shape)
+    inside = plan.window > 1e-3
+    for a in range(0, n, chunk):
+        sl = slice(a, min(a + chunk, n))
+        img = np.asarray(images[sl], float)
+        bad = ~np.isfinite(img)
+        usable[sl] = ~(bad & inside).any(axis=(1, 2))
+        img = np.where(bad, 0.0, img)
+        res = kernel_phases(img, plan, start=None if start is None else start[sl])
+        kp[sl], shifts[sl], four[sl] = res.kp, res.shifts, res.fourier
+        if errors is not None:
+            e = np.asarray(errors[sl], float) ** 2
+            var_sum += np.where(np.isfinite(e), e, 0.0)[usable[sl]].sum(axis=0)
+    return ExposureKP(kp, shifts, four, var_sum, usable)
+
+
+def frame_chi2(kp: np.ndarray, cov: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Reduced chi2 (nints,) of each frame's kernel phases about the median of ``keep``."""
+    med = np.median(kp[keep], axis=0)
+    d = kp - med
+    return np.einsum("ni,ij,nj->n", d, np.linalg.pinv(cov), d) / kp.shape[1]
+
+
+def calibrate_kernel_phases(kp: np.ndarray, cov: np.ndarray, cal_kp: np.ndarray,
+                            cal_cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Calibrated kernel phases (n_kp,) and covariance (n_kp, n_kp): the target's minus the
+    plain mean of the calibrators' ``cal_kp`` (ncal, n_kp) (covariances ``cal_cov``
+    (ncal, n_kp, n_kp)); the covariance adds the mean's, ``sum(cal_cov) / ncal^2``."""
+    cal_kp = np.asarray(cal_kp, float).reshape(-1, len(kp))
+    n = len(cal_kp)
+    return (np.asarray(kp, float) - cal_kp.mean(axis=0),
+            np.asarray(cov, float) + np.asarray(cal_cov, float).sum(axis=0) / n**2)
+
+
+def saturated_core(dq, peak_xy: tuple[float, float], *, radius: float = 2.0,
+                   bit: int = 2, chunk: int = 64) -> np.ndarray:
+    """Integrations (nints,) bool whose DQ has ``bit`` (SATURATED) within ``radius``
+    pixels of ``peak_xy`` (x, y); ``dq`` (nints, ny, nx) may be file-backed."""
+    n, ny, nx = dq.shape
+    yy, xx = np.mgrid[0:ny, 0:nx]
+    near = np.hypot(xx - peak_xy[0], yy - peak_xy[1]) <= radius
+    out = np.zeros(n, bool)
+    for a in range(0, n, chunk):
+        block = np.asarray(dq[a:a + chunk])
+        out[a:a + len(block)] = ((block & bit) != 0)[:, near].any(axis=1)
+    return out

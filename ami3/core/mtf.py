@@ -202,14 +202,34 @@ def mtf_support(shape: tuple[int, int], pixel_scale_mas: tuple[float, float], fi
     """Boolean support (ny, nx), fft2 order, where the band-averaged MTF exceeds ``threshold``.
 
     ``dilate`` grows the support by that many Fourier pixels (periodic edges respected).
+    ``pupil="CLEARP"`` (keyword): the full pupil's support (:func:`clearp_support`).
     """
-    support = nrm_mtf(shape, pixel_scale_mas, filter_name, **kwargs) > threshold
+    if str(kwargs.pop("pupil", "NRM")).upper() == "CLEARP":
+        support = clearp_support(shape, pixel_scale_mas, filter_name)
+    else:
+        support = nrm_mtf(shape, pixel_scale_mas, filter_name, **kwargs) > threshold
     if dilate:
         from skimage.morphology import dilation, disk
 
         shifted = np.fft.fftshift(support)
         support = np.fft.ifftshift(dilation(shifted, disk(dilate)))
     return support
+
+
+def clearp_support(shape: tuple[int, int], pixel_scale_mas: tuple[float, float],
+                   filter_name: str) -> np.ndarray:
+    """Boolean (ny, nx), fft2 order: frequencies a CLEARP image can hold, the disc of the
+    pupil's diameter (twice its outer radius, a superset of the autocorrelation's
+    hexagon) over the band's shortest wavelength, in cycles per pixel per axis."""
+    from ami3.instrument import get_filter
+    from ami3.instrument.clearp import PUPIL_RADIUS_M
+
+    ny, nx = shape
+    mas = np.pi / (180.0 * 3600e3)
+    cut = 2.0 * PUPIL_RADIUS_M / get_filter(filter_name).wl_min
+    fx = np.fft.fftfreq(nx) / (pixel_scale_mas[0] * mas)
+    fy = np.fft.fftfreq(ny) / (pixel_scale_mas[1] * mas)
+    return np.hypot(fx[None, :], fy[:, None]) <= cut
 
 
 @lru_cache(maxsize=8)

@@ -30,6 +30,8 @@ from ami3.instrument.orientation import pixel_scale_from_cd
 log = logging.getLogger(__name__)
 
 AMI_EXP_TYPES = ("NIS_AMI",)
+#: Pupil-wheel elements ami3 reduces: the mask (AMI) and the full pupil (kernel phase).
+PUPILS = ("NRM", "CLEARP")
 
 
 @dataclass
@@ -292,7 +294,7 @@ def peak_counts(path: Path, *, max_ints: int = 32) -> float:
 
 def mode_problem(path: Path, header: fits.Header) -> str | None:
     """One line saying why a (merged primary + SCI) header is no usable NIRISS AMI exposure
-    (not NIRISS, not AMI, not the NRM, no valid observation time), or None."""
+    (not NIRISS, not AMI, PUPIL neither NRM nor CLEARP, no valid observation time), or None."""
     instrument = str(header.get("INSTRUME", "")).strip()
     if instrument != "NIRISS":
         return f"{path}: INSTRUME is {instrument or 'absent'!r}, not NIRISS"
@@ -301,8 +303,9 @@ def mode_problem(path: Path, header: fits.Header) -> str | None:
         return (f"{path}: EXP_TYPE is {exp_type or 'absent'!r}, not an AMI exposure "
                 f"({', '.join(AMI_EXP_TYPES)})")
     pupil = str(header.get("PUPIL", "")).strip()
-    if pupil != "NRM":
-        return f"{path}: PUPIL is {pupil or 'absent'!r}; ami3 needs the NRM"
+    if pupil not in PUPILS:
+        return (f"{path}: PUPIL is {pupil or 'absent'!r}; ami3 needs NRM (aperture masking) "
+                "or CLEARP (kernel phase)")
     when = time_problem(header)
     return f"{path}: {when}" if when else None
 

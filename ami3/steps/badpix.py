@@ -236,7 +236,8 @@ class BadPixStep(Step):
         win = window_slices(nanmedian_frame(exposure.sci), self.window, first_row)
         region = null_region((win[0].stop - win[0].start, win[1].stop - win[1].start),
                              exposure.meta.pixel_scale, exposure.meta.filter,
-                             threshold=self.threshold, dilate=self.dilate)
+                             threshold=self.threshold, dilate=self.dilate,
+                             pupil=exposure.meta.pupil or "NRM")
         options = BadPixOptions(n_sigma=self.n_sigma, max_iter=self.max_iter,
                                 detect=self.max_iter > 0, chunk=self.chunk)
         bits = _dq_bits(self.dq_bits)

@@ -29,7 +29,8 @@ from ami3.stpipe.params import COMMON_PARAMS, Param
 from ami3.stpipe.progress import StepProgress, report
 from ami3.stpipe.provenance import inherit, param_hash, stamp
 
-_STEM_SUFFIXES = ("calints", "badpix", "crop", "rawoi", "oi", "caloi", "uncaloi", "rateints", "cal")
+_STEM_SUFFIXES = ("calints", "badpix", "crop", "rawoi", "oi", "caloi", "uncaloi", "kp", "calkp",
+                  "uncalkp", "rateints", "cal")
 
 
 def product_stem(name: str | os.PathLike) -> str:

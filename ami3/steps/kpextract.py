@@ -1,0 +1,151 @@
+"""The ``kpextract`` step: kernel phases of a cropped CLEARP exposure, frames selected,
+averaged, with their covariance (KPFITS ``_kp.fits``).
+
+The science is in :mod:`ami3.core.kernel` (model, cached) and :mod:`ami3.core.kpextract`
+(transform, re-centring, covariance); frame selection uses :mod:`ami3.core.clipping`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from astropy.io import fits
+
+from ami3.core.clipping import clip_columns, clip_offsets
+from ami3.datamodels.calints import Exposure, read_calints
+from ami3.datamodels.kpfits import KernelPhaseProduct
+from ami3.errors import InputDataError
+from ami3.instrument import get_filter
+from ami3.stpipe import Param, Step
+
+#: Integrations below which the frame selection has nothing to compare against.
+MIN_KP_INTEGRATIONS = 2
+
+
+def _start_shifts(exposure: Exposure) -> np.ndarray | None:
+    from ami3.steps.extract import _centres
+
+    return _centres(exposure)
+
+
+def select_kp_frames(kp: np.ndarray, cov: np.ndarray, shifts: np.ndarray, usable: np.ndarray,
+                     n_sigma: float) -> np.ndarray:
+    """Frames (nints,) kept: usable, centring offset and kernel-phase chi2 not outliers.
+
+    The chi2 of each frame about the median (with the per-frame covariance) is clipped on
+    its high side only (``clip_columns`` of -chi2, low side); the re-centring shifts by
+    ``clip_offsets``. ``n_sigma`` <= 0 keeps every usable frame.
+    """
+    from ami3.core.kpextract import frame_chi2
+
+    keep = usable.copy()
+    if n_sigma <= 0 or keep.sum() < 4:
+        return keep
+    _, z, _ = clip_offsets(shifts[:, 0], shifts[:, 1], keep, n_sigma, floor_px=0.01)
+    keep &= z <= n_sigma
+    chi2 = frame_chi2(kp, cov, keep)
+    keep &= ~clip_columns(-chi2[:, None], keep, n_sigma, side="low").outliers("low")[:, 0]
+    return keep
+
+
+class KernelPhaseStep(Step):
+    """Kernel phases per integration, frame selection and the exposure mean (CLEARP)."""
+
+    class_alias = "kpextract"
+    default_suffix = "kp"
+    input_loader = staticmethod(read_calints)
+    spec = (
+        Param("pitch", float, 0.3, "grid spacing of the discrete pupil model, m",
+              bounds=(0.1, 1.0)),
+        Param("undersize", float, 1.0, "keep sub-apertures within this fraction of the "
+              "pupil radius", bounds=(0.5, 1.0)),
+        Param("min_redundancy", float, 0.03, "drop uv points whose redundancy is below "
+              "this fraction of the largest (their phases wrap at low counts)",
+              bounds=(0.0, 0.5)),
+        Param("window_radius", float, 30.0, "super-Gaussian window 1/e radius, pixels (a "
+              "narrower window biases companions' kernel phases: 0.8 percent of the signal at 20 "
+              "px for 250 mas, 0.2 percent at 30)", bounds=(2.0, None)),
+        Param("window_order", float, 4.0, "super-Gaussian exponent", bounds=(1.0, 20.0)),
+        Param("clip_sigma", float, 5.0, "reject frames whose kernel-phase chi2 or centring "
+              "offset is an outlier at this many sigma (0: keep all)", bounds=(0.0, None)),
+        Param("chunk", int, 256, "integrations per batch", bounds=(1, None)),
+        Param("threads", int, 1, "BLAS threads while extracting (0: as set)",
+              bounds=(0, None)),
+    )
+
+    def process(self, exposure: Exposure) -> KernelPhaseProduct:
+        from ami3.core.kernel import load_or_build_kernel
+        from ami3.core.kpextract import exposure_kernel_phases, kp_covariance, kp_plan
+        from ami3.core.observables import cpu_threads
+
+        name = exposure.meta.filename
+        if self.input_name in (None, "input"):
+            self.input_name = name
+        if exposure.meta.pupil != "CLEARP":
+            raise InputDataError(f"{name}: PUPIL is {exposure.meta.pupil!r}; kernel phase "
+                                 "needs CLEARP")
+        try:
+            filt = get_filter(exposure.meta.filter)
+        except ValueError as exc:
+            raise InputDataError(f"{name}: {exc}") from None
+        if exposure.nints < MIN_KP_INTEGRATIONS:
+            raise InputDataError(f"{name}: only {exposure.nints} integration(s); kernel "
+                                 f"phase needs at least {MIN_KP_INTEGRATIONS}")
+        scale = exposure.meta.pixel_scale
+        with cpu_threads(self.threads or None):
+            model = load_or_build_kernel(filt.name, pitch=self.pitch, undersize=self.undersize,
+                                         min_redundancy=self.min_redundancy,
+                                         pixel_scale_mas=tuple(scale))
+            plan = kp_plan(model, exposure.sci.shape[1:], filt.pivot, scale,
+                           window_radius=self.window_radius, window_order=self.window_order)
+            m = exposure_kernel_phases(exposure.sci, exposure.err, plan,
+                                       start=_start_shifts(exposure), chunk=self.chunk)
+            if not m.usable.any():
+                raise InputDataError(f"{name}: no usable integration (missing pixels under "
+                                     "the window in every frame)")
+            var = _mean_variance(exposure, m, name)
+            cov1 = kp_covariance(m.fourier[m.usable].mean(axis=0), var, plan)
+            keep = select_kp_frames(m.kp, cov1, m.shifts, m.usable, self.clip_sigma)
+            cvis = m.fourier[keep].mean(axis=0)
+            cov1 = kp_covariance(cvis, var, plan)
+        n = int(keep.sum())
+        self.log.info("%s: %d kernel phases, %d/%d integrations kept, median sigma %.2e rad",
+                      name, model.n_kp, n, exposure.nints, float(np.median(np.sqrt(
+                          np.diag(cov1) / n))))
+        from ami3.core.splodges import sky_uv
+
+        uv_sky = sky_uv(plan.freqs, filt.pivot, scale, cd=exposure.meta.cd,
+                        pa_aper=exposure.meta.pa_aper)
+        return KernelPhaseProduct(
+            kp=m.kp[keep].mean(axis=0), cov=cov1 / n, K=model.K, A=model.A, uv=model.uv,
+            redundancy=model.redundancy, xy=model.xy, transmission=model.transmission,
+            wavelength=filt.pivot, bandwidth=filt.bandwidth, pa_aper=exposure.meta.pa_aper,
+            cvis=cvis, header=_header(exposure, model, n, uv_sky), filename=name,
+            uv_sky=uv_sky)
+
+
+def _mean_variance(exposure: Exposure, m, name: str) -> np.ndarray:
+    """Mean per-pixel variance of the usable frames: ERR squared, else the counts."""
+    n = int(m.usable.sum())
+    if exposure.err is not None and np.any(m.variance_sum > 0):
+        return m.variance_sum / n
+    raise InputDataError(f"{name}: no ERR extension; kernel-phase errors need it")
+
+
+def _header(exposure: Exposure, model, n_frames: int, uv_sky) -> fits.Header:
+    from ami3.steps.extract import _STRUCTURAL
+
+    h = fits.Header()
+    for card in exposure.meta.header.cards:
+        if not _STRUCTURAL.match(card.keyword):
+            h.append(card)
+    prov = model.provenance
+    h["KPPITCH"] = (prov["pitch_m"], "[m] discrete pupil model grid spacing")
+    h["KPUNDSZ"] = (prov["undersize"], "pupil model undersize")
+    h["KPMINRED"] = (prov["min_redundancy"], "uv points kept above this relative redundancy")
+    h["KPHASH"] = (prov["hash"], "kernel model hash")
+    h["KPNKP"] = (prov["n_kp"], "number of kernel phases")
+    h["KPNFRAME"] = (n_frames, "integrations averaged")
+    return h
+
+
+kpextract = KernelPhaseStep

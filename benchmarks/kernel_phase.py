@@ -1,0 +1,144 @@
+"""Kernel phase (CLEARP): speed, and point source against point source at the photon floor.
+
+Usage: ``PYTHONPATH=. python benchmarks/kernel_phase.py [--trials 3] [--nints 20]
+[--photons 1e6 1e7 1e8 1e9] [--speed-only]``.
+
+- Speed: the kernel build (SVD, no cache) per filter; kernel-phase extraction per
+  integration of a 200-integration SUB80 cube on its 80 x 80 frame (one BLAS thread,
+  best of 3; re-centring included).
+- Null: per photon level (photons per integration entering the pupil), ``--trials``
+  calibrator/point-source pairs of one visit (10 nm rms static segment pistons, no
+  drift), simulated, written and run through the pipeline (badpix -> crop -> kpextract ->
+  kpcalibrate). Reported: the calibrated kernel phases' scatter over the photon floor
+  (rms of kp / sigma_floor, the floor from the noiseless images' photon plus read noise,
+  target and calibrator), and chi2_red = kp^T C^-1 kp / n_kp with the product's
+  covariance (mean over trials; one trial's sd is sqrt(2 / n_kp) ~ 0.09).
+Targets (the kernel-phase issue): scatter <= 1.1 x floor, chi2_red 0.8-1.2, extraction
+<= 0.5 ms per integration, kernel built in <= 5 s. Timings on a shared machine are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ami3.instrument import PIXEL_SCALE_MAS, get_filter
+
+VISIT = dict(pupil="CLEARP", filter="F480M", visit_seed=5, piston_rms_nm=10.0,
+             drift_rms_nm=0.0)
+CUT = 69  # the crop step's default cut, centred on the star at (40, 40)
+
+
+def speed() -> list[str]:
+    from threadpoolctl import threadpool_limits
+
+    from ami3.core.kernel import build_kernel
+    from ami3.core.kpextract import kernel_phases, kp_plan
+    from ami3.simulate import SimParams, simulate_exposure
+
+    t0 = time.perf_counter()
+    import ami3.core.observables  # noqa: F401 (torch: the thread limits), timed apart
+
+    rows = [f"import of the thread-limit helper (torch): {time.perf_counter() - t0:.2f} s"]
+    for f in ("F380M", "F430M", "F480M"):
+        t0 = time.perf_counter()
+        model = build_kernel(f)
+        rows.append(f"kernel build {f}: {time.perf_counter() - t0:.2f} s "
+                    f"({model.provenance['n_sub']} sub-apertures, {len(model.uv)} uv, "
+                    f"{model.n_kp} kernel phases)")
+    sim = simulate_exposure(SimParams(**VISIT, nints=20, photons=1e7, seed=1))
+    cube = np.tile(sim.sci * sim.electrons_per_dn_s, (10, 1, 1))  # 200 x 80 x 80
+    model = build_kernel("F480M")
+    plan = kp_plan(model, (80, 80), get_filter("F480M").pivot, PIXEL_SCALE_MAS)
+    with threadpool_limits(1):
+        kernel_phases(cube[:8], plan)
+        best = min(_timed(lambda: kernel_phases(cube, plan)) for _ in range(3))
+    rows.append(f"extraction 80 x 80, F480M, {model.n_kp} kernel phases: "
+                f"{1e3 * best / len(cube):.3f} ms per integration (1 thread)")
+    return rows
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def floor_cov(res, plan) -> np.ndarray:
+    """Photon + read-noise floor (n_kp, n_kp) of the exposure mean, from the noiseless cube."""
+    from ami3.core.kpextract import fourier_at_uv, kp_covariance
+
+    lo = 40 - CUT // 2
+    e = res.noiseless[0, lo:lo + CUT, lo:lo + CUT] * res.electrons_per_dn_s
+    var = e + res.truth.params.read_noise_e ** 2
+    return kp_covariance(fourier_at_uv(e[None], plan)[0], var, plan) / res.truth.params.nints
+
+
+def null_trial(folder: Path, photons: float, nints: int, seed: int, plan):
+    from ami3.datamodels.kpfits import read_kpfits
+    from ami3.pipeline import build_pipeline
+    from ami3.simulate import SimParams, simulate_exposure
+
+    sims, paths = [], []
+    for k, role in enumerate(("cal", "pt")):
+        p = SimParams(**VISIT, nints=nints, photons=photons, seed=seed + k,
+                      is_psf=role == "cal", target_name=role.upper())
+        sims.append(simulate_exposure(p))
+        paths.append(folder / f"{role}{seed}_calints.fits")
+        sims[-1].write(paths[-1])
+    quiet = {a: {"save_results": False} for a in ("badpix", "crop", "kpextract")}
+    result = build_pipeline({"output_dir": str(folder), "steps": quiet}).run_inputs(
+        [paths[1]], [paths[0]], progress=False)
+    assert not result.failed, result.failed
+    prod = read_kpfits(folder / f"pt{seed}_calkp.fits")
+    floor = np.sqrt(np.diag(floor_cov(sims[0], plan) + floor_cov(sims[1], plan)))
+    chi2 = prod.kp @ np.linalg.solve(prod.cov, prod.kp) / len(prod.kp)
+    return prod.kp / floor, chi2
+
+
+def null_table(levels, trials: int, nints: int) -> list[str]:
+    from ami3.core.kernel import build_kernel
+    from ami3.core.kpextract import kp_plan
+
+    model = build_kernel("F480M")
+    plan = kp_plan(model, (CUT, CUT), get_filter("F480M").pivot, PIXEL_SCALE_MAS,
+                   window_radius=30.0)
+    rows = [f"{'photons/int':>11s} {'trials':>6s} {'n_kp':>5s} {'scatter/floor':>13s} "
+            f"{'chi2_red':>8s}  (F480M, {nints} integrations, 10 nm static pistons)"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for photons in levels:
+            z, chi = [], []
+            folder = Path(tmp) / f"{photons:.0e}"
+            folder.mkdir()
+            for t in range(trials):
+                zt, c = null_trial(folder, photons, nints, 100 * t + 1, plan)
+                z.append(zt)
+                chi.append(c)
+            z = np.concatenate(z)
+            rows.append(f"{photons:11.0e} {trials:6d} {model.n_kp:5d} "
+                        f"{np.sqrt(np.mean(z ** 2)):13.3f} {np.mean(chi):8.3f}")
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--nints", type=int, default=20)
+    ap.add_argument("--photons", type=float, nargs="+", default=[1e6, 1e7, 1e8, 1e9])
+    ap.add_argument("--speed-only", action="store_true")
+    args = ap.parse_args()
+    logging.getLogger("ami3").setLevel(logging.ERROR)
+    for row in speed():
+        print(row)  # noqa: T201
+    if not args.speed_only:
+        for row in null_table(args.photons, args.trials, args.nints):
+            print(row)  # noqa: T201
+
+
+if __name__ == "__main__":
+    main()
