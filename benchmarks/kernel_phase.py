@@ -11,8 +11,13 @@ Usage: ``PYTHONPATH=. python benchmarks/kernel_phase.py [--trials 3] [--nints 20
   drift), simulated, written and run through the pipeline (badpix -> crop -> kpextract ->
   kpcalibrate). Reported: the calibrated kernel phases' scatter over the photon floor
   (rms of kp / sigma_floor, the floor from the noiseless images' photon plus read noise,
-  target and calibrator), and chi2_red = kp^T C^-1 kp / n_kp with the product's
-  covariance (mean over trials; one trial's sd is sqrt(2 / n_kp) ~ 0.09).
+  target and calibrator, for the integrations the frame selection kept), and
+  chi2_red = kp^T C^-1 kp / n_kp with the product's covariance (mean over trials; one trial's sd is sqrt(2 / n_kp) ~ 0.09).
+- Binaries (``--binaries``): per (filter, separation in lambda/D, dmag) one simulated
+  calibrator/binary pair (1e7 photons per integration), through the pipeline and
+  ``ami3.modelling.fit_companion`` on the calibrated kernel phases; the fraction of
+  trials whose separation, PA and dmag each lie within 1 sigma (the fit's errors) and
+  within 2 sigma. Small trial counts: a fraction's own uncertainty is ~sqrt(p(1-p)/n).
 Targets (the kernel-phase issue): scatter <= 1.1 x floor, chi2_red 0.8-1.2, extraction
 <= 0.5 ms per integration, kernel built in <= 5 s. Timings on a shared machine are noisy.
 """
@@ -69,14 +74,15 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
-def floor_cov(res, plan) -> np.ndarray:
-    """Photon + read-noise floor (n_kp, n_kp) of the exposure mean, from the noiseless cube."""
+def floor_cov(res, plan, nframes: int) -> np.ndarray:
+    """Photon + read-noise floor (n_kp, n_kp) of the mean of ``nframes`` integrations (those
+    the frame selection kept), from the noiseless cube."""
     from ami3.core.kpextract import fourier_at_uv, kp_covariance
 
     lo = 40 - CUT // 2
     e = res.noiseless[0, lo:lo + CUT, lo:lo + CUT] * res.electrons_per_dn_s
     var = e + res.truth.params.read_noise_e ** 2
-    return kp_covariance(fourier_at_uv(e[None], plan)[0], var, plan) / res.truth.params.nints
+    return kp_covariance(fourier_at_uv(e[None], plan)[0], var, plan) / nframes
 
 
 def null_trial(folder: Path, photons: float, nints: int, seed: int, plan):
@@ -91,14 +97,17 @@ def null_trial(folder: Path, photons: float, nints: int, seed: int, plan):
         sims.append(simulate_exposure(p))
         paths.append(folder / f"{role}{seed}_calints.fits")
         sims[-1].write(paths[-1])
-    quiet = {a: {"save_results": False} for a in ("badpix", "crop", "kpextract")}
+    quiet = {a: {"save_results": False} for a in ("badpix", "crop")}
     result = build_pipeline({"output_dir": str(folder), "steps": quiet}).run_inputs(
         [paths[1]], [paths[0]], progress=False)
     assert not result.failed, result.failed
     prod = read_kpfits(folder / f"pt{seed}_calkp.fits")
-    floor = np.sqrt(np.diag(floor_cov(sims[0], plan) + floor_cov(sims[1], plan)))
+    kept = [int(read_kpfits(folder / f"{r}{seed}_kp.fits").header["KPNFRAME"])
+            for r in ("cal", "pt")]
+    floor = np.sqrt(np.diag(floor_cov(sims[0], plan, kept[0])
+                            + floor_cov(sims[1], plan, kept[1])))
     chi2 = prod.kp @ np.linalg.solve(prod.cov, prod.kp) / len(prod.kp)
-    return prod.kp / floor, chi2
+    return prod.kp / floor, chi2, sum(kept)
 
 
 def null_table(levels, trials: int, nints: int) -> list[str]:
@@ -109,19 +118,72 @@ def null_table(levels, trials: int, nints: int) -> list[str]:
     plan = kp_plan(model, (CUT, CUT), get_filter("F480M").pivot, PIXEL_SCALE_MAS,
                    window_radius=30.0)
     rows = [f"{'photons/int':>11s} {'trials':>6s} {'n_kp':>5s} {'scatter/floor':>13s} "
-            f"{'chi2_red':>8s}  (F480M, {nints} integrations, 10 nm static pistons)"]
+            f"{'chi2_red':>8s} {'frames kept':>11s}  (F480M, {nints} integrations, 10 nm "
+            "static pistons)"]
     with tempfile.TemporaryDirectory() as tmp:
         for photons in levels:
-            z, chi = [], []
+            z, chi, kept = [], [], 0
             folder = Path(tmp) / f"{photons:.0e}"
             folder.mkdir()
             for t in range(trials):
-                zt, c = null_trial(folder, photons, nints, 100 * t + 1, plan)
+                zt, c, k = null_trial(folder, photons, nints, 100 * t + 1, plan)
                 z.append(zt)
                 chi.append(c)
+                kept += k
             z = np.concatenate(z)
             rows.append(f"{photons:11.0e} {trials:6d} {model.n_kp:5d} "
-                        f"{np.sqrt(np.mean(z ** 2)):13.3f} {np.mean(chi):8.3f}")
+                        f"{np.sqrt(np.mean(z ** 2)):13.3f} {np.mean(chi):8.3f} "
+                        f"{kept:5d}/{2 * trials * nints}")
+    return rows
+
+
+#: (filter, separation in lambda/D, dmag) of the binary trials
+BINARY_CASES = [(f, s, d) for f in ("F380M", "F430M", "F480M") for s, d in
+                ((1.0, 1.0), (2.0, 3.0), (4.0, 5.0))]
+
+
+def binary_trial(folder: Path, filt: str, sep_ld: float, dmag: float, seed: int, nints: int):
+    from ami3.datamodels.kpfits import read_kpfits
+    from ami3.modelling import fit_companion
+    from ami3.modelling.data import fitdata_from_kpfits
+    from ami3.pipeline import build_pipeline
+    from ami3.simulate import SimParams, simulate_exposure
+
+    lam_d = get_filter(filt).pivot / 6.5 / (np.pi / 180 / 3.6e6)
+    sep, pa = sep_ld * lam_d, float((37.0 * seed) % 360)
+    base = dict(VISIT, filter=filt, nints=nints, photons=1e7, visit_seed=seed)
+    cal = folder / f"c{seed}_calints.fits"
+    sci = folder / f"b{seed}_calints.fits"
+    simulate_exposure(SimParams(**base, seed=seed, is_psf=True)).write(cal)
+    simulate_exposure(SimParams(**base, seed=seed + 1, scene="binary", sep_mas=sep,
+                                pa_deg=pa, dmag=dmag)).write(sci)
+    quiet = {a: {"save_results": False} for a in ("badpix", "crop", "kpextract")}
+    build_pipeline({"output_dir": str(folder), "steps": quiet}).run_inputs(
+        [sci], [cal], progress=False)
+    data = fitdata_from_kpfits(read_kpfits(folder / f"b{seed}_calkp.fits"))
+    b = fit_companion([data]).best
+    dpa = (b.pa_deg - pa + 180.0) % 360.0 - 180.0
+    z = np.array([(b.sep_mas - sep) / b.sep_err, dpa / b.pa_err,
+                  (b.dmag[0] - dmag) / b.dmag_err[0]])
+    return sep, pa, b, z
+
+
+def binary_table(nints: int) -> list[str]:
+    rows = [f"{'filter':6s} {'sep':>5s} {'dmag':>4s} {'sep mas':>8s} {'fit sep':>14s} "
+            f"{'fit PA (true)':>18s} {'fit dmag':>14s} {'max|z|':>6s}"]
+    inside1 = inside2 = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, (f, s, d) in enumerate(BINARY_CASES):
+            sep, pa, b, z = binary_trial(Path(tmp), f, s, d, 11 + 10 * k, nints)
+            zmax = float(np.max(np.abs(z)))
+            inside1 += zmax <= 1.0
+            inside2 += zmax <= 2.0
+            rows.append(f"{f:6s} {s:4.1f}L {d:4.1f} {sep:8.1f} {b.sep_mas:7.2f}+-{b.sep_err:5.2f} "
+                        f"{b.pa_deg:7.2f}+-{b.pa_err:4.2f} ({pa:5.1f}) "
+                        f"{b.dmag[0]:6.3f}+-{b.dmag_err[0]:5.3f} {zmax:6.2f}")
+    n = len(BINARY_CASES)
+    rows.append(f"all of sep, PA, dmag within 1 sigma: {inside1}/{n}; within 2 sigma: "
+                f"{inside2}/{n} (1e7 photons/int, {nints} integrations, L = lambda/6.5 m)")
     return rows
 
 
@@ -131,8 +193,13 @@ def main() -> None:
     ap.add_argument("--nints", type=int, default=20)
     ap.add_argument("--photons", type=float, nargs="+", default=[1e6, 1e7, 1e8, 1e9])
     ap.add_argument("--speed-only", action="store_true")
+    ap.add_argument("--binaries", action="store_true", help="the binary trials only")
     args = ap.parse_args()
     logging.getLogger("ami3").setLevel(logging.ERROR)
+    if args.binaries:
+        for row in binary_table(args.nints):
+            print(row)  # noqa: T201
+        return
     for row in speed():
         print(row)  # noqa: T201
     if not args.speed_only:

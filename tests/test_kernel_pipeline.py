@@ -166,3 +166,20 @@ def test_saturated_core_is_one_line_and_nothing_written(tmp_path, capsys):
     lines = [ln for ln in (text.out + text.err).splitlines() if "saturated PSF core" in ln]
     assert lines and all(str(path) in ln or path.name in ln for ln in lines)
     assert not list(out.glob("bright_*.fits"))
+
+
+def test_fit_recovers_the_binary_from_its_kernel_phases(visit, tmp_path, capsys):
+    folder, _ = visit
+    out = tmp_path / "fit"
+    assert main(["fit", str(folder / "binary_calkp.fits"), "--output-dir", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "companion: sep" in text and (out / "binary_fit.json").exists()
+    import json
+
+    best = json.loads((out / "binary_fit.json").read_text())
+    assert best["observables"] == ["kp"]
+    for key, err, truth in (("sep_mas", "sep_err_mas", BINARY["sep_mas"]),
+                            ("pa_deg", "pa_err_deg", BINARY["pa_deg"]),
+                            ("dmag", "dmag_err", BINARY["dmag"])):
+        assert abs(best[key] - truth) < 4 * best[err], (key, best[key], best[err])
+    assert 0.7 < best["chi2_red"] < 1.5

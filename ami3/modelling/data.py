@@ -100,6 +100,15 @@ class FitData:
     ca_group: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     #: the extraction's own response maps when its product has them (ami3's products do)
     response: Any = None
+    #: kernel phases (KPFITS): (nkp,) rad, covariance (nkp, nkp), kernel (nkp, nkpuv) over
+    #: the uv points kp_u, kp_v, kp_wave, kp_band (nkpuv,) m
+    kp: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    kp_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    kp_K: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    kp_u: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    kp_v: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    kp_wave: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    kp_band: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def nv2(self) -> int:
@@ -114,21 +123,27 @@ class FitData:
         return int(self.lca.size)
 
     @property
+    def nkp(self) -> int:
+        return int(self.kp.size)
+
+    @property
     def max_baseline(self) -> float:
         """Longest projected baseline, metres."""
         b = [np.hypot(self.v2_u, self.v2_v), np.hypot(self.cp_u1, self.cp_v1),
              np.hypot(self.cp_u2, self.cp_v2),
-             np.hypot(self.cp_u1 + self.cp_u2, self.cp_v1 + self.cp_v2)]
+             np.hypot(self.cp_u1 + self.cp_u2, self.cp_v1 + self.cp_v2),
+             np.hypot(self.kp_u, self.kp_v)]
         return float(max((x.max() for x in b if x.size), default=0.0))
 
     @property
     def min_wave(self) -> float:
-        w = np.concatenate([self.v2_wave, self.cp_wave])
+        w = np.concatenate([self.v2_wave, self.cp_wave, self.kp_wave])
         return float(w.min())
 
     def uv_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """All model (u, v, wave, band): V2 points, the three T3 legs, then the four
-        closure-amplitude baselines, (nv2 + 3 ncp + 4 nca,).
+        closure-amplitude baselines, then the kernel phases' uv points,
+        (nv2 + 3 ncp + 4 nca + nkpuv,).
 
         The third T3 leg is (-(u1 + u2), -(v1 + v2)) so that CP = arg(V1 V2 V3). A quad
         (s1, s2, s3, s4) with legs s1->s2, s2->s3, s3->s4 uses s1s2, s3s4 (numerator) and
@@ -137,11 +152,13 @@ class FitData:
         q = self.ca_uv
         ca = [q[:, 0], q[:, 2], q[:, 0] + q[:, 1], q[:, 1] + q[:, 2]]
         u = np.concatenate([self.v2_u, self.cp_u1, self.cp_u2, -(self.cp_u1 + self.cp_u2)]
-                           + [c[:, 0] for c in ca])
+                           + [c[:, 0] for c in ca] + [self.kp_u])
         v = np.concatenate([self.v2_v, self.cp_v1, self.cp_v2, -(self.cp_v1 + self.cp_v2)]
-                           + [c[:, 1] for c in ca])
-        w = np.concatenate([self.v2_wave] + [self.cp_wave] * 3 + [self.ca_wave] * 4)
-        b = np.concatenate([self.v2_band] + [self.cp_band] * 3 + [self.ca_band] * 4)
+                           + [c[:, 1] for c in ca] + [self.kp_v])
+        w = np.concatenate([self.v2_wave] + [self.cp_wave] * 3 + [self.ca_wave] * 4
+                           + [self.kp_wave])
+        b = np.concatenate([self.v2_band] + [self.cp_band] * 3 + [self.ca_band] * 4
+                           + [self.kp_band])
         return u, v, w, b
 
     def subset(self, v2: np.ndarray | None = None, cp: np.ndarray | None = None) -> FitData:
@@ -401,10 +418,32 @@ def calibration_problem(header, name: str) -> str | None:
 
 
 def load_fitdata(path: str | os.PathLike, *, fov: bool | None = None) -> FitData:
-    """Read one OIFITS file (v1 or v2) into a ``FitData``."""
+    """Read one OIFITS file (v1 or v2), or a KPFITS kernel-phase file, into a ``FitData``."""
+    from ami3.datamodels.kpfits import is_kpfits, read_kpfits
     from ami3.datamodels.oifits import read_oifits
 
     path = Path(path)
     if not path.is_file():
         raise InputDataError(f"{path}: no such file")
+    if is_kpfits(path):
+        return fitdata_from_kpfits(read_kpfits(path), name=path.name)
     return fitdata_from_oifits(read_oifits(path), name=path.name, fov=fov)
+
+
+def fitdata_from_kpfits(product: Any, *, name: str = "") -> FitData:
+    """``FitData`` holding only the kernel phases of a KPFITS product
+    (:class:`ami3.datamodels.kpfits.KernelPhaseProduct`): its sky uv points (USKY, VSKY)
+    at CWAVEL, exact frequencies (no band smearing), no window model."""
+    name = name or product.filename
+    if product.uv_sky is None:
+        raise InputDataError(f"{name}: KPFITS UV-PLANE has no USKY/VSKY (sky baselines)")
+    z0, z2 = np.zeros(0), np.zeros((0, 3), dtype=int)
+    n = len(product.uv_sky)
+    return FitData(
+        name=name, v2_u=z0, v2_v=z0, v2_wave=z0, v2_band=z0, v2=z0, v2_err=z0,
+        cp_u1=z0, cp_v1=z0, cp_u2=z0, cp_v2=z0, cp_wave=z0, cp_band=z0, cp=z0, cp_err=z0,
+        cp_sta=z2, cp_group=np.zeros(0, dtype=int), filter_name=product.filter,
+        band_smeared=False, kp=np.asarray(product.kp, float),
+        kp_cov=np.asarray(product.cov, float), kp_K=np.asarray(product.K, float),
+        kp_u=product.uv_sky[:, 0].copy(), kp_v=product.uv_sky[:, 1].copy(),
+        kp_wave=np.full(n, product.wavelength), kp_band=np.full(n, product.bandwidth))

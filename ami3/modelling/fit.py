@@ -180,7 +180,8 @@ def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> F
     best = companion_from_minimum(res.minima[0], res.ndof, npar)
     used = sorted({o for t in terms for o, u in (("v2", t.whitener.use_v2),
                                                  ("cp", t.whitener.use_cp),
-                                                 ("ca", t.whitener.use_ca)) if u})
+                                                 ("ca", t.whitener.use_ca),
+                                                 ("kp", t.whitener.use_kp)) if u})
     out = FitResult([d.name for d in datas], used, best, res.minima, res.chi2_single,
                     res.ndof, best.chi2 / max(res.ndof - npar, 1), res,
                     diameter_single_mas=terms[0].diameter_mas)

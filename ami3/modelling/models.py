@@ -138,7 +138,10 @@ class SceneModel:
         self.icp = inverse[self.nv2:n3].reshape(3, self.ncp)
         self.scp = sign[self.nv2:n3].reshape(3, self.ncp)
         self.nca = data.nca
-        self.ica = inverse[n3:].reshape(4, self.nca)
+        n4 = n3 + 4 * self.nca
+        self.ica = inverse[n3:n4].reshape(4, self.nca)
+        self.nkp = data.nkp
+        self.ikp, self.skp = inverse[n4:], sign[n4:]
         self._ud_cache: dict[float, np.ndarray] = {}
         self.wave0 = float(np.median(w)) if w.size else 1e-6
         #: exact per-baseline window response (exact-frequency extractions in one channel)
@@ -241,6 +244,16 @@ class SceneModel:
         dla = np.real(dvis / vis)
         i = self.ica
         return dla[..., i[0]] + dla[..., i[1]] - dla[..., i[2]] - dla[..., i[3]]
+
+    def split_kp(self, vis: np.ndarray) -> np.ndarray:
+        """Kernel phases (..., nkp) rad of a complex visibility (..., npoints)."""
+        phi = np.angle(vis[..., self.ikp]) * self.skp
+        return phi @ self.data.kp_K.T
+
+    def split_kp_derivative(self, vis: np.ndarray, dvis: np.ndarray) -> np.ndarray:
+        """Derivative of the kernel phases for ``dvis`` (..., npoints)."""
+        dphi = np.imag(dvis[..., self.ikp] / vis[..., self.ikp]) * self.skp
+        return dphi @ self.data.kp_K.T
 
     def binary(self, dra: np.ndarray, ddec: np.ndarray, flux: np.ndarray,
                diameter_mas: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

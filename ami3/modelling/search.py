@@ -110,7 +110,8 @@ class Term:
         with the file's V2 scale profiled when ``scaled``."""
         v2, cp = self.model.split(vis)
         lca = self.model.split_ca(vis) if self.whitener.use_ca else None
-        a = self.whitener.whiten(self.residual(v2, cp, lca))
+        kp = self.model.split_kp(vis) if self.whitener.use_kp else None
+        a = self.whitener.whiten(self.residual(v2, cp, lca, kp))
         if not self.scaled:
             return Profile(a)
         b = self.whitener.whiten(self._pad_v2(v2))
@@ -133,8 +134,8 @@ class Term:
         j = self.whitener.whiten(d)
         return j - np.sum(j * prof.u, axis=-1)[..., None] * prof.u
 
-    def residual(self, v2: np.ndarray, cp: np.ndarray, lca: np.ndarray | None = None
-                 ) -> np.ndarray:
+    def residual(self, v2: np.ndarray, cp: np.ndarray, lca: np.ndarray | None = None,
+                 kp: np.ndarray | None = None) -> np.ndarray:
         parts = []
         if self.whitener.use_v2:
             parts.append((self.data.v2 if self.v2 is None else self.v2) - v2)
@@ -144,6 +145,8 @@ class Term:
             parts.append(r - (2 * np.pi) * np.rint(r * (0.5 / np.pi)))
         if self.whitener.use_ca:
             parts.append((self.data.lca if self.lca is None else self.lca) - lca)
+        if self.whitener.use_kp:
+            parts.append(self.data.kp - kp)
         return np.concatenate(parts, axis=-1)
 
     def chi2_base(self) -> float:
@@ -220,6 +223,8 @@ def _flux_derivative(term: Term, vis: np.ndarray, e: np.ndarray, f: np.ndarray
         parts.append(dcp)
     if term.whitener.use_ca:
         parts.append(term.model.split_ca_derivative(vis, dv))
+    if term.whitener.use_kp:
+        parts.append(term.model.split_kp_derivative(vis, dv))
     return np.concatenate(parts, axis=-1)
 
 
@@ -341,8 +346,8 @@ def default_rmax(terms: list[Term]) -> float:
     out = []
     for t in terms:
         d = t.data
-        w = np.concatenate([d.v2_wave, d.cp_wave])
-        b = np.concatenate([d.v2_band, d.cp_band])
+        w = np.concatenate([d.v2_wave, d.cp_wave, d.kp_wave])
+        b = np.concatenate([d.v2_band, d.cp_band, d.kp_band])
         r_smear = float(np.median(w / np.maximum(b, 1e-12))) * d.min_wave / d.max_baseline
         hole = d.window.hole_m if d.window.hole_m > 0 else 0.82
         out.append(min(r_smear, 1.2 * float(np.max(w)) / hole) / MAS)

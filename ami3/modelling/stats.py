@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 #: Default observables; "ca" (log closure amplitudes, OI_Q4) is an alternative to V2
 #: (both come from the same amplitudes, so using the two together double counts).
 OBSERVABLES = frozenset({"v2", "cp"})
-ALL_OBSERVABLES = frozenset({"v2", "cp", "ca"})
+ALL_OBSERVABLES = frozenset({"v2", "cp", "ca", "kp"})
 COV_MODELS = frozenset({"auto", "baseline", "diagonal"})
 #: With ``cov_model="auto"``, groups with at least this many stations use the baseline model.
 AUTO_MIN_STATIONS = 5
@@ -119,6 +119,8 @@ class Whitener:
     ncp: int
     use_ca: bool = False
     nca: int = 0
+    use_kp: bool = False
+    nkp: int = 0
 
     @property
     def ndof(self) -> int:
@@ -196,6 +198,8 @@ def build_whitener(data: FitData, observables: frozenset[str] | set[str] = OBSER
     use_v2 = "v2" in observables and data.nv2 > 0
     use_cp = "cp" in observables and data.ncp > 0
     use_ca = "ca" in observables and data.nca > 0
+    if data.nkp > 0:  # a kernel-phase product holds nothing else: its kernel phases
+        return kernel_whitener(data)
     if not (use_v2 or use_cp or use_ca):
         raise ValueError(f"{data.name}: none of {sorted(observables)} present")
     cov = _covariance(data, use_v2, use_cp, cov_model, use_ca)
@@ -222,6 +226,14 @@ def build_whitener(data: FitData, observables: frozenset[str] | set[str] = OBSER
     return Whitener(_assemble(cov, proj_cols, label, ncomp, nsamp), use_v2, use_cp,
                     data.nv2 if use_v2 else 0, data.ncp if use_cp else 0, use_ca,
                     data.nca if use_ca else 0)
+
+
+def kernel_whitener(data: FitData) -> Whitener:
+    """Whitener of a file's kernel phases: the inverse Cholesky factor of their covariance,
+    ``w = L^-1 r`` with ``C = L L^T`` (whitened residuals independent, unit variance)."""
+    chol = np.linalg.cholesky(np.asarray(data.kp_cov, float))
+    inv = np.linalg.solve(chol, np.eye(len(chol)))
+    return Whitener(sp.csr_matrix(inv), False, False, 0, 0, use_kp=True, nkp=data.nkp)
 
 
 def shrink(cov: np.ndarray, nsamp: int | None, target: np.ndarray | None = None

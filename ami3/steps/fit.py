@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ami3.datamodels.kpfits import KernelPhaseProduct, is_kpfits, read_kpfits
 from ami3.datamodels.oifits import read_oifits
 from ami3.stpipe import Param, Step, product_stem, unknown_value
 
@@ -36,13 +37,18 @@ def observables_problem(text: str) -> str | None:
     return unknown_value(unknown[0], FIT_OBSERVABLES, "observable") if unknown else None
 
 
+def read_calibrated(path) -> Any:
+    """A calibrated product from disk: KPFITS (kernel phases) or OIFITS."""
+    return read_kpfits(path) if is_kpfits(path) else read_oifits(path)
+
+
 class FitStep(Step):
     """Binary (companion) fit of the calibrated observables."""
 
     class_alias = "fit"
     default_suffix = "fit"
     common_defaults = {"skip": True, "save_results": True}
-    input_loader = staticmethod(read_oifits)
+    input_loader = staticmethod(read_calibrated)
     spec = (
         Param("observables", str, "cp,v2", "comma-separated subset of cp,v2,ca",
               validator=observables_problem),
@@ -71,9 +77,13 @@ class FitStep(Step):
 
     def process(self, product: Any) -> FitResult:
         from ami3.modelling import fit_companion, fitdata_from_oifits
+        from ami3.modelling.data import fitdata_from_kpfits
 
-        oif = product.to_oifits() if hasattr(product, "to_oifits") else product
         name = getattr(product, "filename", None) or self.input_name or "caloi"
+        if isinstance(product, KernelPhaseProduct):  # kernel phases: always all of them
+            data = fitdata_from_kpfits(product, name=Path(str(name)).name)
+            return fit_companion([data], self.options())
+        oif = product.to_oifits() if hasattr(product, "to_oifits") else product
         data = fitdata_from_oifits(oif, name=Path(str(name)).name)
         return fit_companion([data], self.options())
 
