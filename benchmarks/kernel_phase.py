@@ -12,7 +12,8 @@ Usage: ``PYTHONPATH=. python benchmarks/kernel_phase.py [--trials 3] [--nints 20
   kpcalibrate). Reported: the calibrated kernel phases' scatter over the photon floor
   (rms of kp / sigma_floor, the floor from the noiseless images' photon plus read noise,
   target and calibrator, for the integrations the frame selection kept), and
-  chi2_red = kp^T C^-1 kp / n_kp with the product's covariance (mean over trials; one trial's sd is sqrt(2 / n_kp) ~ 0.09).
+  chi2_red = kp^T C^-1 kp / n_kp with the product's covariance (mean over trials; one
+  trial's sd is sqrt(2 / n_kp) ~ 0.09).
 - Binaries (``--binaries``): per (filter, separation in lambda/D, dmag) one simulated
   calibrator/binary pair (1e7 photons per integration), through the pipeline and
   ``ami3.modelling.fit_companion`` on the calibrated kernel phases; the fraction of
