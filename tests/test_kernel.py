@@ -15,6 +15,7 @@ from ami3.core.kpextract import (
     kp_plan,
     uv_frequencies,
 )
+from ami3.errors import InputDataError
 from ami3.instrument import PIXEL_SCALE_MAS, get_filter
 from ami3.instrument.clearp import ClearPupil
 from ami3.simulate import SimParams, simulate_exposure
@@ -58,6 +59,7 @@ def test_redundancy_counts_every_pair_once():
     assert np.all(np.abs(a).sum(axis=1) <= 2.0 + 1e-12)  # rows normalised by redundancy
 
 
+@pytest.mark.slow
 def test_discrete_pupil_has_the_clearp_area():
     xy, t = discrete_pupil(0.3, min_transmission=0.0)
     assert t.sum() * 0.09 == pytest.approx(ClearPupil.measure(1400).clearp_area, rel=0.015)
@@ -79,6 +81,7 @@ def _aberrated_image(pist: np.ndarray) -> np.ndarray:
     return light[CUT[1:]]
 
 
+@pytest.mark.slow
 def test_phase_transfer_sign_matches_the_simulated_segment_piston(model, plan):
     # one segment pistoned by 25 nm: the measured Fourier phases follow A phi to first order
     from ami3.simulate.pupil import make_full_pupil
@@ -97,6 +100,7 @@ def test_phase_transfer_sign_matches_the_simulated_segment_piston(model, plan):
     assert slope == pytest.approx(1.0, abs=0.3)
 
 
+@pytest.mark.slow
 def test_kernel_phases_reject_most_of_a_small_pupil_aberration(plan):
     _, flat = _sim()
     _, aberr = _sim(piston_rms_nm=10.0, visit_seed=5)
@@ -122,6 +126,7 @@ def test_binary_kernel_phases_match_the_analytic_binary(model, plan):
     assert np.std(got - expected) < 0.01 * np.std(expected)
 
 
+@pytest.mark.slow
 def test_covariance_matches_monte_carlo_noise(model, plan):
     _, img = _sim(photons=1e6)
     var = img[0] + 100.0
@@ -155,3 +160,77 @@ def test_kernel_is_cached_with_provenance(tmp_path, monkeypatch):
     files[0].write_bytes(b"not a cache file")
     rebuilt = load_or_build_kernel(F, pitch=0.5)
     assert np.array_equal(rebuilt.K, first.K)
+
+
+# -- products, calibration and the step (quick) ---------------------------------------------
+
+def _product(model, kp, cov, **header):
+    from astropy.io import fits
+
+    from ami3.datamodels.kpfits import KernelPhaseProduct
+
+    h = fits.Header({"FILTER": F, "KPHASH": model.provenance["hash"], **header})
+    n = len(model.uv)
+    return KernelPhaseProduct(kp=kp, cov=cov, K=model.K, A=model.A, uv=model.uv,
+                              redundancy=model.redundancy, xy=model.xy,
+                              transmission=model.transmission, wavelength=4.8e-6,
+                              bandwidth=3e-7, pa_aper=12.5, cvis=np.ones(n, complex),
+                              header=h, filename="x_kp.fits", uv_sky=model.uv[:, ::-1])
+
+
+def test_kpfits_round_trip_keeps_every_array(tmp_path):
+    from astropy.io import fits
+
+    from ami3.datamodels.kpfits import is_kpfits, read_kpfits
+
+    m = build_kernel(F, pitch=0.5)
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((m.n_kp, m.n_kp))
+    p = _product(m, rng.standard_normal(m.n_kp), a @ a.T)
+    path = p.write(tmp_path / "x_kp.fits")
+    assert is_kpfits(path) and not is_kpfits(tmp_path / "missing.fits")
+    q = read_kpfits(path)
+    for name in ("kp", "cov", "K", "A", "uv", "redundancy", "xy", "transmission", "uv_sky"):
+        assert np.array_equal(getattr(p, name), getattr(q, name)), name
+    assert q.pa_aper == 12.5 and q.wavelength == 4.8e-6 and np.allclose(q.sigma, p.sigma)
+    with fits.open(path) as hdul:
+        assert hdul[0].header["CONTENT"] == "KPFITS1"
+        assert {"KP-DATA", "KP-SIGM", "KP-COV", "KER-MAT", "UV-PLANE", "APERTURE"} <= {
+            h.name for h in hdul}
+
+
+def test_kpcalibrate_subtracts_the_calibrators_mean():
+    from ami3.steps.kpcalibrate import KernelCalibrateStep
+
+    m = build_kernel(F, pitch=0.5)
+    rng = np.random.default_rng(1)
+    eye = np.eye(m.n_kp)
+    t, c1, c2 = (rng.standard_normal(m.n_kp) for _ in range(3))
+    out = KernelCalibrateStep({"save_results": False}).run(
+        (_product(m, t, eye), [_product(m, c1, 2 * eye), _product(m, c2, 4 * eye)]))
+    assert np.allclose(out.kp, t - (c1 + c2) / 2)
+    assert np.allclose(out.cov, eye + (2 + 4) / 4 * eye)
+    assert out.calibrated and out.header["NCALUSED"] == 2
+    other = _product(m, c1, eye)
+    other.header["KPHASH"] = "0" * 16
+    with pytest.raises(InputDataError, match="KPHASH"):
+        KernelCalibrateStep({"save_results": False}).run((_product(m, t, eye), [other]))
+
+
+def test_kpextract_step_on_a_small_exposure(tmp_path, monkeypatch):
+    from ami3.steps.kpextract import KernelPhaseStep
+
+    monkeypatch.setenv("AMI3_CACHE", str(tmp_path / "cache"))
+    path = tmp_path / "s_calints.fits"
+    simulate_exposure(SimParams(pupil="CLEARP", filter=F, nints=3, photons=1e6,
+                                n_wavelengths=3, pupil_samples=32)).write(path)
+    from ami3.steps.crop import CropStep
+
+    cut = CropStep({"save_results": False}).run(str(path))
+    prod = KernelPhaseStep({"save_results": False, "pitch": 0.5}).run(cut)
+    assert prod.header["KPNFRAME"] == 3 and len(prod.kp) == prod.K.shape[0]
+    assert np.all(np.linalg.eigvalsh(prod.cov) > 0)
+    nrm = tmp_path / "n_calints.fits"
+    simulate_exposure(SimParams(filter=F, nints=3, n_wavelengths=1, pupil_samples=16)).write(nrm)
+    with pytest.raises(InputDataError, match="n_calints.fits: PUPIL is 'NRM'"):
+        KernelPhaseStep({"save_results": False, "pitch": 0.5}).run(str(nrm))

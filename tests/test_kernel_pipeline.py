@@ -20,6 +20,8 @@ from ami3.pipeline import build_pipeline, render_kernel_config
 from ami3.simulate import SimParams, simulate_exposure
 from ami3.steps.kpcalibrate import KernelCalibrateStep
 
+pytestmark = pytest.mark.slow  # simulations and whole runs (quick ones: test_kernel.py)
+
 MAS = np.pi / 180.0 / 3.6e6
 VISIT = dict(pupil="CLEARP", filter="F480M", nints=12, photons=1e7, visit_seed=5,
              piston_rms_nm=10.0, drift_rms_nm=0.0, n_wavelengths=5, pupil_samples=48)

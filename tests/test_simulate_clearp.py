@@ -25,6 +25,7 @@ def _sampled(n: int = 1400):
     return xx, yy, seg
 
 
+@pytest.mark.slow
 def test_par_disc_and_holder_hide_the_published_fractions_of_the_segments():
     xx, yy, seg = _sampled()
     disc = np.hypot(xx, yy) <= clearp.CLEARP_PAR_RADIUS_M
@@ -53,6 +54,7 @@ def test_full_pupil_is_point_reflected_into_the_detector_frame():
     assert pup.area == pytest.approx(clearp.ClearPupil.measure(700).clearp_area, rel=0.01)
 
 
+@pytest.mark.slow
 def test_gridded_transform_of_one_segment_matches_the_hexagon_tile_transform():
     # one segment as a FullPupil against the NRM code's analytic hexagon tile at that centre
     centre = np.array([[1.14315, 1.98]])
@@ -85,6 +87,7 @@ def test_segment_piston_changes_the_field_by_its_phase():
     assert e1 == pytest.approx(pup.area - seg_area + 1j * seg_area, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_clearp_exposure_keeps_the_photons_and_is_sharper_than_the_mask():
     base = dict(FAST, photons=1e6, noiseless=True, filter="F430M")
     clear = simulate_exposure(SimParams(pupil="CLEARP", **base))
@@ -100,6 +103,7 @@ def test_clearp_exposure_keeps_the_photons_and_is_sharper_than_the_mask():
     assert get_filter("F430M")  # the filter exists for both pupils
 
 
+@pytest.mark.slow
 def test_cli_writes_clearp_with_its_truth(tmp_path):
     out = tmp_path / "clear_calints.fits"
     rc = main(["simulate", "--out", str(out), "--pupil", "clearp", "--nints", "1",

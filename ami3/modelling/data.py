@@ -22,6 +22,9 @@ from ami3.errors import InputDataError
 
 log = logging.getLogger(__name__)
 
+#: ``FovWindow.hole_m`` whose equal-area circle (x 1.05) is the 6.6 m full pupil: the
+#: PSF envelope of a kernel-phase product.
+FULL_PUPIL_ENVELOPE_M = 6.3
 #: Header keywords the ami3 extract step writes to describe its image-plane window.
 WINDOW_KEYS = {"type": "AMI3WTYP", "radius": "AMI3WRAD", "order": "AMI3WORD",
                "extractor": "AMI3EXTR", "hole": "AMI3HOLE"}
@@ -433,8 +436,15 @@ def load_fitdata(path: str | os.PathLike, *, fov: bool | None = None) -> FitData
 def fitdata_from_kpfits(product: Any, *, name: str = "") -> FitData:
     """``FitData`` holding only the kernel phases of a KPFITS product
     (:class:`ami3.datamodels.kpfits.KernelPhaseProduct`): its sky uv points (USKY, VSKY)
-    at CWAVEL, exact frequencies (no band smearing), no window model."""
+    at CWAVEL, exact frequencies (no band smearing); the extraction window (KPWRAD,
+    KPWORD) attenuates a companion's flux by the scalar ``fov_attenuation``, with the
+    full pupil's PSF as the envelope (:data:`FULL_PUPIL_ENVELOPE_M`)."""
     name = name or product.filename
+    h = product.header
+    window = FovWindow()
+    if float(h.get("KPWRAD", 0.0)) > 0:  # the companion is seen through the window (scalar)
+        window = FovWindow("supergauss", float(h["KPWRAD"]), float(h.get("KPWORD", 4.0)),
+                           hole_m=FULL_PUPIL_ENVELOPE_M)
     if product.uv_sky is None:
         raise InputDataError(f"{name}: KPFITS UV-PLANE has no USKY/VSKY (sky baselines)")
     z0, z2 = np.zeros(0), np.zeros((0, 3), dtype=int)
@@ -443,7 +453,7 @@ def fitdata_from_kpfits(product: Any, *, name: str = "") -> FitData:
         name=name, v2_u=z0, v2_v=z0, v2_wave=z0, v2_band=z0, v2=z0, v2_err=z0,
         cp_u1=z0, cp_v1=z0, cp_u2=z0, cp_v2=z0, cp_wave=z0, cp_band=z0, cp=z0, cp_err=z0,
         cp_sta=z2, cp_group=np.zeros(0, dtype=int), filter_name=product.filter,
-        band_smeared=False, kp=np.asarray(product.kp, float),
+        band_smeared=False, window=window, kp=np.asarray(product.kp, float),
         kp_cov=np.asarray(product.cov, float), kp_K=np.asarray(product.K, float),
         kp_u=product.uv_sky[:, 0].copy(), kp_v=product.uv_sky[:, 1].copy(),
         kp_wave=np.full(n, product.wavelength), kp_band=np.full(n, product.bandwidth))

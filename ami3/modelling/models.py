@@ -151,7 +151,7 @@ class SceneModel:
             # the extraction's own maps (every ami3 product): its band smearing is in them
             self.response = data.response.for_points(self.u, self.v)
             self.smear = self.smear and self.response is None
-        if self.response is None and not data.band_smeared and single:
+        if self.response is None and not data.band_smeared and single and not data.nkp:
             self.response = window_response(data.window, self.u, self.v, self.wave0,
                                             float(np.median(self.band)))
 

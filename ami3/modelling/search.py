@@ -349,6 +349,9 @@ def default_rmax(terms: list[Term]) -> float:
         w = np.concatenate([d.v2_wave, d.cp_wave, d.kp_wave])
         b = np.concatenate([d.v2_band, d.cp_band, d.kp_band])
         r_smear = float(np.median(w / np.maximum(b, 1e-12))) * d.min_wave / d.max_baseline
+        if d.nkp and d.window.radius_mas > 0:  # kernel phase: half the window's radius
+            out.append(min(r_smear / MAS, 0.5 * d.window.radius_mas))
+            continue
         hole = d.window.hole_m if d.window.hole_m > 0 else 0.82
         out.append(min(r_smear, 1.2 * float(np.max(w)) / hole) / MAS)
     return float(min(out))

@@ -119,7 +119,8 @@ class KernelPhaseStep(Step):
             kp=m.kp[keep].mean(axis=0), cov=cov1 / n, K=model.K, A=model.A, uv=model.uv,
             redundancy=model.redundancy, xy=model.xy, transmission=model.transmission,
             wavelength=filt.pivot, bandwidth=filt.bandwidth, pa_aper=exposure.meta.pa_aper,
-            cvis=cvis, header=_header(exposure, model, n, uv_sky), filename=name,
+            cvis=cvis, header=_header(exposure, model, n, self.window_radius,
+                                      self.window_order), filename=name,
             uv_sky=uv_sky)
 
 
@@ -131,7 +132,8 @@ def _mean_variance(exposure: Exposure, m, name: str) -> np.ndarray:
     raise InputDataError(f"{name}: no ERR extension; kernel-phase errors need it")
 
 
-def _header(exposure: Exposure, model, n_frames: int, uv_sky) -> fits.Header:
+def _header(exposure: Exposure, model, n_frames: int, radius_px: float,
+            order: float) -> fits.Header:
     from ami3.steps.extract import _STRUCTURAL
 
     h = fits.Header()
@@ -145,6 +147,10 @@ def _header(exposure: Exposure, model, n_frames: int, uv_sky) -> fits.Header:
     h["KPHASH"] = (prov["hash"], "kernel model hash")
     h["KPNKP"] = (prov["n_kp"], "number of kernel phases")
     h["KPNFRAME"] = (n_frames, "integrations averaged")
+    h["KPWSIZ"] = (radius_px, "[pix] super-Gaussian window 1/e radius")
+    h["KPWRAD"] = (radius_px * float(np.mean(exposure.meta.pixel_scale)),
+                   "[mas] super-Gaussian window 1/e radius")
+    h["KPWORD"] = (order, "super-Gaussian exponent")
     return h
 
 
