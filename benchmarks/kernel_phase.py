@@ -117,7 +117,7 @@ def null_table(levels, trials: int, nints: int) -> list[str]:
 
     model = build_kernel("F480M")
     plan = kp_plan(model, (CUT, CUT), get_filter("F480M").pivot, PIXEL_SCALE_MAS,
-                   window_radius=30.0)
+                   window_radius=30.0, window_order=8.0)  # kpextract's defaults
     rows = [f"{'photons/int':>11s} {'trials':>6s} {'n_kp':>5s} {'scatter/floor':>13s} "
             f"{'chi2_red':>8s} {'frames kept':>11s}  (F480M, {nints} integrations, 10 nm "
             "static pistons)"]

@@ -178,7 +178,7 @@ def _product(model, kp, cov, **header):
                               header=h, filename="x_kp.fits", uv_sky=model.uv[:, ::-1])
 
 
-def test_kpfits_round_trip_keeps_every_array(tmp_path):
+def test_kpfits_round_trip_keeps_every_array(tmp_path, capsys):
     from astropy.io import fits
 
     from ami3.datamodels.kpfits import is_kpfits, read_kpfits
@@ -197,6 +197,10 @@ def test_kpfits_round_trip_keeps_every_array(tmp_path):
         assert hdul[0].header["CONTENT"] == "KPFITS1"
         assert {"KP-DATA", "KP-SIGM", "KP-COV", "KER-MAT", "UV-PLANE", "APERTURE"} <= {
             h.name for h in hdul}
+    from ami3.cli import main
+
+    assert main(["info", str(path)]) == 0
+    assert f"KPFITS kernel phases: {m.n_kp} over {len(m.uv)} uv points" in capsys.readouterr().out
 
 
 def test_kpcalibrate_subtracts_the_calibrators_mean():

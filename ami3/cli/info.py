@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
 from ami3.errors import InputDataError
 
 
@@ -92,6 +94,21 @@ def provenance_lines(header) -> list[str]:
     return lines
 
 
+def _kpfits_lines(path: Path) -> list[str]:
+    """Summary of a KPFITS kernel-phase product, or [] when ``path`` is none."""
+    from ami3.datamodels.kpfits import is_kpfits, read_kpfits
+
+    if not is_kpfits(path):
+        return []
+    p = read_kpfits(path)
+    chi2 = float(p.kp @ np.linalg.solve(p.cov, p.kp)) / max(len(p.kp), 1)
+    return [f"{path}:", f"  KPFITS kernel phases: {len(p.kp)} over {len(p.uv)} uv points, "
+            f"{len(p.xy)} sub-apertures, {p.filter} at {p.wavelength * 1e6:.3f} um",
+            f"  {'calibrated' if p.calibrated else 'uncalibrated'}; median sigma "
+            f"{np.median(p.sigma):.3e} rad; kp^T C^-1 kp / n = {chi2:.3f}; "
+            f"frames {p.header.get('KPNFRAME', '?')}; PA_APER {p.pa_aper:.3f} deg"]
+
+
 def _step_name(header, key: str) -> str:
     """The step's alias: from the card's comment ("ami3 step calibrate"), else the key."""
     comment = str(header.comments[key])
@@ -117,6 +134,9 @@ def run(args: argparse.Namespace) -> int:
         path = Path(name)
         if not path.is_file():
             raise InputDataError(f"{path}: no such file")
-        lines = _oifits_lines(path) if _is_oifits(path) else _exposure_lines(path)
+        if _is_oifits(path):
+            lines = _oifits_lines(path)
+        else:
+            lines = _kpfits_lines(path) or _exposure_lines(path)
         print("\n".join(lines + provenance_lines(_primary_header(path))))
     return status

@@ -64,7 +64,9 @@ class KernelPhaseStep(Step):
         Param("window_radius", float, 30.0, "super-Gaussian window 1/e radius, pixels (a "
               "narrower window biases companions' kernel phases: 0.8 percent of the signal at 20 "
               "px for 250 mas, 0.2 percent at 30)", bounds=(2.0, None)),
-        Param("window_order", float, 4.0, "super-Gaussian exponent", bounds=(1.0, 20.0)),
+        Param("window_order", float, 8.0, "super-Gaussian exponent (flat inside: at 4 "
+              "exp(-(r/R)^4) tilts a companion's PSF and biases its separation by ~2 sigma "
+              "at 1e7 photons; 8 removes it)", bounds=(1.0, 20.0)),
         Param("clip_sigma", float, 5.0, "reject frames whose kernel-phase chi2 or centring "
               "offset is an outlier at this many sigma (0: keep all)", bounds=(0.0, None)),
         Param("chunk", int, 256, "integrations per batch", bounds=(1, None)),
