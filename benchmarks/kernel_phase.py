@@ -9,8 +9,10 @@ Usage: ``PYTHONPATH=. python benchmarks/kernel_phase.py [--trials 3] [--nints 20
 - Null: per photon level (photons per integration entering the pupil), ``--trials``
   calibrator/point-source pairs of one visit (10 nm rms static segment pistons, no
   drift), simulated, written and run through the pipeline (badpix -> crop -> kpextract ->
-  kpcalibrate). Reported: the calibrated kernel phases' scatter over the photon floor
-  (rms of kp / sigma_floor, the floor from the noiseless images' photon plus read noise,
+  kpcalibrate). Reported: the calibrated kernel phases' scatter over the photon floor,
+  whitened (rms of L^-1 kp with C_floor = L L^T; the kernel phases are strongly
+  correlated at high counts, so the per-element ratio, rms of kp / sigma_floor, also
+  shown, scatters from trial to trial), the floor from the noiseless images' photon plus read noise,
   target and calibrator, for the integrations the frame selection kept), and
   chi2_red = kp^T C^-1 kp / n_kp with the product's covariance (mean over trials; one
   trial's sd is sqrt(2 / n_kp) ~ 0.09).
@@ -105,10 +107,10 @@ def null_trial(folder: Path, photons: float, nints: int, seed: int, plan):
     prod = read_kpfits(folder / f"pt{seed}_calkp.fits")
     kept = [int(read_kpfits(folder / f"{r}{seed}_kp.fits").header["KPNFRAME"])
             for r in ("cal", "pt")]
-    floor = np.sqrt(np.diag(floor_cov(sims[0], plan, kept[0])
-                            + floor_cov(sims[1], plan, kept[1])))
+    floor = floor_cov(sims[0], plan, kept[0]) + floor_cov(sims[1], plan, kept[1])
     chi2 = prod.kp @ np.linalg.solve(prod.cov, prod.kp) / len(prod.kp)
-    return prod.kp / floor, chi2, sum(kept)
+    white = np.linalg.solve(np.linalg.cholesky(floor), prod.kp)
+    return prod.kp / np.sqrt(np.diag(floor)), white, chi2, sum(kept)
 
 
 def null_table(levels, trials: int, nints: int) -> list[str]:
@@ -118,22 +120,24 @@ def null_table(levels, trials: int, nints: int) -> list[str]:
     model = build_kernel("F480M")
     plan = kp_plan(model, (CUT, CUT), get_filter("F480M").pivot, PIXEL_SCALE_MAS,
                    window_radius=30.0, window_order=8.0)  # kpextract's defaults
-    rows = [f"{'photons/int':>11s} {'trials':>6s} {'n_kp':>5s} {'scatter/floor':>13s} "
-            f"{'chi2_red':>8s} {'frames kept':>11s}  (F480M, {nints} integrations, 10 nm "
-            "static pistons)"]
+    rows = [f"{'photons/int':>11s} {'trials':>6s} {'n_kp':>5s} {'white/floor':>11s} "
+            f"{'diag/floor':>10s} {'chi2_red':>8s} {'frames kept':>11s}  (F480M, {nints} "
+            "integrations, 10 nm static pistons)"]
     with tempfile.TemporaryDirectory() as tmp:
         for photons in levels:
-            z, chi, kept = [], [], 0
+            z, w, chi, kept = [], [], [], 0
             folder = Path(tmp) / f"{photons:.0e}"
             folder.mkdir()
             for t in range(trials):
-                zt, c, k = null_trial(folder, photons, nints, 100 * t + 1, plan)
+                zt, wt, c, k = null_trial(folder, photons, nints, 100 * t + 1, plan)
                 z.append(zt)
+                w.append(wt)
                 chi.append(c)
                 kept += k
-            z = np.concatenate(z)
+            z, w = np.concatenate(z), np.concatenate(w)
             rows.append(f"{photons:11.0e} {trials:6d} {model.n_kp:5d} "
-                        f"{np.sqrt(np.mean(z ** 2)):13.3f} {np.mean(chi):8.3f} "
+                        f"{np.sqrt(np.mean(w ** 2)):11.3f} {np.sqrt(np.mean(z ** 2)):10.3f} "
+                        f"{np.mean(chi):8.3f} "
                         f"{kept:5d}/{2 * trials * nints}")
     return rows
 
@@ -173,18 +177,21 @@ def binary_table(nints: int) -> list[str]:
     rows = [f"{'filter':6s} {'sep':>5s} {'dmag':>4s} {'sep mas':>8s} {'fit sep':>14s} "
             f"{'fit PA (true)':>18s} {'fit dmag':>14s} {'max|z|':>6s}"]
     inside1 = inside2 = 0
+    per = np.zeros(3, int)
     with tempfile.TemporaryDirectory() as tmp:
         for k, (f, s, d) in enumerate(BINARY_CASES):
             sep, pa, b, z = binary_trial(Path(tmp), f, s, d, 11 + 10 * k, nints)
             zmax = float(np.max(np.abs(z)))
             inside1 += zmax <= 1.0
             inside2 += zmax <= 2.0
+            per += np.abs(z) <= 1.0
             rows.append(f"{f:6s} {s:4.1f}L {d:4.1f} {sep:8.1f} {b.sep_mas:7.2f}+-{b.sep_err:5.2f} "
                         f"{b.pa_deg:7.2f}+-{b.pa_err:4.2f} ({pa:5.1f}) "
                         f"{b.dmag[0]:6.3f}+-{b.dmag_err[0]:5.3f} {zmax:6.2f}")
     n = len(BINARY_CASES)
-    rows.append(f"all of sep, PA, dmag within 1 sigma: {inside1}/{n}; within 2 sigma: "
-                f"{inside2}/{n} (1e7 photons/int, {nints} integrations, L = lambda/6.5 m)")
+    rows.append(f"within 1 sigma: sep {per[0]}/{n}, PA {per[1]}/{n}, dmag {per[2]}/{n}; all "
+                f"three at once {inside1}/{n} (0.68^3 = 31 % expected); all three within 2 "
+                f"sigma {inside2}/{n} (1e7 photons/int, {nints} integrations, L = lambda/6.5 m)")
     return rows
 
 
