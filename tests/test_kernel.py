@@ -238,3 +238,20 @@ def test_kpextract_step_on_a_small_exposure(tmp_path, monkeypatch):
     simulate_exposure(SimParams(filter=F, nints=3, n_wavelengths=1, pupil_samples=16)).write(nrm)
     with pytest.raises(InputDataError, match="n_calints.fits: PUPIL is 'NRM'"):
         KernelPhaseStep({"save_results": False, "pitch": 0.5}).run(str(nrm))
+
+
+@pytest.mark.slow
+def test_kernel_phase_limits_by_injection_agree_with_absil(tmp_path):
+    # a null product (white kernel-phase noise): the two independent limit methods agree
+    from ami3.cli import main
+
+    m = build_kernel(F, pitch=0.5)
+    rng = np.random.default_rng(4)
+    sigma = 1e-3
+    prod = _product(m, sigma * rng.standard_normal(m.n_kp), sigma**2 * np.eye(m.n_kp))
+    path = prod.write(tmp_path / "null_calkp.fits")
+    assert main(["fit", str(path), "--output-dir", str(tmp_path), "--limits",
+                 "--sep-range", "150", "600"]) == 0
+    table = np.genfromtxt(tmp_path / "null_limits.csv", delimiter=",", names=True)
+    diff = table["dmag_injection_0"] - table["dmag_absil_0"]
+    assert np.all(np.isfinite(diff)) and np.median(np.abs(diff)) < 0.3

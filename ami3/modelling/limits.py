@@ -82,7 +82,8 @@ def _single(term: Term) -> Term:
 
 def _recovered(term: Term, single: Term, d_v2: np.ndarray, d_cp: np.ndarray,
                d_lca: np.ndarray, x: np.ndarray, y: np.ndarray, f: np.ndarray,
-               offs: np.ndarray, threshold: float) -> np.ndarray:
+               offs: np.ndarray, threshold: float, d_kp: np.ndarray | None = None
+               ) -> np.ndarray:
     """Inject flux ratios ``f`` (M,) at (x, y) into the companion-removed data, refit
     (flux free, position over ``offs``), return whether each beats the single star."""
     v2s, cps = single.model.split(single.base)
@@ -91,7 +92,11 @@ def _recovered(term: Term, single: Term, d_v2: np.ndarray, d_cp: np.ndarray,
     if term.whitener.use_ca:
         vis = term.model.scene(single.base, x[:, None], y[:, None], f[:, None])
         lca = d_lca + term.model.split_ca(vis) - term.model.split_ca(single.base)
-    inj = replace(single, v2=d_v2 * v2i / v2s, cp=d_cp + cpi - cps, lca=lca)
+    kp = None
+    if term.whitener.use_kp:
+        vis = term.model.scene(single.base, x[:, None], y[:, None], f[:, None])
+        kp = d_kp + term.model.split_kp(vis) - term.model.split_kp(single.base)
+    inj = replace(single, v2=d_v2 * v2i / v2s, cp=d_cp + cpi - cps, lca=lca, kp=kp)
     r0 = inj.whitened(np.broadcast_to(single.base, (x.size, single.base.size)))
     chi_single = np.sum(r0 * r0, axis=-1)
     best = np.full(x.size, np.inf)
@@ -122,16 +127,22 @@ def injection_flux(term: Term, dra: np.ndarray, ddec: np.ndarray, *, threshold: 
     d_cp = term.data.cp - cpb + cps
     d_lca = term.data.lca - term.model.split_ca(term.base / term.n0) + term.model.split_ca(
         single.base)
+    d_kp = None
+    if term.whitener.use_kp:  # kernel phases with the companion removed
+        d_kp = (term.data.kp - term.model.split_kp(term.base / term.n0)
+                + term.model.split_kp(single.base))
     offs = np.array([[0.0, 0.0], [jitter, 0], [-jitter, 0], [0, jitter], [0, -jitter]])
     out = np.empty(dra.size)
     for s in range(0, dra.size, chunk):
         x, y = dra[s:s + chunk], ddec[s:s + chunk]
         lo = np.log(np.clip(start[s:s + chunk] / 8.0, FLUX_MIN, FLUX_MAX))
         hi = np.log(np.clip(start[s:s + chunk] * 8.0, FLUX_MIN, FLUX_MAX))
-        ok_hi = _recovered(term, single, d_v2, d_cp, d_lca, x, y, np.exp(hi), offs, threshold)
+        ok_hi = _recovered(term, single, d_v2, d_cp, d_lca, x, y, np.exp(hi), offs, threshold,
+                           d_kp)
         for _ in range(niter):
             mid = 0.5 * (lo + hi)
-            ok = _recovered(term, single, d_v2, d_cp, d_lca, x, y, np.exp(mid), offs, threshold)
+            ok = _recovered(term, single, d_v2, d_cp, d_lca, x, y, np.exp(mid), offs,
+                            threshold, d_kp)
             hi, lo = np.where(ok, mid, hi), np.where(ok, lo, mid)
         out[s:s + chunk] = np.where(ok_hi, np.exp(hi), np.nan)
     return out

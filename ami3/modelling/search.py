@@ -84,6 +84,7 @@ class Term:
     v2: np.ndarray | None = None  # data actually fitted (may differ from data: injection)
     cp: np.ndarray | None = None
     lca: np.ndarray | None = None
+    kp: np.ndarray | None = None
     #: profile a free V2 calibration factor of this file (module notes)
     v2_scale: bool = True
 
@@ -146,7 +147,7 @@ class Term:
         if self.whitener.use_ca:
             parts.append((self.data.lca if self.lca is None else self.lca) - lca)
         if self.whitener.use_kp:
-            parts.append(self.data.kp - kp)
+            parts.append((self.data.kp if self.kp is None else self.kp) - kp)
         return np.concatenate(parts, axis=-1)
 
     def chi2_base(self) -> float:
