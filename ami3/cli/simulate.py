@@ -29,9 +29,16 @@ configuration files (ami3 simulate CONFIG.toml [CONFIG2.toml ...]):
 
 
 def _config_help() -> str:
-    from ami3.simulate import config
+    """The file format of ``ami3.simulate.config``'s docstring, read from its source: importing
+    the simulator (scipy and all) for ``ami3 --help`` would cost more than the rest."""
+    import ast
+    from pathlib import Path
 
-    part = (config.__doc__ or "").split("Format::", 1)[-1].strip("\n")
+    import ami3
+
+    source = Path(ami3.__file__).parent / "simulate" / "config.py"
+    doc = ast.get_docstring(ast.parse(source.read_text(encoding="utf-8")), clean=False)
+    part = (doc or "").split("Format::", 1)[-1].strip("\n")
     block, _, rest = part.partition("\n\nKeys")
     return textwrap.dedent(block) + "\n\nKeys" + rest.replace(":class:", "").replace("``", "")
 

@@ -75,7 +75,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 
 import numpy as np
-from scipy.special import ndtri_exp
 
 log = logging.getLogger(__name__)
 
@@ -345,6 +344,7 @@ def _chi2_point_source(x: Measured, kind: str, rank_tol: float = 1e-10) -> tuple
 def _z_from_chi2(chi2: float, dof: int) -> float:
     if dof <= 0:
         return float("nan")
+    from scipy.special import ndtri_exp
     from scipy.stats import chi2 as chi2_dist  # lazy: scipy.stats costs ~1 s to import
 
     return float(-ndtri_exp(chi2_dist.logsf(chi2, dof)))

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from ami3.core.cubes import Progress, add_frames, chunks, is_array, nanmedian_frame, scan
+from ami3.core.names import CENTRING_METHODS
 from ami3.errors import ProcessingError
 from ami3.instrument import PIXEL_SCALE_MAS, get_filter
 
@@ -54,7 +55,7 @@ HOLE_WIDTH_M = 0.82
 #: Largest pupil lag (m) used by the phase-slope fit: well inside the central splodge and
 #: short of the nearest baseline splodges (1.32 m baselines, inner edge at 0.50 m).
 MAX_LAG_M = 0.35
-METHODS = ("fourier", "centroid")
+METHODS = CENTRING_METHODS
 
 
 @dataclass

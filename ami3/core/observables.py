@@ -40,6 +40,7 @@ from ami3.core.fringes import (
     fringe_operator,
     smooth_reach,
 )
+from ami3.core.names import FRINGE_MAX_REACH, FRINGE_WEIGHTS  # noqa: F401  (re-exported)
 from ami3.core.response import ResponseMaps, padded_point_source, response_maps
 from ami3.core.splodges import (
     GRID_METHODS,
@@ -55,11 +56,6 @@ from ami3.instrument import get_filter
 from ami3.instrument.mask import triangle_baselines
 
 log = logging.getLogger(__name__)
-
-
-FRINGE_WEIGHTS = ("noise", "uniform")
-#: Largest ``fringe_reach``, pixels (the moved point sources stay well inside the padding).
-FRINGE_MAX_REACH = 12.0
 
 
 @dataclass(frozen=True)

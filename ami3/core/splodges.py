@@ -37,12 +37,13 @@ from ami3.core.mtf import (
     nrm_mtf,
     splodge_mtf,
 )
+from ami3.core.names import SPLODGE_METHODS
 from ami3.instrument import Mask, baseline_pairs, detector_hole_centres, get_filter
 from ami3.instrument.orientation import exposure_cd
 
 log = logging.getLogger(__name__)
 
-METHODS = ("dft", "fft", "gauss", "square", "fringe")
+METHODS = SPLODGE_METHODS
 GRID_METHODS = ("fft", "gauss", "square")
 
 

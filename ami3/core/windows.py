@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import torch
 
-WINDOW_KINDS = ("supergauss", "hanning", "none")
+from ami3.core.names import WINDOW_KINDS  # noqa: F401  (re-exported)
 
 
 def pixel_coordinates(shape: tuple[int, int], *, dtype=torch.float64,

@@ -10,19 +10,11 @@ USABLE = False in ``BADPIX``, for frame selection downstream.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from astropy.table import Table
-from scipy.ndimage import maximum_filter, uniform_filter
 
-from ami3.core.badpix import (
-    BadPixCorrector,
-    BadPixOptions,
-    BadPixResult,
-    bad_pixel_mask,
-    null_region,
-)
 from ami3.core.cubes import chunks, nanmedian_frame
 from ami3.core.robust import nanmedian0
 from ami3.datamodels.calints import Exposure, read_calints
@@ -31,6 +23,9 @@ from ami3.errors import InputDataError
 from ami3.instrument import DQ, GAIN, READ_NOISE_E, SUB80_REFERENCE_ROWS
 from ami3.instrument.detector import AMI_BAD_BITS
 from ami3.stpipe import Param, Step, torch_device, unknown_value
+
+if TYPE_CHECKING:  # the science (torch, scipy) is imported when a step runs
+    from ami3.core.badpix import BadPixOptions, BadPixResult
 
 _DQ_NAMES = tuple(m.name for m in DQ)
 
@@ -41,6 +36,8 @@ def window_slices(image: np.ndarray, size: int, first_row: int) -> tuple[slice, 
     Rows below ``first_row`` (reference pixels) are excluded; the window is shifted to fit
     and shrunk when the frame is smaller.
     """
+    from scipy.ndimage import uniform_filter
+
     ny, nx = image.shape
     size = min(size, ny - first_row, nx)
     smooth = uniform_filter(np.nan_to_num(image, nan=0.0), 5)
@@ -83,6 +80,8 @@ def expected_noise(exposure: Exposure, win: tuple[slice, slice]) -> np.ndarray:
     sigma = np.sqrt(var)
     missing = ~np.isfinite(sigma)
     if missing.any():
+        from scipy.ndimage import maximum_filter
+
         near = maximum_filter(np.where(missing, 0.0, sigma), 5)
         fill = float(np.median(sigma[~missing])) if (~missing).any() else 1.0
         sigma = np.where(missing, np.where(near > 0, near, fill), sigma)
@@ -229,6 +228,10 @@ class BadPixStep(Step):
         return ("badpix_int*",) if self.save_plots else ()
 
     def process(self, exposure: Exposure) -> Exposure:
+        import torch
+
+        from ami3.core.badpix import BadPixCorrector, BadPixOptions, bad_pixel_mask, null_region
+
         name = exposure.meta.filename
         if not exposure.meta.filter:
             raise InputDataError(f"{name}: FILTER keyword absent; the null region needs it")

@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from astropy.table import Table
 
-from ami3.core.centring import METHODS, CutPlan, cut, find_centres, plan_cuts
 from ami3.core.cubes import chunks
+from ami3.core.names import CENTRING_METHODS
 from ami3.datamodels.calints import Exposure, read_calints
 from ami3.datamodels.streaming import IntegrationCube, is_lazy
 from ami3.errors import InputDataError, ProcessingError
 from ami3.stpipe import Param, Step
+
+if TYPE_CHECKING:  # the science (torch) is imported when a step runs
+    from ami3.core.centring import CutPlan
 
 #: How far (pixels) the centres may wander before a single cut is worth a warning.
 DRIFT_WARN_PX = 0.5
@@ -46,6 +50,8 @@ class CutCube(IntegrationCube):
         self.shape = (cube.shape[0], plan.size, plan.size)
 
     def _read(self, i0: int, i1: int) -> np.ndarray:
+        from ami3.core.centring import CutPlan, cut
+
         if i1 <= i0:
             return np.empty((0, self.plan.size, self.plan.size), self.dtype)
         p, sl = self.plan, slice(i0, i1)
@@ -63,6 +69,8 @@ class CutCube(IntegrationCube):
 
 
 def _cut(cube, plan: CutPlan):
+    from ami3.core.centring import cut
+
     return CutCube(cube, plan) if is_lazy(cube) else cut(cube, plan)
 
 
@@ -100,7 +108,7 @@ class CropStep(Step):
         Param("size", int, 69, "side of the cut-out square, pixels (the PSF centre pixel "
               "lands on index size // 2)", bounds=(8, 80)),
         Param("method", str, "fourier", "centring method: windowed Fourier phase slope or "
-              "windowed centroid", choices=METHODS),
+              "windowed centroid", choices=CENTRING_METHODS),
         Param("per_integration", bool, False, "cut each integration around its own centre "
               "instead of one cut around the median centre"),
         Param("n_iter", int, 4, "Newton iterations of the centring window on the mean frame",
@@ -112,6 +120,8 @@ class CropStep(Step):
     )
 
     def process(self, exposure: Exposure) -> Exposure:
+        from ami3.core.centring import find_centres, plan_cuts
+
         name = exposure.meta.filename
         try:
             centres = find_centres(exposure.sci, filter_name=exposure.meta.filter,

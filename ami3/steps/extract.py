@@ -3,23 +3,14 @@
 from __future__ import annotations
 
 import re
+from typing import TYPE_CHECKING
 
 import numpy as np
 from astropy.io import fits
 from astropy.table import Table
 
 from ami3.core.averaging import mean_observables, too_few_integrations
-from ami3.core.observables import (
-    FRINGE_MAX_REACH,
-    FRINGE_WEIGHTS,
-    ExtractOptions,
-    RawMeasurement,
-    extract_raw,
-    mean_power_spectrum,
-    search_mask,
-)
-from ami3.core.splodges import METHODS, sky_uv
-from ami3.core.windows import WINDOW_KINDS
+from ami3.core.names import FRINGE_MAX_REACH, FRINGE_WEIGHTS, SPLODGE_METHODS, WINDOW_KINDS
 from ami3.datamodels.calints import Exposure, read_calints
 from ami3.datamodels.observables import (
     MeanObservables,
@@ -31,6 +22,9 @@ from ami3.errors import InputDataError
 from ami3.instrument import get_filter
 from ami3.instrument.orientation import exposure_cd
 from ami3.stpipe import Param, Step, torch_device
+
+if TYPE_CHECKING:  # the science (torch, scipy) is imported when a step runs
+    from ami3.core.observables import ExtractOptions, RawMeasurement
 
 _STRUCTURAL = re.compile(r"^(SIMPLE|BITPIX|NAXIS\d*|EXTEND|PCOUNT|GCOUNT|XTENSION|CHECKSUM"
                          r"|DATASUM|EXTNAME|BSCALE|BZERO|BUNIT|COMMENT|HISTORY|)$")
@@ -118,7 +112,7 @@ class ExtractStep(Step):
         Param("method", str, "dft", "splodge sampling: exact-frequency matrix DFT, matched "
               "filters on the FFT grid, or an image-plane fit of the fringes (fringe: "
               "lowest noise, companions attenuated by the hole envelope unless fringe_reach "
-              "> 0)", choices=METHODS),
+              "> 0)", choices=SPLODGE_METHODS),
         Param("fringe_weights", str, "noise", "fringe method's pixel weights: photon + read "
               "noise fitted to the data, or uniform", choices=FRINGE_WEIGHTS),
         Param("fringe_reach", float, 0.0, "fringe method: flux and visibilities exact (an "
@@ -156,6 +150,8 @@ class ExtractStep(Step):
         return tuple(f"extract_{tag}" for tag in PLOT_TAGS) if self.save_plots else ()
 
     def _options(self, exposure: Exposure) -> ExtractOptions:
+        from ami3.core.observables import ExtractOptions, search_mask
+
         opts = ExtractOptions(method=self.method, window=self.window,
                               window_radius=self.window_radius, window_order=self.window_order,
                               rotation_deg=self.rotation, scale=self.scale,
@@ -173,6 +169,9 @@ class ExtractStep(Step):
                                  "scale": fit.scale})
 
     def process(self, exposure: Exposure) -> RawObservables:
+        from ami3.core.observables import extract_raw
+        from ami3.core.splodges import sky_uv
+
         name = exposure.meta.filename
         if self.input_name in (None, "input"):  # an Exposure has no ``filename`` attribute
             self.input_name = name
@@ -225,6 +224,7 @@ class ExtractStep(Step):
         return raw
 
     def _plots(self, exposure: Exposure, m: RawMeasurement, mean: MeanObservables) -> None:
+        from ami3.core.observables import mean_power_spectrum
         from ami3.plotting.extract import plot_closure_phases, plot_power_spectrum, plot_v2
 
         power = mean_power_spectrum(exposure.sci, m.centres, m.plan)

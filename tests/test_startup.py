@@ -1,0 +1,51 @@
+"""Start-up stays light: the command line and the pipeline's parameters need no science.
+
+torch, matplotlib, dask, scipy and skimage are imported by the functions that use them,
+so ``ami3 --help``, ``ami3 config show`` and ``config validate`` start in a fraction of a
+second. Each check runs in a fresh interpreter (this one has imported everything).
+"""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+HEAVY = ("torch", "matplotlib", "dask", "distributed", "emcee", "scipy", "skimage")
+
+BUILD = """
+import ami3.cli, ami3.pipeline
+ami3.cli.build_parser()
+pipe = ami3.pipeline.build_pipeline({})
+text = ami3.pipeline.render_default_config()
+"""
+
+
+def _imported_after(code: str) -> list[str]:
+    probe = (code + "\nimport json, sys\n"
+             f"print(json.dumps(sorted(m for m in {HEAVY!r} if m in sys.modules)))\n")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("code", ["import ami3.cli", "import ami3.pipeline", BUILD],
+                         ids=["cli", "pipeline", "build-default-pipeline"])
+def test_no_heavy_module_at_start_up(code):
+    assert _imported_after(code) == []
+
+
+def test_step_specs_without_science():
+    code = "from ami3.steps.badpix import BadPixStep\nfrom ami3.steps.crop import CropStep\n" \
+           "from ami3.steps.extract import ExtractStep\n" \
+           "for s in (BadPixStep, CropStep, ExtractStep): s()\n"
+    assert _imported_after(code) == []
+
+
+def test_choice_names_match_the_science():
+    from ami3.core import centring, names, observables, splodges, windows
+
+    assert centring.METHODS is names.CENTRING_METHODS
+    assert splodges.METHODS is names.SPLODGE_METHODS
+    assert windows.WINDOW_KINDS is names.WINDOW_KINDS
+    assert observables.FRINGE_WEIGHTS is names.FRINGE_WEIGHTS
