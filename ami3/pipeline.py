@@ -41,6 +41,10 @@ from ami3.stpipe.config import problems_of, raise_problems, render_section, vali
 log = logging.getLogger(__name__)
 
 EXPOSURE_STEPS = ("badpix", "crop", "extract", "clip")
+#: The steps whose products the shipped configuration saves: the per-exposure ``_oi``
+#: (what calibration and a rerun's up-to-date check read), ``_caloi`` and the fit. The
+#: intermediates (``_badpix``, ``_crop``, ``_rawoi``) are one ``save_results = true`` away.
+SAVED_BY_DEFAULT = ("clip", "calibrate", "fit")
 
 
 @dataclass
@@ -246,7 +250,8 @@ def render_default_config() -> str:
     """The default configuration generated from the specs (what configs/ami3.toml holds)."""
     header = ("# ami3 default configuration: badpix -> crop -> extract -> clip -> calibrate "
               "(-> fit)\n" + _HEADER + _render_inputs({}, [], {}))
-    saved = {alias: {"save_results": True} for alias in Ami3Pipeline.step_defs}
+    saved = {alias: {"save_results": alias in SAVED_BY_DEFAULT}
+             for alias in Ami3Pipeline.step_defs}
     saved["extract"]["save_oi"] = False  # the clip step writes the final _oi.fits
     return Ami3Pipeline.render_defaults(header, saved)
 

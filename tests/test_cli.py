@@ -107,4 +107,17 @@ def test_shown_config_runs_as_is_given_inputs(tmp_path, capsys):
                "--set", f'inputs.science=["{sci}"]', "--set", f'inputs.calibrators=["{cal}"]'])
     assert rc == 0, capsys.readouterr().err
     assert (tmp_path / "out" / "jw1_nis_caloi.fits").is_file()
-    assert (tmp_path / "out" / "jw1_nis_rawoi.fits").is_file()  # intermediates saved
+    assert (tmp_path / "out" / "jw1_nis_oi.fits").is_file()
+    assert not (tmp_path / "out" / "jw1_nis_rawoi.fits").exists()  # intermediates off
+
+
+def test_default_saves_final_products_only():
+    """The shipped configuration saves _oi, _caloi (and the fit when it runs); each
+    intermediate is one ``save_results = true`` away."""
+    from ami3.pipeline import build_pipeline
+
+    pipe = build_pipeline({})
+    saved = {alias for alias, step in pipe.steps.items() if step.params["save_results"]}
+    assert saved == {"clip", "calibrate", "fit"}
+    on = build_pipeline({"steps": {"badpix": {"save_results": True}}})
+    assert on.steps["badpix"].params["save_results"] is True

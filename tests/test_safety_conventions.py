@@ -119,7 +119,8 @@ def test_dask_workers_get_source_date_epoch_products_byte_identical(tmp_path, fa
 @pytest.fixture(scope="module")
 def demo_and_run(tmp_path_factory):
     """Products of ``ami3 demo --simulated`` and of ``ami3 run`` on the same inputs and
-    configuration (small fixed-seed inputs: ami3.batch.make_reference's)."""
+    configuration (small fixed-seed inputs: ami3.batch.make_reference's); the run also
+    keeps the extraction's ``_rawoi`` (off by default)."""
     from ami3.batch.make_reference import EPOCH, simulate_inputs
     from ami3.cli import demo
 
@@ -131,7 +132,8 @@ def demo_and_run(tmp_path_factory):
     try:
         assert main(["demo", "--simulated", "--output-dir", str(tmp / "demo")]) == 0
         cfg = tmp / "run.toml"
-        cfg.write_text(f'[inputs]\nscience = ["{sci}"]\ncalibrators = ["{cal}"]\n')
+        cfg.write_text(f'[inputs]\nscience = ["{sci}"]\ncalibrators = ["{cal}"]\n'
+                       '[steps.extract]\nsave_results = true\n')
         assert main(["run", str(cfg), "--output-dir", str(tmp / "run"), "--no-progress"]) == 0
     finally:
         mp.undo()
@@ -141,8 +143,9 @@ def demo_and_run(tmp_path_factory):
 @pytest.mark.slow
 def test_demo_products_equal_run_products(demo_and_run):
     demo_dir, run_dir, _ = demo_and_run
-    names = sorted(p.name for p in run_dir.glob("*.fits"))
-    assert names and names == sorted(p.name for p in demo_dir.glob("*.fits"))
+    names = sorted(p.name for p in demo_dir.glob("*.fits"))
+    extra = {p.name for p in run_dir.glob("*.fits")} - set(names)
+    assert names and {n.rsplit("_", 1)[1] for n in extra} == {"rawoi.fits"}
     for name in names:
         with fits.open(demo_dir / name) as a, fits.open(run_dir / name) as b:
             assert [h.name for h in a] == [h.name for h in b], name

@@ -185,7 +185,8 @@ def test_config_show_of_a_file_prints_the_effective_config(tmp_path, capsys):
     assert data["pipeline"] == {"output_dir": "out"}
     assert data["steps"]["crop"]["size"] == 40 and data["steps"]["extract"]["method"] == "fft"
     assert data["steps"]["crop"]["method"] == "fourier"  # a default, shown
-    assert data["steps"]["badpix"]["save_results"] is True  # the shipped default
+    assert data["steps"]["badpix"]["save_results"] is False  # the shipped default
+    assert data["steps"]["clip"]["save_results"] is True
     default = tomllib.loads((REPO / "ami3" / "configs" / "ami3.toml").read_text())
     for alias, values in default["steps"].items():
         assert set(data["steps"][alias]) == set(values), alias

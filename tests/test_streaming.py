@@ -39,7 +39,8 @@ def calints(tmp_path_factory):
 
 
 def _config(out, chunk: int | None) -> dict:
-    steps = {} if chunk is None else {a: {"chunk": chunk} for a in ("badpix", "crop", "extract")}
+    steps = {a: {"save_results": True} | ({} if chunk is None else {"chunk": chunk})
+             for a in ("badpix", "crop", "extract")}  # every intermediate, to compare
     return {"output_dir": str(out), "steps": steps}
 
 

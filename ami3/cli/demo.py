@@ -19,6 +19,19 @@ REAL_SCIENCE = "corr_jw01093012001_0310[234]_00001_nis_calints.fits"
 REAL_CALIBRATORS = "corr_jw01093015001_0310[234]_00001_nis_calints.fits"
 #: The run configuration the demo writes into its output folder and runs.
 DEMO_CONFIG = "ami3-demo.toml"
+#: How the demo's configuration shows turning on the intermediates the default leaves out.
+INTERMEDIATES_HELP = """
+# The default saves each exposure's _oi.fits and the calibrated _caloi.fits. Every step can
+# also write its own product: uncomment a table (or run with e.g.
+# --set steps.badpix.save_results=true) to keep the bad-pixel corrected cube (_badpix),
+# the cut-outs (_crop) or the per-integration observables (_rawoi).
+# [steps.badpix]
+# save_results = true
+# [steps.crop]
+# save_results = true
+# [steps.extract]
+# save_results = true
+"""
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -69,7 +82,8 @@ def write_run_config(path: Path, science: list[Path], calibrators: list[Path],
         f"science = {toml_value([str(p) for p in science])}\n"
         f"calibrators = {toml_value([str(p) for p in calibrators])}\n\n"
         "[pipeline]\n"
-        f"output_dir = {toml_value(str(output_dir))}\n")
+        f"output_dir = {toml_value(str(output_dir))}\n"
+        f"{INTERMEDIATES_HELP}")
     return path
 
 
