@@ -5,6 +5,7 @@ so ``ami3 --help``, ``ami3 config show`` and ``config validate`` start in a frac
 second. Each check runs in a fresh interpreter (this one has imported everything).
 """
 
+import importlib
 import json
 import subprocess
 import sys
@@ -49,3 +50,14 @@ def test_choice_names_match_the_science():
     assert splodges.METHODS is names.SPLODGE_METHODS
     assert windows.WINDOW_KINDS is names.WINDOW_KINDS
     assert observables.FRINGE_WEIGHTS is names.FRINGE_WEIGHTS
+
+
+def test_simulate_package_names_resolve_on_use():
+    """ami3.simulate loads its modules on first use and still offers every public name."""
+    import ami3.simulate as sim
+
+    assert sorted(sim._HOMES) == sorted(sim.__all__)
+    for name in sim.__all__:
+        assert getattr(sim, name) is getattr(
+            importlib.import_module(f"ami3.simulate.{sim._HOMES[name]}"), name)
+    assert _imported_after("import ami3.simulate.params") == []

@@ -19,16 +19,35 @@ XPOSURE are written in the SCI header. Pixel positions are 0-based, x = column,
 y = row; the nominal star position is pixel (40, 40).
 """
 
-from ami3.simulate.calints_writer import read_truth, truth_table, write_calints
-from ami3.simulate.config import ExposureSpec, load_config, run_config
-from ami3.simulate.detector import Defects
-from ami3.simulate.exposure import scene_light, simulate_exposure, simulate_point_and_binary
-from ami3.simulate.optics import default_centre, field, oversampled_psf, psf
-from ami3.simulate.params import SimParams
-from ami3.simulate.planning import PlanResult, integrations_needed, photons_for_contrast, plan
-from ami3.simulate.pupil import Pupil, hexagon_vertices, make_pupil
-from ami3.simulate.result import SimResult, SimTruth
-from ami3.simulate.scene import SCENE_KINDS, SourceTruth, extended_visibility
+from importlib import import_module
+
+#: Public name -> the module defining it, imported on first use (``ami3 simulate --help``
+#: and the parameter checks need :mod:`ami3.simulate.params` only, not scipy or astropy).
+_HOMES = {
+    "read_truth": "calints_writer", "truth_table": "calints_writer",
+    "write_calints": "calints_writer", "ExposureSpec": "config", "load_config": "config",
+    "run_config": "config", "Defects": "detector", "scene_light": "exposure",
+    "simulate_exposure": "exposure", "simulate_point_and_binary": "exposure",
+    "default_centre": "optics", "field": "optics", "oversampled_psf": "optics",
+    "psf": "optics", "SimParams": "params", "PlanResult": "planning",
+    "integrations_needed": "planning", "photons_for_contrast": "planning", "plan": "planning",
+    "Pupil": "pupil", "hexagon_vertices": "pupil", "make_pupil": "pupil",
+    "SimResult": "result", "SimTruth": "result", "SCENE_KINDS": "scene",
+    "SourceTruth": "scene", "extended_visibility": "scene",
+}
+
+
+def __getattr__(name: str):
+    if name not in _HOMES:
+        raise AttributeError(f"module 'ami3.simulate' has no attribute {name!r}")
+    value = getattr(import_module(f"ami3.simulate.{_HOMES[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = [
     "Defects", "ExposureSpec", "PlanResult", "Pupil", "SCENE_KINDS", "SimParams", "SimResult",

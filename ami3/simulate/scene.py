@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import j0, j1
 
 from ami3.instrument import aperture_pa, sky_to_detector
 from ami3.instrument.orientation import sep_pa_to_radec
@@ -91,6 +90,8 @@ def extended_visibility(
         outer = size_mas / 2.0
         inner = max(outer - ring_width_mas, 0.0)
         if ring_width_mas <= 0.0:
+            from scipy.special import j0
+
             return j0(np.pi * size_mas * rho)
         return (outer**2 * _disk(2 * outer, rho) - inner**2 * _disk(2 * inner, rho)) / (
             outer**2 - inner**2)
@@ -98,6 +99,8 @@ def extended_visibility(
 
 
 def _disk(diameter: float, rho: np.ndarray) -> np.ndarray:
+    from scipy.special import j1
+
     z = np.pi * diameter * np.asarray(rho, float)
     out = np.ones_like(z)
     nz = z > 1e-8
