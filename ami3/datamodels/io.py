@@ -4,16 +4,53 @@ from __future__ import annotations
 
 import os
 import tempfile
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 from astropy.io import fits
 
 from ami3.errors import ProcessingError, os_error
 
 #: Integrations encoded and written at a time by :func:`atomic_write_stream`.
 STREAM_CHUNK = 64
+
+_CONF_LOCK = threading.Lock()
+_conf_users = 0
+_conf_saved = None
+
+
+@contextmanager
+def settled_card_config() -> Iterator[None]:
+    """Within the block astropy's FITS cards read a snapshot of ``astropy.io.fits.conf``.
+
+    ``astropy.io.fits.card`` looks its configuration up (``strip_header_whitespace``,
+    ``enable_record_valued_keyword_cards``: a validated ConfigItem read, ~10 us) several
+    times for every card it parses or formats, which is most of the time of writing a
+    product's headers. The values are those in effect on entry, so the bytes do not
+    change. Nests and is safe across threads (the first in installs it, the last out
+    restores the module's own ``conf``).
+    """
+    global _conf_users, _conf_saved
+    from types import SimpleNamespace
+
+    from astropy.io.fits import card
+
+    with _CONF_LOCK:
+        if _conf_users == 0:
+            _conf_saved = card.conf
+            card.conf = SimpleNamespace(**{name: getattr(_conf_saved, name)
+                                           for name in _conf_saved})
+        _conf_users += 1
+    try:
+        yield
+    finally:
+        with _CONF_LOCK:
+            _conf_users -= 1
+            if _conf_users == 0:
+                card.conf, _conf_saved = _conf_saved, None
 
 
 @contextmanager
@@ -60,11 +97,12 @@ def atomic_write_hdulist(
     :func:`file_date`, so with SOURCE_DATE_EPOCH set repeated writes are byte-identical.
     """
     path = Path(path)
-    when = _stamp(hdul, path, protect)
-    for hdu in hdul:
-        hdu.add_checksum(when=when)
-    with atomic_output(path, overwrite=overwrite) as tmp:
-        hdul.writeto(tmp, overwrite=True, checksum=False)
+    with settled_card_config():
+        when = _stamp(hdul, path, protect)
+        for hdu in hdul:
+            hdu.add_checksum(when=when)
+        with atomic_output(path, overwrite=overwrite) as tmp:
+            hdul.writeto(tmp, overwrite=True, checksum=False)
     return path
 
 
@@ -83,44 +121,96 @@ def atomic_write_stream(
     """
     from ami3.datamodels.streaming import FitsCodec, SpillCube, fits_sum
 
-    path = Path(path)
-    when = _stamp(hdul, path, protect)
-    for i, hdu in enumerate(hdul):
-        if i not in cubes:
-            hdu.add_checksum(when=when)
-    hdul.update_extend()
-    with atomic_output(path, overwrite=overwrite) as tmp, open(tmp, "wb") as fh:
+    with settled_card_config():
+        path = Path(path)
+        when = _stamp(hdul, path, protect)
         for i, hdu in enumerate(hdul):
             if i not in cubes:
-                fh.write(_hdu_bytes(hdu))
-                continue
-            cube, start = cubes[i], fh.tell()
-            codec = FitsCodec(cube.dtype)
-            hdu.header["DATASUM"] = ("0", when)
-            hdu.header.set("CHECKSUM", "0" * 16, when, before="DATASUM")
-            size = len(hdu.header.tostring())
-            fh.write(b"\0" * size)  # the header, written once the data sum is known
-            if isinstance(cube, SpillCube):
-                cube.copy_to(fh)
-                datasum = cube.datasum
-            else:
-                datasum = 0
-                for lo in range(0, cube.shape[0], STREAM_CHUNK):
-                    raw = codec.encode(cube[lo:lo + STREAM_CHUNK])
-                    datasum = fits_sum(raw, datasum)
-                    fh.write(memoryview(raw).cast("B"))
-            nbytes = fh.tell() - start - size
-            fh.write(b"\0" * (-nbytes % 2880))
-            hdu.header["DATASUM"] = (str(datasum), when)
-            hdu.header["CHECKSUM"] = hdu._calculate_checksum(datasum)
-            header = hdu.header.tostring().encode("ascii")
-            if len(header) != size:  # pragma: no cover - fixed card count
-                raise ProcessingError(f"{path}: header of HDU {i} changed size")
-            end = fh.tell()
-            fh.seek(start)
-            fh.write(header)
-            fh.seek(end)
+                hdu.add_checksum(when=when)
+        hdul.update_extend()
+        with atomic_output(path, overwrite=overwrite) as tmp, open(tmp, "wb") as fh:
+            for i, hdu in enumerate(hdul):
+                if i not in cubes:
+                    fh.write(_hdu_bytes(hdu))
+                    continue
+                cube, start = cubes[i], fh.tell()
+                codec = FitsCodec(cube.dtype)
+                hdu.header["DATASUM"] = ("0", when)
+                hdu.header.set("CHECKSUM", "0" * 16, when, before="DATASUM")
+                size = len(hdu.header.tostring())
+                fh.write(b"\0" * size)  # the header, written once the data sum is known
+                if isinstance(cube, SpillCube):
+                    cube.copy_to(fh)
+                    datasum = cube.datasum
+                else:
+                    datasum = 0
+                    for lo in range(0, cube.shape[0], STREAM_CHUNK):
+                        raw = codec.encode(cube[lo:lo + STREAM_CHUNK])
+                        datasum = fits_sum(raw, datasum)
+                        fh.write(memoryview(raw).cast("B"))
+                nbytes = fh.tell() - start - size
+                fh.write(b"\0" * (-nbytes % 2880))
+                hdu.header["DATASUM"] = (str(datasum), when)
+                hdu.header["CHECKSUM"] = hdu._calculate_checksum(datasum)
+                header = hdu.header.tostring().encode("ascii")
+                if len(header) != size:  # pragma: no cover - fixed card count
+                    raise ProcessingError(f"{path}: header of HDU {i} changed size")
+                end = fh.tell()
+                fh.seek(start)
+                fh.write(header)
+                fh.seek(end)
     return path
+
+
+def atomic_write_tables(
+    primary: fits.Header, tables: list[tuple[fits.Header, np.ndarray]],
+    path: str | os.PathLike, *, overwrite: bool = False,
+    protect: tuple[str | os.PathLike, ...] = (),
+) -> Path:
+    """As :func:`atomic_write_hdulist` for a data-less primary HDU and binary tables given
+    as (complete header, FITS rows: a structured array of big-endian fields), with the
+    same bytes: DATE, EXTEND, CHECKSUM and DATASUM as astropy sets them, the rows written
+    as they are, each HDU padded to 2880 bytes.
+    """
+    with settled_card_config():
+        return _write_tables(primary, tables, Path(path), overwrite, protect)
+
+
+def _write_tables(primary: fits.Header, tables: list[tuple[fits.Header, np.ndarray]],
+                  path: Path, overwrite: bool, protect: tuple[str | os.PathLike, ...]) -> Path:
+    from ami3.datamodels.streaming import fits_sum
+
+    hdul = fits.HDUList([fits.PrimaryHDU(header=primary)])
+    when = _stamp(hdul, path, protect)
+    if tables:  # HDUList.update_extend of the whole file (a primary without data)
+        head = hdul[0].header
+        if "EXTEND" not in head:
+            head.set("EXTEND", True, after="NAXIS")
+        elif not head["EXTEND"]:
+            head["EXTEND"] = True
+    hdul[0].add_checksum(when=when)
+    parts = [hdul[0].header.tostring().encode("ascii")]
+    for header, rows in tables:
+        data = rows.view(np.uint8).reshape(-1) if rows.size else np.zeros(0, np.uint8)
+        pad = np.zeros(-data.size % 2880, np.uint8)
+        datasum = fits_sum(np.concatenate([data, pad[:-data.size % 4]]))  # whole words
+        header["DATASUM"] = (str(datasum), when)
+        header.set("CHECKSUM", "0" * 16, when, before="DATASUM")
+        header["CHECKSUM"] = _checksum(header, datasum)
+        parts += [header.tostring().encode("ascii"), data.tobytes(), pad.tobytes()]
+    with atomic_output(path, overwrite=overwrite) as tmp, open(tmp, "wb") as fh:
+        fh.writelines(parts)
+    return path
+
+
+#: Holds astropy's checksum encoding (``_compute_checksum``, ``_char_encode``).
+_CHECKSUMMER = fits.PrimaryHDU()
+
+
+def _checksum(header: fits.Header, datasum: int) -> str:
+    """The CHECKSUM value of an HDU of ``header`` (its CHECKSUM card all zeros) and data sum."""
+    raw = np.frombuffer(header.tostring().encode("ascii"), np.uint8)
+    return _CHECKSUMMER._char_encode(~_CHECKSUMMER._compute_checksum(raw, datasum))
 
 
 def _hdu_bytes(hdu) -> bytes:

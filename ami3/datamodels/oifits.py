@@ -44,7 +44,7 @@ from astropy.io import fits
 from astropy.table import Column, Table
 
 import ami3
-from ami3.datamodels.io import atomic_write_hdulist, file_date
+from ami3.datamodels.io import atomic_write_tables, file_date, settled_card_config
 from ami3.datamodels.oifits_validate import (
     DATA_TABLES,
     OI_REVN_V2,
@@ -168,7 +168,7 @@ def read_oifits(path: str | os.PathLike) -> OIFits:
         in v2) missing. The one-line message names the file and the problem.
     """
     path = Path(path)
-    with _open_fits(path) as hdul:
+    with settled_card_config(), _open_fits(path) as hdul:
         hdus = [h for h in hdul[1:] if isinstance(h, fits.BinTableHDU)]
         names = [h.name.strip().upper() for h in hdus]
         version = _detect_version(path, hdul[0].header, hdus, names)
@@ -381,18 +381,18 @@ def write_oifits(oi: OIFits, path: str | os.PathLike, *, overwrite: bool = False
     if problems:
         raise ProcessingError(f"{path}: not written, {len(problems)} OIFITS problem(s): "
                               + "; ".join(problems))
-    hdul = fits.HDUList([fits.PrimaryHDU(header=_stamped_primary(oi))])
-    hdul.append(_table_to_hdu(oi.target, "OI_TARGET"))
+    tables = [(oi.target, "OI_TARGET")]
     if oi.array is not None:
-        hdul.append(_table_to_hdu(oi.array, "OI_ARRAY"))
-    for tab in oi.wavelength.values():
-        hdul.append(_table_to_hdu(tab, "OI_WAVELENGTH"))
-    for extname, tables in (("OI_CORR", oi.corr), ("OI_VIS", oi.vis), ("OI_VIS2", oi.vis2),
-                            ("OI_T3", oi.t3), ("OI_FLUX", oi.flux), ("OI_Q4", oi.q4)):
-        hdul.extend(_table_to_hdu(tab, extname) for tab in tables)
-    for key, tab in oi.extra.items():
-        hdul.append(_table_to_hdu(tab, tab.meta.get("EXTNAME", key.split("#")[0])))
-    return atomic_write_hdulist(hdul, path, overwrite=overwrite)
+        tables.append((oi.array, "OI_ARRAY"))
+    tables += [(tab, "OI_WAVELENGTH") for tab in oi.wavelength.values()]
+    for extname, group in (("OI_CORR", oi.corr), ("OI_VIS", oi.vis), ("OI_VIS2", oi.vis2),
+                           ("OI_T3", oi.t3), ("OI_FLUX", oi.flux), ("OI_Q4", oi.q4)):
+        tables += [(tab, extname) for tab in group]
+    tables += [(tab, tab.meta.get("EXTNAME", key.split("#")[0])) for key, tab in oi.extra.items()]
+    with settled_card_config():
+        return atomic_write_tables(_stamped_primary(oi),
+                                   [_table_block(tab, extname) for tab, extname in tables],
+                                   path, overwrite=overwrite)
 
 
 def _stamped_primary(oi: OIFits) -> fits.Header:
@@ -408,19 +408,88 @@ def _stamped_primary(oi: OIFits) -> fits.Header:
     return header
 
 
-def _table_to_hdu(tab: Table, extname: str) -> fits.BinTableHDU:
-    cols = [_fits_column(name, tab[name]) for name in tab.colnames]
-    hdu = fits.BinTableHDU.from_columns(cols, name=extname)
+def _add_meta(header: fits.Header, tab: Table) -> None:
     for key, value in tab.meta.items():
         if key == "EXTNAME" or _STRUCTURAL.match(str(key)):
             continue
         if key in ("COMMENT", "HISTORY"):
-            add = hdu.header.add_comment if key == "COMMENT" else hdu.header.add_history
+            add = header.add_comment if key == "COMMENT" else header.add_history
             for line in (value if isinstance(value, (list, tuple)) else [value]):
                 add(line)
         else:
-            _set_card(hdu.header, key, value, _KEY_COMMENTS.get(key, ""))
-    return hdu
+            _set_card(header, key, value, _KEY_COMMENTS.get(key, ""))
+
+
+#: The comments of a binary table's structural cards, as astropy writes them.
+_TABLE_CARDS = (("XTENSION", "binary table extension"), ("BITPIX", "array data type"),
+                ("NAXIS", "number of array dimensions"), ("NAXIS1", "length of dimension 1"),
+                ("NAXIS2", "length of dimension 2"), ("PCOUNT", "number of group parameters"),
+                ("GCOUNT", "number of groups"), ("TFIELDS", "number of table fields"))
+
+
+def _table_block(tab: Table, extname: str) -> tuple[fits.Header, np.ndarray]:
+    """(header, FITS rows) of ``tab`` as a binary table: the header and data bytes that
+    astropy's ``BinTableHDU.from_columns`` gives for these columns, built in one pass over
+    them (astropy's column objects cost ~1 ms each)."""
+    fields, cards, arrays = [], [], []
+    for n, name in enumerate(tab.colnames, 1):
+        col = _fits_column_spec(name, tab[name])
+        fields.append((name, col.dtype, col.shape))
+        arrays.append(col.array)
+        cards += [(f"TTYPE{n}", name), (f"TFORM{n}", col.format)]
+        if col.unit:
+            cards.append((f"TUNIT{n}", col.unit))
+        if col.dim:
+            cards.append((f"TDIM{n}", col.dim))
+    rows = np.empty(len(tab), np.dtype([(f"f{i}", d, s) for i, (_, d, s) in enumerate(fields)]))
+    for i, arr in enumerate(arrays):
+        rows[f"f{i}"] = arr
+    values = ("BINTABLE", 8, 2, rows.dtype.itemsize, len(rows), 0, 1, len(fields))
+    header = fits.Header([(k, v, c) for (k, c), v in zip(_TABLE_CARDS, values, strict=True)]
+                         + cards + [("EXTNAME", extname, "extension name")])
+    _add_meta(header, tab)
+    return header, rows
+
+
+@dataclass(frozen=True)
+class _ColumnSpec:
+    """One column in FITS form: TFORM, TUNIT, TDIM, big-endian dtype and per-row shape."""
+
+    format: str
+    unit: str | None
+    dim: str | None
+    dtype: np.dtype
+    shape: tuple[int, ...]
+    array: np.ndarray
+
+
+def _fits_column_spec(name: str, col: Column) -> _ColumnSpec:
+    """The FITS form of one column: format from the dtype (unsupported integer and float
+    widths widened to 64 bits), repeat and TDIM from the per-row shape, TUNIT, and the data
+    as FITS stores them (logicals as 'T'/'F', text as ASCII padded with NULs, numbers
+    big-endian)."""
+    arr = np.asarray(col)
+    kind, size = arr.dtype.kind, arr.dtype.itemsize
+    shape = arr.shape[1:]
+    dim = "(" + ",".join(str(n) for n in reversed(shape)) + ")" if arr.ndim > 2 else None
+    if kind in "US":
+        width = max(size // 4 if kind == "U" else size, 1)
+        if arr.ndim > 1:
+            raise ProcessingError(f"column {name}: multi-dimensional strings are not supported")
+        text = np.char.encode(arr, "ascii") if kind == "U" else arr
+        return _ColumnSpec(f"{width}A", None, None, np.dtype(f"S{width}"), (), text)
+    codes = {("b", 1): "L", ("u", 1): "B", ("i", 2): "I", ("i", 4): "J", ("i", 8): "K",
+             ("f", 4): "E", ("f", 8): "D", ("c", 8): "C", ("c", 16): "M"}
+    if (kind, size) not in codes:
+        arr = arr.astype(np.int64 if kind in "iu" else np.float64)
+        kind, size = arr.dtype.kind, arr.dtype.itemsize
+    repeat = int(np.prod(shape)) if arr.ndim > 1 else 1
+    if kind == "b":
+        arr, dtype = np.where(arr, np.uint8(ord("T")), np.uint8(ord("F"))), np.dtype("u1")
+    else:
+        dtype = arr.dtype.newbyteorder(">")
+    return _ColumnSpec(f"{repeat}{codes[(kind, size)]}", _unit_string(col.unit), dim, dtype,
+                       shape, arr)
 
 
 def _set_card(header: fits.Header, key: str, value, comment: str) -> None:
@@ -429,28 +498,6 @@ def _set_card(header: fits.Header, key: str, value, comment: str) -> None:
         warnings.simplefilter("always")
         str(fits.Card(key, value, comment))
     header[key] = (value, comment) if not caught else value
-
-
-def _fits_column(name: str, col: Column) -> fits.Column:
-    """A FITS column for an astropy column: format from dtype, repeat from shape, TUNIT."""
-    arr = np.asarray(col)
-    kind, size = arr.dtype.kind, arr.dtype.itemsize
-    repeat = int(np.prod(arr.shape[1:])) if arr.ndim > 1 else 1
-    dim = None
-    if arr.ndim > 2:
-        dim = "(" + ",".join(str(n) for n in reversed(arr.shape[1:])) + ")"
-    if kind in "US":
-        width = max(size // 4 if kind == "U" else size, 1)
-        if arr.ndim > 1:
-            raise ProcessingError(f"column {name}: multi-dimensional strings are not supported")
-        return fits.Column(name=name, format=f"{width}A", array=arr)
-    codes = {("b", 1): "L", ("u", 1): "B", ("i", 2): "I", ("i", 4): "J", ("i", 8): "K",
-             ("f", 4): "E", ("f", 8): "D", ("c", 8): "C", ("c", 16): "M"}
-    if (kind, size) not in codes:
-        arr = arr.astype(np.int64 if kind in "iu" else np.float64)
-        kind, size = arr.dtype.kind, arr.dtype.itemsize
-    return fits.Column(name=name, format=f"{repeat}{codes[(kind, size)]}",
-                       unit=_unit_string(col.unit), dim=dim, array=arr)
 
 
 def _unit_string(unit) -> str | None:
