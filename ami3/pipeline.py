@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from ami3.datamodels.calints import Exposure, open_calints
 from ami3.errors import Ami3Error, ConfigError
 from ami3.runconfig import (
     EXECUTION_SPEC,
@@ -113,6 +112,8 @@ class Ami3Pipeline(Pipeline):
             self.input_paths = ()
 
     def _exposure_steps(self, path: Path) -> Any:
+        from ami3.datamodels.calints import Exposure, open_calints
+
         product: Any = open_calints(path)
         exposures = [product]
         try:

@@ -1,6 +1,6 @@
 """Start-up stays light: the command line and the pipeline's parameters need no science.
 
-torch, matplotlib, dask, scipy and skimage are imported by the functions that use them,
+torch, matplotlib, dask, scipy, skimage and astropy are imported by the functions that use them,
 so ``ami3 --help``, ``ami3 config show`` and ``config validate`` start in a fraction of a
 second. Each check runs in a fresh interpreter (this one has imported everything).
 """
@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-HEAVY = ("torch", "matplotlib", "dask", "distributed", "emcee", "scipy", "skimage")
+HEAVY = ("torch", "matplotlib", "dask", "distributed", "emcee", "scipy", "skimage", "astropy")
 
 BUILD = """
 import ami3.cli, ami3.pipeline

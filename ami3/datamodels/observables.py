@@ -246,6 +246,31 @@ class MeanObservables:
         return Path(path)
 
 
+#: EXTNAME of the clip step's per-integration selection table.
+CLIP_EXTNAME = "AMI3_CLIP"
+
+
+@dataclass
+class ClippedObservables(MeanObservables):
+    """A MeanObservables that also writes the frame-selection table (EXTNAME AMI3_CLIP).
+
+    (The clip step's product; kept until MeanObservables grows a general ``tables`` field.)
+    """
+
+    clip_table: Table = field(default_factory=Table)
+
+    def to_oifits(self):
+        from ami3.datamodels.oifits import make_extra_table
+
+        oi = super().to_oifits()
+        t = self.clip_table
+        oi.extra[CLIP_EXTNAME] = make_extra_table(
+            CLIP_EXTNAME, {name: np.asarray(t[name]) for name in t.colnames},
+            units={name: str(t[name].unit) for name in t.colnames if t[name].unit},
+            comment="ami3 clip step: integrations kept and rejected (REASON)")
+        return oi
+
+
 def response_table(offsets: np.ndarray, rho: np.ndarray, gain: np.ndarray,
                    centring_gain: np.ndarray, moment: np.ndarray, cd_mas: np.ndarray,
                    u: np.ndarray, v: np.ndarray, *, smooth_px: float | None = None) -> Table:

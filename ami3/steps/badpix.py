@@ -13,11 +13,9 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from astropy.table import Table
 
 from ami3.core.cubes import chunks, nanmedian_frame
 from ami3.core.robust import nanmedian0
-from ami3.datamodels.calints import Exposure, read_calints
 from ami3.datamodels.streaming import SpillCube, is_lazy
 from ami3.errors import InputDataError
 from ami3.instrument import DQ, GAIN, READ_NOISE_E, SUB80_REFERENCE_ROWS
@@ -25,7 +23,10 @@ from ami3.instrument.detector import AMI_BAD_BITS
 from ami3.stpipe import Param, Step, torch_device, unknown_value
 
 if TYPE_CHECKING:  # the science (torch, scipy) is imported when a step runs
+    from astropy.table import Table
+
     from ami3.core.badpix import BadPixOptions, BadPixResult
+    from ami3.datamodels.calints import Exposure
 
 _DQ_NAMES = tuple(m.name for m in DQ)
 
@@ -112,6 +113,8 @@ class BadPixCounts:
 def badpix_table(counts: BadPixCounts, win: tuple[slice, slice], origin: tuple[int, int],
                  options: BadPixOptions, noise_scale: float, n_iter: int) -> Table:
     """The BADPIX table: per-integration counts and usability."""
+    from astropy.table import Table
+
     usable = counts.array("usable")
     table = Table()
     table["INT"] = np.arange(len(usable), dtype=np.int32)
@@ -201,7 +204,7 @@ class BadPixStep(Step):
 
     class_alias = "badpix"
     default_suffix = "badpix"
-    input_loader = staticmethod(read_calints)
+    input_loader = "ami3.datamodels.calints:read_calints"
     spec = (
         Param("dq_bits", list, [m.name for m in DQ if m & AMI_BAD_BITS], "JWST DQ flag "
               "names that mark a pixel bad (NaN pixels are always bad)", item=str,

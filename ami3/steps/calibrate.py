@@ -25,10 +25,9 @@ import os
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from astropy.io import fits
 
 from ami3.core.calibration import (
     SCATTER_MODES,
@@ -37,11 +36,14 @@ from ami3.core.calibration import (
     ObservableSet,
     calibrate,
 )
-from ami3.datamodels.calints import POINTING_TOL_ARCSEC, exposure_pointing
-from ami3.datamodels.observables import MeanObservables, RawObservables
 from ami3.errors import InputDataError
 from ami3.stpipe import Param, Step
 from ami3.stpipe.provenance import file_checksum
+
+if TYPE_CHECKING:
+    from astropy.io import fits
+
+    from ami3.datamodels.observables import MeanObservables
 
 _CAL_CARD = re.compile(r"^(CALNAME|CALFILE|CALUSED|CALSUM|CALZ|CALDPT|CALNA|CALFI|CALUS|CALSU|"
                        r"CALDP)\d+$")
@@ -83,6 +85,8 @@ class CalibrationInput:
 
 def load_observables(source: Any) -> MeanObservables:
     """A MeanObservables from a MeanObservables, a RawObservables or an OIFITS path."""
+    from ami3.datamodels.observables import MeanObservables, RawObservables
+
     if isinstance(source, (str, os.PathLike)):
         from ami3.datamodels.oifits import read_oifits
 
@@ -183,6 +187,8 @@ def _checksum(source: Any) -> str | None:
 def pointing_offsets(target: MeanObservables, cals: list[MeanObservables]) -> np.ndarray:
     """Distance of each calibrator's pointing (XOFFSET/YOFFSET) from the target's, arcsec;
     NaN where a header lacks them."""
+    from ami3.datamodels.calints import exposure_pointing
+
     tx, ty = exposure_pointing(target.header)
     return np.array([np.hypot(cx - tx, cy - ty)
                      for cx, cy in (exposure_pointing(c.header) for c in cals)], dtype=float)
@@ -191,6 +197,8 @@ def pointing_offsets(target: MeanObservables, cals: list[MeanObservables]) -> np
 def pointing_status(offsets: np.ndarray, used: list[int]) -> str:
     """MATCHED (every used calibrator within POINTING_TOL_ARCSEC of the target), MISMATCHED
     (one or more beyond it) or UNKNOWN (a pointing missing from a header)."""
+    from ami3.datamodels.calints import POINTING_TOL_ARCSEC
+
     d = offsets[used]
     if np.any(d > POINTING_TOL_ARCSEC):
         return "MISMATCHED"
@@ -312,6 +320,8 @@ class CalibrateStep(Step):
         product = calibrated_product(target, result.observables)
         offsets = pointing_offsets(target, cals)
         if pointing_status(offsets, list(result.decision.kept)) == "MISMATCHED":
+            from ami3.datamodels.calints import POINTING_TOL_ARCSEC
+
             far = [f'{_name(cals[j])} ({offsets[j]:.3f}")' for j in result.decision.kept
                    if offsets[j] > POINTING_TOL_ARCSEC]
             self.log.warning("%s calibrated ACROSS POINTINGS (CALPOINT = 'MISMATCHED'): %s "

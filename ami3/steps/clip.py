@@ -11,11 +11,10 @@ metrics and z-scores the decision used.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from astropy.table import Table
 
 from ami3.core.averaging import mean_observables, too_few_integrations
 from ami3.core.clipping import (
@@ -25,36 +24,18 @@ from ami3.core.clipping import (
     FrameSelection,
     select_frames,
 )
-from ami3.datamodels.observables import MeanObservables, RawObservables
 from ami3.errors import ConfigError, InputDataError, ProcessingError
 from ami3.stpipe import Param, Step
 
-CLIP_EXTNAME = "AMI3_CLIP"
+if TYPE_CHECKING:
+    from astropy.table import Table
 
-
-@dataclass
-class ClippedObservables(MeanObservables):
-    """A MeanObservables that also writes the frame-selection table (EXTNAME AMI3_CLIP).
-
-    (Kept here until MeanObservables grows a general ``tables`` field.)
-    """
-
-    clip_table: Table = field(default_factory=Table)
-
-    def to_oifits(self):
-        from ami3.datamodels.oifits import make_extra_table
-
-        oi = super().to_oifits()
-        t = self.clip_table
-        oi.extra[CLIP_EXTNAME] = make_extra_table(
-            CLIP_EXTNAME, {name: np.asarray(t[name]) for name in t.colnames},
-            units={name: str(t[name].unit) for name in t.colnames if t[name].unit},
-            comment="ami3 clip step: integrations kept and rejected (REASON)")
-        return oi
-
+    from ami3.datamodels.observables import ClippedObservables, RawObservables
 
 def load_raw(source) -> RawObservables:
     """A RawObservables from itself or from a ``*_rawoi.fits`` path."""
+    from ami3.datamodels.observables import RawObservables
+
     if isinstance(source, (str, os.PathLike)):
         from ami3.datamodels.oifits import read_oifits
 
@@ -82,6 +63,8 @@ def frame_metrics(raw: RawObservables) -> FrameMetrics:
 
 def clip_table(sel: FrameSelection, ints: np.ndarray) -> Table:
     """One row per integration: KEEP, REASON, the metrics and their robust z-scores."""
+    from astropy.table import Table
+
     m = sel.metrics
     t = Table()
     t["INT"] = np.asarray(ints, dtype=np.int32)
@@ -147,6 +130,8 @@ class ClipStep(Step):
                               f"{', '.join(OBSERVABLES)})") from None
 
     def process(self, raw: RawObservables) -> ClippedObservables:
+        from ami3.datamodels.observables import ClippedObservables, MeanObservables
+
         name = raw.filename or "input"
         opts = self._options()
         few = too_few_integrations(raw.nints)

@@ -6,17 +6,18 @@ from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from astropy.table import Table
 
 from ami3.core.cubes import chunks
 from ami3.core.names import CENTRING_METHODS
-from ami3.datamodels.calints import Exposure, read_calints
 from ami3.datamodels.streaming import IntegrationCube, is_lazy
 from ami3.errors import InputDataError, ProcessingError
 from ami3.stpipe import Param, Step
 
 if TYPE_CHECKING:  # the science (torch) is imported when a step runs
+    from astropy.table import Table
+
     from ami3.core.centring import CutPlan
+    from ami3.datamodels.calints import Exposure
 
 #: How far (pixels) the centres may wander before a single cut is worth a warning.
 DRIFT_WARN_PX = 0.5
@@ -30,6 +31,8 @@ def centres_table(plan: CutPlan, x: np.ndarray, y: np.ndarray, origin: tuple[int
     (= the product's origin); DX, DY the PSF centre minus the cut's centre pixel, which is
     index ``size // 2`` on each axis; XCEN, YCEN the measured centre in SUB80 pixels.
     """
+    from astropy.table import Table
+
     table = Table()
     table["INT"] = np.arange(len(x), dtype=np.int32)
     table["X0"] = (plan.x0 + origin[0]).astype(np.int32)
@@ -103,7 +106,7 @@ class CropStep(Step):
 
     class_alias = "crop"
     default_suffix = "crop"
-    input_loader = staticmethod(read_calints)
+    input_loader = "ami3.datamodels.calints:read_calints"
     spec = (
         Param("size", int, 69, "side of the cut-out square, pixels (the PSF centre pixel "
               "lands on index size // 2)", bounds=(8, 80)),

@@ -6,25 +6,21 @@ import re
 from typing import TYPE_CHECKING
 
 import numpy as np
-from astropy.io import fits
-from astropy.table import Table
 
 from ami3.core.averaging import mean_observables, too_few_integrations
 from ami3.core.names import FRINGE_MAX_REACH, FRINGE_WEIGHTS, SPLODGE_METHODS, WINDOW_KINDS
-from ami3.datamodels.calints import Exposure, read_calints
-from ami3.datamodels.observables import (
-    MeanObservables,
-    ObservationInfo,
-    RawObservables,
-    response_table,
-)
 from ami3.errors import InputDataError
 from ami3.instrument import get_filter
 from ami3.instrument.orientation import exposure_cd
 from ami3.stpipe import Param, Step, torch_device
 
 if TYPE_CHECKING:  # the science (torch, scipy) is imported when a step runs
+    from astropy.io import fits
+    from astropy.table import Table
+
     from ami3.core.observables import ExtractOptions, RawMeasurement
+    from ami3.datamodels.calints import Exposure
+    from ami3.datamodels.observables import MeanObservables, RawObservables
 
 _STRUCTURAL = re.compile(r"^(SIMPLE|BITPIX|NAXIS\d*|EXTEND|PCOUNT|GCOUNT|XTENSION|CHECKSUM"
                          r"|DATASUM|EXTNAME|BSCALE|BZERO|BUNIT|COMMENT|HISTORY|)$")
@@ -50,6 +46,8 @@ def _mjd(exposure: Exposure, int_time: float) -> np.ndarray:
 
 def frames_table(m: RawMeasurement, mjd: np.ndarray) -> Table:
     """Per-integration metrics (RawObservables.frames)."""
+    from astropy.table import Table
+
     t = Table()
     t["INT"] = np.arange(len(m.flux), dtype=np.int32)
     t["MJD"] = mjd
@@ -65,6 +63,8 @@ def product_header(exposure: Exposure, opts: ExtractOptions,
                    read_ratio: float | None = None) -> fits.Header:
     """Input's primary cards plus the AMI3* cards describing the extraction (for the
     fringe fit also its weights' ``read_ratio``, ``ami3.core.fringes.FringeOperator``)."""
+    from astropy.io import fits
+
     h = fits.Header()
     for card in exposure.meta.header.cards:
         if not _STRUCTURAL.match(card.keyword):
@@ -107,7 +107,7 @@ class ExtractStep(Step):
 
     class_alias = "extract"
     default_suffix = "rawoi"
-    input_loader = staticmethod(read_calints)
+    input_loader = "ami3.datamodels.calints:read_calints"
     spec = (
         Param("method", str, "dft", "splodge sampling: exact-frequency matrix DFT, matched "
               "filters on the FFT grid, or an image-plane fit of the fringes (fringe: "
@@ -171,6 +171,12 @@ class ExtractStep(Step):
     def process(self, exposure: Exposure) -> RawObservables:
         from ami3.core.observables import extract_raw
         from ami3.core.splodges import sky_uv
+        from ami3.datamodels.observables import (
+            MeanObservables,
+            ObservationInfo,
+            RawObservables,
+            response_table,
+        )
 
         name = exposure.meta.filename
         if self.input_name in (None, "input"):  # an Exposure has no ``filename`` attribute

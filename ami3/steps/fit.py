@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ami3.datamodels.oifits import read_oifits
 from ami3.stpipe import Param, Step, product_stem, unknown_value
 
 if TYPE_CHECKING:  # the modelling stack (emcee, matplotlib) loads only when a fit runs
@@ -42,7 +41,7 @@ class FitStep(Step):
     class_alias = "fit"
     default_suffix = "fit"
     common_defaults = {"skip": True, "save_results": True}
-    input_loader = staticmethod(read_oifits)
+    input_loader = "ami3.datamodels.oifits:read_oifits"
     spec = (
         Param("observables", str, "cp,v2", "comma-separated subset of cp,v2,ca",
               validator=observables_problem),
