@@ -115,10 +115,12 @@ for path in sys.argv[1:]:
     t0 = time.perf_counter()
     cube = amical.select_clean_data(path, clip=False, isz=69, r1=32, dr=2, apod=True, ihdu=1,
                                     window=32, f_kernel=None, display=False)
+    t1 = time.perf_counter()
     bs = amical.extract_bs(cube, path, targetname="sim", bs_multi_tri=False, maskname="g7",
                            fw_splodge=0.7, display=False, peakmethod="fft")
     dt = time.perf_counter() - t0
-    out["files"].append({"path": path, "seconds": dt, "nints": int(len(cube)),
+    out["files"].append({"path": path, "seconds": dt, "clean_s": t1 - t0,
+                         "extract_s": t0 + dt - t1, "nints": int(len(cube)),
                          "cp": np.asarray(bs.cp).tolist(), "e_cp": np.asarray(bs.e_cp).tolist(),
                          "rss_above_import_mb": rss() - base})
 out["wall_s"] = time.perf_counter() - t_start

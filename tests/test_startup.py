@@ -52,12 +52,23 @@ def test_choice_names_match_the_science():
     assert observables.FRINGE_WEIGHTS is names.FRINGE_WEIGHTS
 
 
-def test_simulate_package_names_resolve_on_use():
-    """ami3.simulate loads its modules on first use and still offers every public name."""
-    import ami3.simulate as sim
+@pytest.mark.parametrize("package", ["ami3.simulate", "ami3.instrument"])
+def test_package_names_resolve_on_use(package):
+    """The packages load their modules on first use and still offer every public name."""
+    pkg = importlib.import_module(package)
+    assert sorted(pkg._HOMES) == sorted(pkg.__all__)
+    for name in pkg.__all__:
+        assert getattr(pkg, name) is getattr(
+            importlib.import_module(f"{package}.{pkg._HOMES[name]}"), name)
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        pkg.nothing  # noqa: B018
 
-    assert sorted(sim._HOMES) == sorted(sim.__all__)
-    for name in sim.__all__:
-        assert getattr(sim, name) is getattr(
-            importlib.import_module(f"ami3.simulate.{sim._HOMES[name]}"), name)
+
+def test_help_without_numpy():
+    """``ami3 --help`` builds every sub-command's parser from plain constants."""
+    code = "import ami3.cli, sys\nami3.cli.build_parser()\n" \
+           "print(sorted(m for m in ('numpy', 'astropy') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
     assert _imported_after("import ami3.simulate.params") == []

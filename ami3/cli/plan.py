@@ -6,7 +6,7 @@ import argparse
 
 from ami3.cli import add_verbose
 from ami3.errors import ConfigError
-from ami3.instrument import TFRAME_SUB80
+from ami3.instrument.detector import TFRAME_SUB80
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

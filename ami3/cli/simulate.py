@@ -7,7 +7,7 @@ import textwrap
 
 from ami3.cli import add_verbose
 from ami3.errors import ConfigError
-from ami3.simulate.params import (
+from ami3.simulate.constants import (
     NIRISS_INTRAPIXEL_EDGE,
     NIRISS_IPC_DIAGONAL,
     NIRISS_IPC_EDGE,

@@ -19,7 +19,7 @@ XPOSURE are written in the SCI header. Pixel positions are 0-based, x = column,
 y = row; the nominal star position is pixel (40, 40).
 """
 
-from importlib import import_module
+from ami3._lazy import lazy_exports
 
 #: Public name -> the module defining it, imported on first use (``ami3 simulate --help``
 #: and the parameter checks need :mod:`ami3.simulate.params` only, not scipy or astropy).
@@ -35,19 +35,7 @@ _HOMES = {
     "SimResult": "result", "SimTruth": "result", "SCENE_KINDS": "scene",
     "SourceTruth": "scene", "extended_visibility": "scene",
 }
-
-
-def __getattr__(name: str):
-    if name not in _HOMES:
-        raise AttributeError(f"module 'ami3.simulate' has no attribute {name!r}")
-    value = getattr(import_module(f"ami3.simulate.{_HOMES[name]}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
-
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _HOMES)
 
 __all__ = [
     "Defects", "ExposureSpec", "PlanResult", "Pupil", "SCENE_KINDS", "SimParams", "SimResult",

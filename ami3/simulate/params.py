@@ -15,17 +15,18 @@ from ami3.instrument import (
     READ_NOISE_E,
     TFRAME_SUB80,
 )
+from ami3.simulate.constants import (
+    NIRISS_INTRAPIXEL_EDGE,
+    NIRISS_IPC_DIAGONAL,
+    NIRISS_IPC_EDGE,
+    NIRISS_MIGRATION_STRENGTH,
+)
 from ami3.simulate.detector import FLAT_MARGIN
 from ami3.simulate.scene import SCENE_KINDS
 
 __all__ = ["SimParams", "NIRISS_IPC_EDGE", "NIRISS_IPC_DIAGONAL", "NIRISS_INTRAPIXEL_EDGE",
            "NIRISS_MIGRATION_STRENGTH"]
 
-#: Detector-physics defaults, near measured NIRISS values (sources in the SimParams docs).
-NIRISS_MIGRATION_STRENGTH = 0.02
-NIRISS_IPC_EDGE = 0.006
-NIRISS_IPC_DIAGONAL = 0.0006
-NIRISS_INTRAPIXEL_EDGE = 0.03
 
 
 @dataclass(frozen=True)

@@ -130,7 +130,10 @@ class Step:
         inherit(getattr(obj, "header", None), getattr(product, "header", None))
         self._stamp(product, "COMPLETE")
         if self.save_results:
+            t0 = time.perf_counter()
             self.save_product(product)
+            self.log.info("%s wrote its product in %.2f s", self.class_alias,
+                          time.perf_counter() - t0)
         return product
 
     def process(self, input: Any) -> Any:  # pragma: no cover - abstract
