@@ -15,17 +15,19 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from astropy.io import fits
-from astropy.table import Table
-from astropy.time import Time
 
 from ami3.datamodels.io import atomic_write_hdulist, atomic_write_stream
 from ami3.datamodels.streaming import IntegrationCube, RawCube, is_lazy
 from ami3.errors import InputDataError
 from ami3.instrument import DQ, NIRISS_V3I_YANG_DEG, NIRISS_VPARITY, PIXEL_SCALE_MAS, aperture_pa
 from ami3.instrument.orientation import pixel_scale_from_cd
+
+if TYPE_CHECKING:  # astropy.table and astropy.time load where a table or a date is read
+    from astropy.table import Table
 
 log = logging.getLogger(__name__)
 
@@ -239,6 +241,8 @@ def _mjd_and_problem(header: fits.Header) -> tuple[float, str | None]:
     if not date:
         return float("nan"), "no observation time (none of EXPMID, EXPSTART, DATE-OBS)"
     text = f"{date}T{time}" if "T" not in str(date) else str(date)
+    from astropy.time import Time
+
     try:
         return float(Time(text, scale="utc").mjd), None
     except ValueError:
@@ -421,6 +425,8 @@ class FileTables(Mapping):
                     warnings.simplefilter("ignore")
                     hdu = hdul[item]
                     hdu.verify("silentfix")
+                from astropy.table import Table
+
                 item = self._items[name] = Table.read(hdu)
         return item
 
@@ -441,6 +447,8 @@ def _tables_and_origin(hdul: fits.HDUList, sci_h: fits.Header, lazy: Path | None
                        ) -> tuple[Mapping[str, Table], tuple[int, int]]:
     """The extra binary tables by EXTNAME (read now, or on first use from the file
     ``lazy``: :class:`FileTables`), and the cube's origin in the SUB80 frame."""
+    from astropy.table import Table
+
     found = {h.name: k for k, h in enumerate(hdul) if k and isinstance(h, fits.BinTableHDU)}
     tables = (FileTables(lazy, found) if lazy is not None
               else {name: Table.read(hdul[k]) for name, k in found.items()})
