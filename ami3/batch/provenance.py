@@ -22,14 +22,12 @@ from typing import Any
 
 from astropy.io import fits
 
-from ami3.stpipe.provenance import file_checksum, param_hash
+from ami3.stpipe.provenance import data_params, file_checksum, param_hash
 
 VERSION_KEY = "AMI3VER"
 CONFIG_KEY = "AMI3CFG"
 DIGEST_KEY = "AMI3INH"
 COUNT_KEY = "AMI3NIN"
-#: Parameters that only say where products go; they do not change any data.
-OUTPUT_PARAMS = frozenset({"save_results", "output_dir", "output_file"})
 
 
 def _name_key(i: int) -> str:
@@ -103,8 +101,7 @@ def config_hash(step_params: dict[str, dict[str, Any]], version: str) -> str:
 
     step_params : {alias: {parameter: value}} of the steps that make the product
     """
-    clean = {alias: {k: v for k, v in params.items() if k not in OUTPUT_PARAMS}
-             for alias, params in step_params.items()}
+    clean = {alias: data_params(params) for alias, params in step_params.items()}
     return param_hash({"steps": clean, "version": version})
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -163,44 +163,61 @@ def atomic_write_stream(
 
 
 def atomic_write_tables(
-    primary: fits.Header, tables: list[tuple[fits.Header, np.ndarray]],
+    primary: fits.Header, tables: Iterable[tuple[fits.Header, np.ndarray]],
     path: str | os.PathLike, *, overwrite: bool = False,
     protect: tuple[str | os.PathLike, ...] = (),
 ) -> Path:
     """As :func:`atomic_write_hdulist` for a data-less primary HDU and binary tables given
     as (complete header, FITS rows: a structured array of big-endian fields), with the
     same bytes: DATE, EXTEND, CHECKSUM and DATASUM as astropy sets them, the rows written
-    as they are, each HDU padded to 2880 bytes.
+    as they are, each HDU padded to 2880 bytes. ``tables`` may be a generator: each table
+    is written as it comes, so only one is held at a time.
     """
     with settled_card_config():
-        return _write_tables(primary, tables, Path(path), overwrite, protect)
+        return _write_tables(primary, iter(tables), Path(path), overwrite, protect)
 
 
-def _write_tables(primary: fits.Header, tables: list[tuple[fits.Header, np.ndarray]],
+def _write_tables(primary: fits.Header, tables: Iterator[tuple[fits.Header, np.ndarray]],
                   path: Path, overwrite: bool, protect: tuple[str | os.PathLike, ...]) -> Path:
-    from ami3.datamodels.streaming import fits_sum
-
     hdul = fits.HDUList([fits.PrimaryHDU(header=primary)])
     when = _stamp(hdul, path, protect)
-    if tables:  # HDUList.update_extend of the whole file (a primary without data)
+    first = next(tables, None)
+    if first is not None:  # HDUList.update_extend of the whole file (a primary without data)
         head = hdul[0].header
         if "EXTEND" not in head:
             head.set("EXTEND", True, after="NAXIS")
         elif not head["EXTEND"]:
             head["EXTEND"] = True
     hdul[0].add_checksum(when=when)
-    parts = [hdul[0].header.tostring().encode("ascii")]
-    for header, rows in tables:
-        data = rows.view(np.uint8).reshape(-1) if rows.size else np.zeros(0, np.uint8)
-        pad = np.zeros(-data.size % 2880, np.uint8)
-        datasum = fits_sum(np.concatenate([data, pad[:-data.size % 4]]))  # whole words
-        header["DATASUM"] = (str(datasum), when)
-        header.set("CHECKSUM", "0" * 16, when, before="DATASUM")
-        header["CHECKSUM"] = _checksum(header, datasum)
-        parts += [header.tostring().encode("ascii"), data.tobytes(), pad.tobytes()]
     with atomic_output(path, overwrite=overwrite) as tmp, open(tmp, "wb") as fh:
-        fh.writelines(parts)
+        fh.write(hdul[0].header.tostring().encode("ascii"))
+        block = first
+        while block is not None:
+            header, rows = block
+            data = rows.view(np.uint8).reshape(-1) if rows.size else np.zeros(0, np.uint8)
+            datasum = _bytes_sum(data)
+            header["DATASUM"] = (str(datasum), when)
+            header.set("CHECKSUM", "0" * 16, when, before="DATASUM")
+            header["CHECKSUM"] = _checksum(header, datasum)
+            fh.write(header.tostring().encode("ascii"))
+            fh.write(memoryview(data))
+            fh.write(b"\0" * (-data.size % 2880))
+            del block, header, rows, data
+            block = next(tables, None)
     return path
+
+
+def _bytes_sum(data: np.ndarray) -> int:
+    """FITS DATASUM of the bytes ``data`` (uint8), zero-padded to whole 32-bit words."""
+    from ami3.datamodels.streaming import fits_sum
+
+    whole = data.size - data.size % 4
+    total = fits_sum(data[:whole])
+    if whole < data.size:
+        tail = np.zeros(4, np.uint8)
+        tail[:data.size - whole] = data[whole:]
+        total = fits_sum(tail, total)
+    return total
 
 
 #: Holds astropy's checksum encoding (``_compute_checksum``, ``_char_encode``).

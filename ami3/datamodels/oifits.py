@@ -391,7 +391,7 @@ def write_oifits(oi: OIFits, path: str | os.PathLike, *, overwrite: bool = False
     tables += [(tab, tab.meta.get("EXTNAME", key.split("#")[0])) for key, tab in oi.extra.items()]
     with settled_card_config():
         return atomic_write_tables(_stamped_primary(oi),
-                                   [_table_block(tab, extname) for tab, extname in tables],
+                                   (_table_block(tab, extname) for tab, extname in tables),
                                    path, overwrite=overwrite)
 
 

@@ -11,6 +11,15 @@ if TYPE_CHECKING:
     from astropy.io import fits
 
 
+#: Parameters that say where (and whether) a product is written, not what it holds.
+OUTPUT_PARAMS = frozenset({"save_results", "output_dir", "output_file"})
+
+
+def data_params(params: dict[str, Any]) -> dict[str, Any]:
+    """``params`` without the :data:`OUTPUT_PARAMS`: what a product's numbers depend on."""
+    return {k: v for k, v in params.items() if k not in OUTPUT_PARAMS}
+
+
 def param_hash(params: dict[str, Any]) -> str:
     """First 16 hex digits of the SHA-256 of the parameters as canonical JSON."""
     text = json.dumps(params, sort_keys=True, default=str, separators=(",", ":"))

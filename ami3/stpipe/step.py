@@ -27,7 +27,7 @@ from ami3.stpipe.config import absolute_paths, load_toml, raise_problems, valida
 from ami3.stpipe.outputs import file_key, output_clashes, refuse_clashes
 from ami3.stpipe.params import COMMON_PARAMS, Param
 from ami3.stpipe.progress import StepProgress, report
-from ami3.stpipe.provenance import inherit, param_hash, stamp
+from ami3.stpipe.provenance import data_params, inherit, param_hash, stamp
 
 _STEM_SUFFIXES = ("calints", "badpix", "crop", "rawoi", "oi", "caloi", "uncaloi", "rateints", "cal")
 
@@ -164,7 +164,8 @@ class Step:
     def _stamp(self, product: Any, status: str) -> None:
         header = getattr(product, "header", None)
         if header is not None:
-            stamp(header, self.class_alias, status, param_hash(self.params))
+            # what is saved where leaves the products alone (intermediates on or off)
+            stamp(header, self.class_alias, status, param_hash(data_params(self.params)))
 
     # -- saving ---------------------------------------------------------------------
     @property
