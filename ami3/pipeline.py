@@ -116,6 +116,8 @@ class Ami3Pipeline(Pipeline):
 
         product: Any = open_calints(path)
         exposures = [product]
+        self.steps["badpix"].keep_err = any(self.steps[a].save_results
+                                            for a in ("badpix", "crop"))
         try:
             for alias in EXPOSURE_STEPS:
                 product = self.steps[alias].run(product)

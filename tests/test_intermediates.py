@@ -41,3 +41,24 @@ def test_products_do_not_depend_on_the_intermediates_saved(tmp_path, monkeypatch
     assert sorted(n for n in default if n.endswith(("_oi.fits", "_caloi.fits"))) == sorted(default)
     for name, data in default.items():
         assert everything[name] == data, f"{name} differs when the intermediates are saved"
+
+
+@pytest.mark.parametrize(("steps", "kept"), [({}, False), ({"crop": {"save_results": True}}, True),
+                                             ({"badpix": {"save_results": True}}, True)])
+def test_corrected_err_kept_only_for_a_saved_image_product(tmp_path, monkeypatch, steps, kept):
+    """ERR after badpix is read by no later step: kept only where a saved product holds it."""
+    from ami3.pipeline import build_pipeline
+    from ami3.steps.crop import CropStep
+
+    seen = []
+    process = CropStep.process
+
+    def spy(self, exposure):
+        seen.append(exposure.err is not None)
+        return process(self, exposure)
+
+    monkeypatch.setattr(CropStep, "process", spy)
+    inputs = simulate_inputs(tmp_path / "inputs")
+    pipe = build_pipeline({"output_dir": str(tmp_path / "out"), "steps": steps})
+    pipe.process_exposure(inputs[1])
+    assert seen == [kept]

@@ -150,13 +150,13 @@ class _Sink:
     """Where the corrected chunks go: arrays for an in-memory exposure, temporary
     files (``SpillCube``) for a file-backed one."""
 
-    def __init__(self, exposure: Exposure, folder) -> None:
+    def __init__(self, exposure: Exposure, folder, keep_err: bool = True) -> None:
         self.lazy = exposure.is_lazy
         shape = exposure.sci.shape
         kinds = {"sci": np.float32, "err": np.float32, "dq": np.uint32}
         self.out = {}
         for name, dtype in kinds.items():
-            if getattr(exposure, name) is None:
+            if getattr(exposure, name) is None or (name == "err" and not keep_err):
                 self.out[name] = None
             elif self.lazy:
                 self.out[name] = SpillCube(shape, dtype, folder, prefix=f".ami3_badpix_{name}_")
@@ -171,7 +171,8 @@ class _Sink:
             return np.asarray(a[sl]) if is_lazy(a) else np.array(a[sl])
         sci = get(exposure.sci)
         dq = exposure.dq.block(sl, sci) if hasattr(exposure.dq, "block") else get(exposure.dq)
-        return {"sci": sci, "err": get(exposure.err), "dq": dq}
+        err = get(exposure.err) if self.out["err"] is not None else None
+        return {"sci": sci, "err": err, "dq": dq}
 
     def write(self, sl: slice, arrays: dict[str, np.ndarray | None]) -> None:
         for name, out in self.out.items():
@@ -205,6 +206,10 @@ class BadPixStep(Step):
     class_alias = "badpix"
     default_suffix = "badpix"
     input_loader = "ami3.datamodels.calints:read_calints"
+    #: Whether the product keeps the corrected ERR. The pipeline drops it when neither
+    #: this product nor the crop's is saved: nothing after them reads ERR, and a streamed
+    #: exposure then writes one temporary cube less.
+    keep_err = True
     spec = (
         Param("dq_bits", list, [m.name for m in DQ if m & AMI_BAD_BITS], "JWST DQ flag "
               "names that mark a pixel bad (NaN pixels are always bad)", item=str,
@@ -251,7 +256,7 @@ class BadPixStep(Step):
         folder = self.resolved_output_dir
         if exposure.is_lazy:
             folder.mkdir(parents=True, exist_ok=True)
-        sink, counts, pick = _Sink(exposure, folder), BadPixCounts(), _PlotPick()
+        sink, counts, pick = _Sink(exposure, folder, self.keep_err), BadPixCounts(), _PlotPick()
         cube = (slice(None),) + win
         for sl in chunks(exposure.nints, self.chunk):
             arrays = sink.read(exposure, sl)
