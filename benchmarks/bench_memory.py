@@ -3,15 +3,16 @@
 Usage: ``PYTHONPATH=. python benchmarks/bench_memory.py [--nints 250 1000 4000]
 [--files 4] [--no-save] [--method dft]``.
 
-For each NINTS a fresh subprocess imports ``ami3.pipeline``, notes its resident size
-(VmRSS; scipy.stats included, which the clip step imports and batch workers preload),
-then runs ``Ami3Pipeline.process_exposure`` (badpix -> crop -> extract -> clip,
-shipped defaults but every one of these steps saving its product: ``*_badpix.fits``,
-``*_crop.fits``, ``*_rawoi.fits`` and ``*_oi.fits`` are written to a temporary folder) on ``--files`` F480M point-source cubes of that many
-integrations (one simulated cube, made in ``benchmarks/_work`` when missing, processed
-``--files`` times). Printed per NINTS: VmRSS after the last file minus VmRSS after the
-imports, the peak (``ru_maxrss``) minus the same, and CPU / wall milliseconds per
-integration (CPU time of the process: the figure to compare on a shared machine).
+For each NINTS a fresh subprocess imports ``ami3.pipeline``, notes its resident size (VmRSS;
+scipy.stats included, which the clip step imports and batch workers preload), then runs
+``Ami3Pipeline.process_exposure`` (badpix -> crop -> extract -> clip, shipped defaults but
+every one of these steps saving its product: ``*_badpix.fits``, ``*_crop.fits``,
+``*_rawoi.fits`` and ``*_oi.fits`` are written to a temporary folder) on ``--files`` F480M
+point-source cubes of that many integrations (one simulated cube, made in
+``benchmarks/_work`` when missing, processed ``--files`` times). Printed per NINTS: VmRSS
+after the last file minus VmRSS after the imports, the peak (``ru_maxrss``) minus the same,
+and CPU / wall milliseconds per integration (CPU time of the process: the figure to compare
+on a shared machine).
 """
 
 from __future__ import annotations
