@@ -19,12 +19,15 @@ _HOMES = {
     "NIRISS_VPARITY": "orientation", "aperture_pa": "orientation", "cd_matrix": "orientation",
     "detector_to_sky": "orientation", "exposure_cd": "orientation",
     "pa_from_cd": "orientation", "sky_to_detector": "orientation",
+    "HOLE_FLAT_TO_FLAT_M": "mask", "MAS_PER_DEG": "units", "RAD_PER_MAS": "units",
+    "wrap_phase": "units",
 }
 __getattr__, __dir__ = lazy_exports(__name__, globals(), _HOMES)
 
 __all__ = [
     "DQ", "GAIN", "PIXEL_SCALE_MAS", "READ_NOISE_E", "SUB80_SHAPE", "SUB80_REFERENCE_ROWS",
-    "TFRAME_SUB80", "FILTERS", "Filter", "get_filter", "HOLE_CENTRES_M", "HOLE_SEGMENTS",
+    "TFRAME_SUB80", "FILTERS", "Filter", "get_filter", "HOLE_CENTRES_M", "HOLE_FLAT_TO_FLAT_M",
+    "HOLE_SEGMENTS", "RAD_PER_MAS", "MAS_PER_DEG", "wrap_phase",
     "JWST_DIAMETER_M", "NRM_CIRCUMSCRIBED_DIAMETER_M", "Mask", "baseline_pairs",
     "closure_quads", "closure_triangles", "detector_hole_centres", "independent_quads",
     "independent_triangles", "NIRISS_V3I_YANG_DEG", "NIRISS_VPARITY", "aperture_pa",
