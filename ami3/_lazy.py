@@ -8,6 +8,21 @@ from importlib import import_module
 from typing import Any
 
 
+def lazy_function(spec: str) -> Callable[..., Any]:
+    """The function ``"module:name"`` names, imported on its first call."""
+    module, name = spec.split(":")
+    found: list[Callable[..., Any]] = []
+
+    def call(*args: Any, **kwargs: Any) -> Any:
+        if not found:
+            found.append(getattr(import_module(module), name))
+        return found[0](*args, **kwargs)
+
+    call.__name__ = call.__qualname__ = name
+    call.__doc__ = f"``{spec}``, imported on first use."
+    return call
+
+
 def lazy_exports(package: str, namespace: dict[str, Any], homes: Mapping[str, str],
                  ) -> tuple[Callable[[str], Any], Callable[[], list[str]]]:
     """``__getattr__`` and ``__dir__`` for ``package`` whose public names live in the

@@ -82,15 +82,16 @@ def test_output_folder_on_the_inputs_with_their_suffix_is_refused(fakes, tmp_pat
 
 
 def test_the_shipped_pipeline_refuses_too(tmp_path, capsys):
-    """The case as a user meets it: ``ami3 run`` with the default steps (all saved)."""
+    """The case as a user meets it: ``ami3 run`` with the default steps (the clip step
+    saves the per-exposure ``_oi``), refused before badpix reads anything."""
     inp = tmp_path / "in"
     inp.mkdir()
     fake_inputs(inp)
     before = digest(inp)
     cfg = write_cfg(tmp_path / "run.toml", "in/*_calints.fits")
-    rc = main(["run", str(cfg), "--output-dir", str(inp), "--set", "steps.badpix.suffix=calints"])
+    rc = main(["run", str(cfg), "--output-dir", str(inp), "--set", "steps.clip.suffix=calints"])
     line = one_error_line(capsys.readouterr().err)
-    assert rc == 2 and "steps.badpix" in line and "would write over the input" in line
+    assert rc == 2 and "steps.clip" in line and "would write over the input" in line
     assert digest(inp) == before
 
 
@@ -136,7 +137,8 @@ def test_the_real_pipeline_refuses_before_reading(tmp_path):
 
     path = fake_inputs(tmp_path)[0]
     before = digest(tmp_path)
-    pipe = build_pipeline({"output_dir": str(tmp_path), "steps": {"crop": {"suffix": "calints"}}})
+    pipe = build_pipeline({"output_dir": str(tmp_path),
+                           "steps": {"crop": {"suffix": "calints", "save_results": True}}})
     with pytest.raises(ConfigError, match="steps.crop would write over the input"):
         pipe.process_exposure(path)
     assert digest(tmp_path) == before

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ami3._lazy import lazy_function
 from ami3.core.cubes import chunks, nanmedian_frame
 from ami3.core.robust import nanmedian0
 from ami3.datamodels.streaming import SpillCube, is_lazy
@@ -205,7 +206,7 @@ class BadPixStep(Step):
 
     class_alias = "badpix"
     default_suffix = "badpix"
-    input_loader = "ami3.datamodels.calints:read_calints"
+    input_loader = staticmethod(lazy_function("ami3.datamodels.calints:read_calints"))
     #: Whether the product keeps the corrected ERR. The pipeline drops it when neither
     #: this product nor the crop's is saved: nothing after them reads ERR, and a streamed
     #: exposure then writes one temporary cube less.

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ami3._lazy import lazy_function
 from ami3.core.cubes import chunks
 from ami3.core.names import CENTRING_METHODS
 from ami3.datamodels.streaming import IntegrationCube, is_lazy
@@ -106,7 +107,7 @@ class CropStep(Step):
 
     class_alias = "crop"
     default_suffix = "crop"
-    input_loader = "ami3.datamodels.calints:read_calints"
+    input_loader = staticmethod(lazy_function("ami3.datamodels.calints:read_calints"))
     spec = (
         Param("size", int, 69, "side of the cut-out square, pixels (the PSF centre pixel "
               "lands on index size // 2)", bounds=(8, 80)),

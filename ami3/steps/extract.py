@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ami3._lazy import lazy_function
 from ami3.core.averaging import mean_observables, too_few_integrations
 from ami3.core.names import FRINGE_MAX_REACH, FRINGE_WEIGHTS, SPLODGE_METHODS, WINDOW_KINDS
 from ami3.errors import InputDataError
@@ -107,7 +108,7 @@ class ExtractStep(Step):
 
     class_alias = "extract"
     default_suffix = "rawoi"
-    input_loader = "ami3.datamodels.calints:read_calints"
+    input_loader = staticmethod(lazy_function("ami3.datamodels.calints:read_calints"))
     spec = (
         Param("method", str, "dft", "splodge sampling: exact-frequency matrix DFT, matched "
               "filters on the FFT grid, or an image-plane fit of the fringes (fringe: "

@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ami3._lazy import lazy_function
 from ami3.stpipe import Param, Step, product_stem, unknown_value
 
 if TYPE_CHECKING:  # the modelling stack (emcee, matplotlib) loads only when a fit runs
@@ -41,7 +42,7 @@ class FitStep(Step):
     class_alias = "fit"
     default_suffix = "fit"
     common_defaults = {"skip": True, "save_results": True}
-    input_loader = "ami3.datamodels.oifits:read_oifits"
+    input_loader = staticmethod(lazy_function("ami3.datamodels.oifits:read_oifits"))
     spec = (
         Param("observables", str, "cp,v2", "comma-separated subset of cp,v2,ca",
               validator=observables_problem),

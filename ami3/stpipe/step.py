@@ -67,9 +67,9 @@ class Step:
     common_defaults: ClassVar[dict[str, Any]] = {}
     #: Parameters holding paths: relative ones in a TOML file resolve against its folder.
     path_params: ClassVar[tuple[str, ...]] = ("output_dir",)
-    #: Reads a path given as input into the object ``process`` expects: a function, or
-    #: ``"module:function"`` imported on first use (astropy stays off the start-up path).
-    input_loader: ClassVar[Callable[[str | os.PathLike], Any] | str | None] = None
+    #: Reads a path given as input into the object ``process`` expects (steps name theirs
+    #: with ``ami3._lazy.lazy_function`` so that astropy stays off the start-up path).
+    input_loader: ClassVar[Callable[[str | os.PathLike], Any] | None] = None
 
     def __init__(self, config: Mapping[str, Any] | None = None, *,
                  parent: "Step | None" = None, **overrides: Any) -> None:
@@ -171,7 +171,7 @@ class Step:
             self.input_paths += (Path(input),)
             if self.input_loader is None:
                 raise ConfigError(f"step {self.class_alias} cannot read files; pass an object")
-            return _loader(type(self).input_loader)(input)
+            return type(self).input_loader(input)
         self.input_name = getattr(input, "filename", None) or self.input_name or "input"
         return input
 
@@ -290,13 +290,3 @@ class NamedInput:
     def __init__(self, filename: str, header: Any = None) -> None:
         self.filename = filename
         self.header = header
-
-
-def _loader(spec: Callable[[str | os.PathLike], Any] | str) -> Callable[[str | os.PathLike], Any]:
-    """An ``input_loader``: itself, or the function a ``"module:function"`` string names."""
-    if not isinstance(spec, str):
-        return spec
-    from importlib import import_module
-
-    module, name = spec.split(":")
-    return getattr(import_module(module), name)
