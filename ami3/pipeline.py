@@ -14,12 +14,10 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ami3.datamodels.calints import Exposure, open_calints
-from ami3.datamodels.kpfits import KernelPhaseProduct
 from ami3.errors import Ami3Error, ConfigError, InputDataError
 from ami3.runconfig import (
     EXECUTION_SPEC,
@@ -41,6 +39,9 @@ from ami3.steps.kpextract import KernelPhaseStep
 from ami3.stpipe import Pipeline, merge
 from ami3.stpipe.config import problems_of, raise_problems, render_section, validate_params
 
+if TYPE_CHECKING:
+    from ami3.datamodels.calints import Exposure
+
 log = logging.getLogger(__name__)
 
 EXPOSURE_STEPS = ("badpix", "crop", "extract", "clip")
@@ -56,6 +57,13 @@ def exposure_steps_for(pupil: str) -> tuple[str, ...]:
 def calibrate_step_for(pupil: str) -> str:
     """The calibration step of a science exposure whose PUPIL is ``pupil``."""
     return "kpcalibrate" if str(pupil).strip().upper() == "CLEARP" else "calibrate"
+
+
+#: The steps whose products the shipped configuration saves: the per-exposure ``_oi``
+#: (what calibration and a rerun's up-to-date check read), ``_caloi`` and the fit. The
+#: intermediates (``_badpix``, ``_crop``, ``_rawoi``) are one ``save_results = true`` away.
+#: Kernel phase likewise saves ``_kp`` and ``_calkp``.
+SAVED_BY_DEFAULT = ("clip", "calibrate", "fit", "kpextract", "kpcalibrate")
 
 
 @dataclass
@@ -129,8 +137,12 @@ class Ami3Pipeline(Pipeline):
             self.input_paths = ()
 
     def _exposure_steps(self, path: Path) -> Any:
+        from ami3.datamodels.calints import Exposure, open_calints
+
         product: Any = open_calints(path)
         exposures = [product]
+        self.steps["badpix"].keep_err = any(self.steps[a].save_results
+                                            for a in ("badpix", "crop"))
         try:
             steps = exposure_steps_for(product.meta.pupil)
             if steps is KP_EXPOSURE_STEPS:
@@ -168,6 +180,8 @@ class Ami3Pipeline(Pipeline):
 
     def calibrate_all(self, outcomes: list[ExposureOutcome]) -> list[ScienceOutcome]:
         """Calibrate each science exposure by the calibrators of its filter and pupil."""
+        from ami3.datamodels.kpfits import KernelPhaseProduct
+
         cals = [o for o in outcomes if o.role == "calibrator" and o.product is not None]
         results = []
         for sci in (o for o in outcomes if o.role == "science"):
@@ -199,6 +213,8 @@ class Ami3Pipeline(Pipeline):
     def _calibrate_kernel(self, sci: ExposureOutcome,
                           cals: list[ExposureOutcome]) -> ScienceOutcome:
         """Calibrate one kernel-phase product by the kernel-phase calibrators of its filter."""
+        from ami3.datamodels.kpfits import KernelPhaseProduct
+
         f = sci.product.filter
         matching = [c for c in cals if isinstance(c.product, KernelPhaseProduct)
                     and c.product.filter == f]
@@ -225,7 +241,7 @@ class Ami3Pipeline(Pipeline):
         return RunResult(exposures=outcomes, science=self.calibrate_all(outcomes))
 
 
-def check_kernel_input(path: Path, exposure: Exposure) -> None:
+def check_kernel_input(path: Path, exposure: "Exposure") -> None:
     """InputDataError naming ``path`` when the PSF core is saturated (DQ SATURATED within
     2 pixels of the brightest pixel of the first integration), before anything is written:
     the kernel phases of a clipped core are meaningless."""
@@ -316,7 +332,8 @@ def render_default_config() -> str:
     """The default configuration generated from the specs (what configs/ami3.toml holds)."""
     header = ("# ami3 default configuration: badpix -> crop -> extract -> clip -> calibrate "
               "(-> fit)\n" + _HEADER + _render_inputs({}, [], {}))
-    saved = {alias: {"save_results": True} for alias in Ami3Pipeline.step_defs}
+    saved = {alias: {"save_results": alias in SAVED_BY_DEFAULT}
+             for alias in Ami3Pipeline.step_defs}
     saved["extract"]["save_oi"] = False  # the clip step writes the final _oi.fits
     return Ami3Pipeline.render_defaults(header, saved)
 

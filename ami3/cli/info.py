@@ -9,8 +9,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from ami3.errors import InputDataError
 
 
@@ -97,6 +95,8 @@ def provenance_lines(header) -> list[str]:
 
 def _kpfits_lines(path: Path) -> list[str]:
     """Summary of a KPFITS kernel-phase product, or [] when ``path`` is none."""
+    import numpy as np
+
     from ami3.datamodels.kpfits import is_kpfits, read_kpfits
 
     if not is_kpfits(path):

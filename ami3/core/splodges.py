@@ -37,6 +37,7 @@ from ami3.core.mtf import (
     nrm_mtf,
     splodge_mtf,
 )
+from ami3.core.names import SPLODGE_METHODS
 from ami3.instrument import (
     HOLE_FLAT_TO_FLAT_M,
     Mask,
@@ -48,7 +49,7 @@ from ami3.instrument.orientation import exposure_cd
 
 log = logging.getLogger(__name__)
 
-METHODS = ("dft", "fft", "gauss", "square", "fringe")
+METHODS = SPLODGE_METHODS
 GRID_METHODS = ("fft", "gauss", "square")
 
 

@@ -3,16 +3,22 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-from astropy.table import Table
 
-from ami3.core.centring import METHODS, CutPlan, cut, find_centres, plan_cuts
+from ami3._lazy import lazy_function
 from ami3.core.cubes import chunks
-from ami3.datamodels.calints import Exposure, read_calints
+from ami3.core.names import CENTRING_METHODS
 from ami3.datamodels.streaming import IntegrationCube, is_lazy
 from ami3.errors import InputDataError, ProcessingError
 from ami3.stpipe import Param, Step
+
+if TYPE_CHECKING:  # the science (torch) is imported when a step runs
+    from astropy.table import Table
+
+    from ami3.core.centring import CutPlan
+    from ami3.datamodels.calints import Exposure
 
 #: How far (pixels) the centres may wander before a single cut is worth a warning.
 DRIFT_WARN_PX = 0.5
@@ -26,6 +32,8 @@ def centres_table(plan: CutPlan, x: np.ndarray, y: np.ndarray, origin: tuple[int
     (= the product's origin); DX, DY the PSF centre minus the cut's centre pixel, which is
     index ``size // 2`` on each axis; XCEN, YCEN the measured centre in SUB80 pixels.
     """
+    from astropy.table import Table
+
     table = Table()
     table["INT"] = np.arange(len(x), dtype=np.int32)
     table["X0"] = (plan.x0 + origin[0]).astype(np.int32)
@@ -46,6 +54,8 @@ class CutCube(IntegrationCube):
         self.shape = (cube.shape[0], plan.size, plan.size)
 
     def _read(self, i0: int, i1: int) -> np.ndarray:
+        from ami3.core.centring import CutPlan, cut
+
         if i1 <= i0:
             return np.empty((0, self.plan.size, self.plan.size), self.dtype)
         p, sl = self.plan, slice(i0, i1)
@@ -65,6 +75,8 @@ class CutCube(IntegrationCube):
 
 
 def _cut(cube, plan: CutPlan):
+    from ami3.core.centring import cut
+
     return CutCube(cube, plan) if is_lazy(cube) else cut(cube, plan)
 
 
@@ -97,12 +109,12 @@ class CropStep(Step):
 
     class_alias = "crop"
     default_suffix = "crop"
-    input_loader = staticmethod(read_calints)
+    input_loader = staticmethod(lazy_function("ami3.datamodels.calints:read_calints"))
     spec = (
         Param("size", int, 69, "side of the cut-out square, pixels (the PSF centre pixel "
               "lands on index size // 2)", bounds=(8, 80)),
         Param("method", str, "fourier", "centring method: windowed Fourier phase slope or "
-              "windowed centroid", choices=METHODS),
+              "windowed centroid", choices=CENTRING_METHODS),
         Param("per_integration", bool, False, "cut each integration around its own centre "
               "instead of one cut around the median centre"),
         Param("n_iter", int, 4, "Newton iterations of the centring window on the mean frame",
@@ -117,6 +129,8 @@ class CropStep(Step):
         """Find the PSF centre of each integration and cut ``size`` x ``size`` pixels around
         the median centre (each its own with ``per_integration``); returns the cropped
         exposure with its CENTRES table."""
+        from ami3.core.centring import find_centres, plan_cuts
+
         name = exposure.meta.filename
         try:
             centres = find_centres(exposure.sci, filter_name=exposure.meta.filter,

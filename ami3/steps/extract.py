@@ -3,34 +3,25 @@
 from __future__ import annotations
 
 import re
+from typing import TYPE_CHECKING
 
 import numpy as np
-from astropy.io import fits
-from astropy.table import Table
 
+from ami3._lazy import lazy_function
 from ami3.core.averaging import mean_observables, too_few_integrations
-from ami3.core.observables import (
-    FRINGE_MAX_REACH,
-    FRINGE_WEIGHTS,
-    ExtractOptions,
-    RawMeasurement,
-    extract_raw,
-    mean_power_spectrum,
-    search_mask,
-)
-from ami3.core.splodges import METHODS, sky_uv
-from ami3.core.windows import WINDOW_KINDS
-from ami3.datamodels.calints import Exposure, read_calints
-from ami3.datamodels.observables import (
-    MeanObservables,
-    ObservationInfo,
-    RawObservables,
-    response_table,
-)
+from ami3.core.names import FRINGE_MAX_REACH, FRINGE_WEIGHTS, SPLODGE_METHODS, WINDOW_KINDS
 from ami3.errors import InputDataError
 from ami3.instrument import HOLE_FLAT_TO_FLAT_M, MAS_PER_DEG, get_filter
 from ami3.instrument.orientation import exposure_cd
 from ami3.stpipe import Param, Step, torch_device
+
+if TYPE_CHECKING:  # the science (torch, scipy) is imported when a step runs
+    from astropy.io import fits
+    from astropy.table import Table
+
+    from ami3.core.observables import ExtractOptions, RawMeasurement
+    from ami3.datamodels.calints import Exposure
+    from ami3.datamodels.observables import MeanObservables, RawObservables
 
 _STRUCTURAL = re.compile(r"^(SIMPLE|BITPIX|NAXIS\d*|EXTEND|PCOUNT|GCOUNT|XTENSION|CHECKSUM"
                          r"|DATASUM|EXTNAME|BSCALE|BZERO|BUNIT|COMMENT|HISTORY|)$")
@@ -56,6 +47,8 @@ def _mjd(exposure: Exposure, int_time: float) -> np.ndarray:
 
 def frames_table(m: RawMeasurement, mjd: np.ndarray) -> Table:
     """Per-integration metrics (RawObservables.frames)."""
+    from astropy.table import Table
+
     t = Table()
     t["INT"] = np.arange(len(m.flux), dtype=np.int32)
     t["MJD"] = mjd
@@ -71,6 +64,8 @@ def product_header(exposure: Exposure, opts: ExtractOptions,
                    read_ratio: float | None = None) -> fits.Header:
     """Input's primary cards plus the AMI3* cards describing the extraction (for the
     fringe fit also its weights' ``read_ratio``, ``ami3.core.fringes.FringeOperator``)."""
+    from astropy.io import fits
+
     h = fits.Header()
     for card in exposure.meta.header.cards:
         if not _STRUCTURAL.match(card.keyword):
@@ -113,12 +108,12 @@ class ExtractStep(Step):
 
     class_alias = "extract"
     default_suffix = "rawoi"
-    input_loader = staticmethod(read_calints)
+    input_loader = staticmethod(lazy_function("ami3.datamodels.calints:read_calints"))
     spec = (
         Param("method", str, "dft", "splodge sampling: exact-frequency matrix DFT, matched "
               "filters on the FFT grid, or an image-plane fit of the fringes (fringe: "
               "lowest noise, companions attenuated by the hole envelope unless fringe_reach "
-              "> 0)", choices=METHODS),
+              "> 0)", choices=SPLODGE_METHODS),
         Param("fringe_weights", str, "noise", "fringe method's pixel weights: photon + read "
               "noise fitted to the data, or uniform", choices=FRINGE_WEIGHTS),
         Param("fringe_reach", float, 0.0, "fringe method: flux and visibilities exact (an "
@@ -158,6 +153,8 @@ class ExtractStep(Step):
         return tuple(f"extract_{tag}" for tag in PLOT_TAGS) if self.save_plots else ()
 
     def _options(self, exposure: Exposure) -> ExtractOptions:
+        from ami3.core.observables import ExtractOptions, search_mask
+
         opts = ExtractOptions(method=self.method, window=self.window,
                               window_radius=self.window_radius, window_order=self.window_order,
                               rotation_deg=self.rotation, scale=self.scale,
@@ -178,6 +175,15 @@ class ExtractStep(Step):
         """Measure the per-integration observables (visibilities, V2, bispectrum, closure phases
         and amplitudes) of ``exposure``; returns them as RawObservables with the sky (u, v)
         and the response table."""
+        from ami3.core.observables import extract_raw
+        from ami3.core.splodges import sky_uv
+        from ami3.datamodels.observables import (
+            MeanObservables,
+            ObservationInfo,
+            RawObservables,
+            response_table,
+        )
+
         name = exposure.meta.filename
         if self.input_name in (None, "input"):  # an Exposure has no ``filename`` attribute
             self.input_name = name
@@ -230,6 +236,7 @@ class ExtractStep(Step):
         return raw
 
     def _plots(self, exposure: Exposure, m: RawMeasurement, mean: MeanObservables) -> None:
+        from ami3.core.observables import mean_power_spectrum
         from ami3.plotting.extract import plot_closure_phases, plot_power_spectrum, plot_v2
 
         power = mean_power_spectrum(exposure.sci, m.centres, m.plan)

@@ -11,8 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ami3.datamodels.kpfits import KernelPhaseProduct, is_kpfits, read_kpfits
-from ami3.datamodels.oifits import read_oifits
 from ami3.stpipe import Param, Step, product_stem, unknown_value
 
 if TYPE_CHECKING:  # the modelling stack (emcee, matplotlib) loads only when a fit runs
@@ -39,6 +37,9 @@ def observables_problem(text: str) -> str | None:
 
 def read_calibrated(path) -> Any:
     """A calibrated product from disk: KPFITS (kernel phases) or OIFITS."""
+    from ami3.datamodels.kpfits import is_kpfits, read_kpfits
+    from ami3.datamodels.oifits import read_oifits
+
     return read_kpfits(path) if is_kpfits(path) else read_oifits(path)
 
 
@@ -79,6 +80,7 @@ class FitStep(Step):
     def process(self, product: Any) -> FitResult:
         """Fit a companion to the calibrated observables ``product`` (an OIFITS product or
         object); returns the FitResult."""
+        from ami3.datamodels.kpfits import KernelPhaseProduct
         from ami3.modelling import fit_companion, fitdata_from_oifits
         from ami3.modelling.data import fitdata_from_kpfits
 

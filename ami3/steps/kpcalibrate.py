@@ -9,16 +9,19 @@ product is the target's, CALSTAT = 'UNCALIBRATED' (saved as ``_uncalkp``).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from ami3.datamodels.kpfits import KernelPhaseProduct, read_kpfits
+from ami3._lazy import lazy_function
 from ami3.errors import InputDataError
 from ami3.steps.calibrate import REASON_KEY, CalibrateStep, CalibrationInput
 
+if TYPE_CHECKING:
+    from ami3.datamodels.kpfits import KernelPhaseProduct
+
 
 def _load(obj: Any) -> KernelPhaseProduct:
+    from ami3.datamodels.kpfits import KernelPhaseProduct, read_kpfits
+
     if isinstance(obj, KernelPhaseProduct):
         return obj
     return read_kpfits(Path(obj))
@@ -42,11 +45,13 @@ class KernelCalibrateStep(CalibrateStep):
 
     class_alias = "kpcalibrate"
     default_suffix = "calkp"
-    input_loader = staticmethod(read_kpfits)
+    input_loader = staticmethod(lazy_function("ami3.datamodels.kpfits:read_kpfits"))
     spec = tuple(p for p in CalibrateStep.spec if p.name == "calibrators")
 
     def process(self, bundle: CalibrationInput) -> KernelPhaseProduct:
         """The target's kernel phases less the plain mean of its calibrators', covariances added."""
+        import numpy as np
+
         from ami3.core.kpextract import calibrate_kernel_phases
 
         target = _load(bundle.target)

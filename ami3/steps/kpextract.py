@@ -7,15 +7,18 @@ The science is in :mod:`ami3.core.kernel` (model, cached) and :mod:`ami3.core.kp
 
 from __future__ import annotations
 
-import numpy as np
-from astropy.io import fits
+from typing import TYPE_CHECKING
 
-from ami3.core.clipping import clip_columns, clip_offsets
-from ami3.datamodels.calints import Exposure, read_calints
-from ami3.datamodels.kpfits import KernelPhaseProduct
+from ami3._lazy import lazy_function
 from ami3.errors import InputDataError
-from ami3.instrument import get_filter
 from ami3.stpipe import Param, Step
+
+if TYPE_CHECKING:
+    import numpy as np
+    from astropy.io import fits
+
+    from ami3.datamodels.calints import Exposure
+    from ami3.datamodels.kpfits import KernelPhaseProduct
 
 #: Integrations below which the frame selection has nothing to compare against.
 MIN_KP_INTEGRATIONS = 2
@@ -35,6 +38,7 @@ def select_kp_frames(kp: np.ndarray, cov: np.ndarray, shifts: np.ndarray, usable
     its high side only (``clip_columns`` of -chi2, low side); the re-centring shifts by
     ``clip_offsets``. ``n_sigma`` <= 0 keeps every usable frame.
     """
+    from ami3.core.clipping import clip_columns, clip_offsets
     from ami3.core.kpextract import frame_chi2
 
     keep = usable.copy()
@@ -52,7 +56,7 @@ class KernelPhaseStep(Step):
 
     class_alias = "kpextract"
     default_suffix = "kp"
-    input_loader = staticmethod(read_calints)
+    input_loader = staticmethod(lazy_function("ami3.datamodels.calints:read_calints"))
     spec = (
         Param("pitch", float, 0.3, "grid spacing of the discrete pupil model, m",
               bounds=(0.1, 1.0)),
@@ -76,9 +80,13 @@ class KernelPhaseStep(Step):
 
     def process(self, exposure: Exposure) -> KernelPhaseProduct:
         """Kernel phases of every integration, their exposure mean and covariance."""
+        import numpy as np
+
         from ami3.core.kernel import load_or_build_kernel
         from ami3.core.kpextract import exposure_kernel_phases, kp_covariance, kp_plan
-        from ami3.core.observables import cpu_threads
+        from ami3.datamodels.kpfits import KernelPhaseProduct
+        from ami3.instrument import get_filter
+        from ami3.threads import cpu_threads
 
         name = exposure.meta.filename
         if self.input_name in (None, "input"):
@@ -129,6 +137,8 @@ class KernelPhaseStep(Step):
 
 def _mean_variance(exposure: Exposure, m, name: str) -> np.ndarray:
     """Mean per-pixel variance of the usable frames: ERR squared, else the counts."""
+    import numpy as np
+
     n = int(m.usable.sum())
     if exposure.err is not None and np.any(m.variance_sum > 0):
         return m.variance_sum / n
@@ -137,6 +147,10 @@ def _mean_variance(exposure: Exposure, m, name: str) -> np.ndarray:
 
 def _header(exposure: Exposure, model, n_frames: int, radius_px: float,
             order: float) -> fits.Header:
+    """The kernel-phase product's header: the exposure's cards, the model's and the window's."""
+    import numpy as np
+    from astropy.io import fits
+
     from ami3.steps.extract import _STRUCTURAL
 
     h = fits.Header()

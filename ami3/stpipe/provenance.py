@@ -5,9 +5,19 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from astropy.io import fits
+if TYPE_CHECKING:
+    from astropy.io import fits
+
+
+#: Parameters that say where (and whether) a product is written, not what it holds.
+OUTPUT_PARAMS = frozenset({"save_results", "output_dir", "output_file"})
+
+
+def data_params(params: dict[str, Any]) -> dict[str, Any]:
+    """``params`` without the :data:`OUTPUT_PARAMS`: what a product's numbers depend on."""
+    return {k: v for k, v in params.items() if k not in OUTPUT_PARAMS}
 
 
 def param_hash(params: dict[str, Any]) -> str:

@@ -27,7 +27,7 @@ from ami3.stpipe.config import absolute_paths, load_toml, raise_problems, valida
 from ami3.stpipe.outputs import file_key, output_clashes, refuse_clashes
 from ami3.stpipe.params import COMMON_PARAMS, Param
 from ami3.stpipe.progress import StepProgress, report
-from ami3.stpipe.provenance import inherit, param_hash, stamp
+from ami3.stpipe.provenance import data_params, inherit, param_hash, stamp
 
 _STEM_SUFFIXES = ("calints", "badpix", "crop", "rawoi", "oi", "caloi", "uncaloi", "kp", "calkp",
                   "uncalkp", "rateints", "cal")
@@ -70,7 +70,8 @@ class Step:
     common_defaults: ClassVar[dict[str, Any]] = {}
     #: Parameters holding paths: relative ones in a TOML file resolve against its folder.
     path_params: ClassVar[tuple[str, ...]] = ("output_dir",)
-    #: Reads a path given as input into the object ``process`` expects.
+    #: Reads a path given as input into the object ``process`` expects (steps name theirs
+    #: with ``ami3._lazy.lazy_function`` so that astropy stays off the start-up path).
     input_loader: ClassVar[Callable[[str | os.PathLike], Any] | None] = None
 
     def __init__(self, config: Mapping[str, Any] | None = None, *,
@@ -147,7 +148,10 @@ class Step:
         inherit(getattr(obj, "header", None), getattr(product, "header", None))
         self._stamp(product, "COMPLETE")
         if self.save_results:
+            t0 = time.perf_counter()
             self.save_product(product)
+            self.log.info("%s wrote its product in %.2f s", self.class_alias,
+                          time.perf_counter() - t0)
         return product
 
     def process(self, input: Any) -> Any:  # pragma: no cover - abstract
@@ -180,7 +184,8 @@ class Step:
     def _stamp(self, product: Any, status: str) -> None:
         header = getattr(product, "header", None)
         if header is not None:
-            stamp(header, self.class_alias, status, param_hash(self.params))
+            # what is saved where leaves the products alone (intermediates on or off)
+            stamp(header, self.class_alias, status, param_hash(data_params(self.params)))
 
     # -- saving ---------------------------------------------------------------------
     @property
