@@ -229,7 +229,7 @@ def check_sections(data: dict[str, Any]) -> list[str]:
 #: step.
 PATH_KEYS = (("inputs", "science"), ("inputs", "calibrators"), ("inputs", "association"),
              ("pipeline", "output_dir"), ("steps.*", "output_dir"),
-             ("steps.calibrate", "calibrators"))
+             ("steps.calibrate", "calibrators"), ("steps.extract", "instrument_model"))
 
 
 def resolve_paths(data: dict[str, Any], base: Path) -> dict[str, Any]:

@@ -377,15 +377,22 @@ def faithful_projection(basis: np.ndarray, moved: np.ndarray, offsets: np.ndarra
 
 def fringe_operator(geom: SplodgeGeometry, centre: tuple[float, float],
                     sample: np.ndarray, *, weighted: bool = True,
-                    reach: float = 0.0) -> FringeOperator:
+                    reach: float = 0.0, basis: np.ndarray | None = None,
+                    gradient: np.ndarray | None = None) -> FringeOperator:
     """The exposure's fit operator, noise-weighted from a ``sample`` (n, ny, nx) of its
     (NaN-free) integrations, or unweighted (its noise model still gives ``cov``): always
     for a single image, whose residuals cannot tell noise from a scene's departure from a
     point source. With ``reach`` > 0 (pixels) the flux and visibility rows are also exact
     for point sources up to ``reach`` from the centre (:func:`faithful_projection`); the
-    tilt rows stay the fit's."""
-    basis = shifted_basis(geom, centre)
-    move = psf_gradient(geom, centre).reshape(2, -1).T  # (npix, 2)
+    tilt rows stay the fit's. ``basis`` (45, ny, nx) and ``gradient`` (2, ny, nx), both or
+    neither: another basis at ``centre`` (an instrument model's, ``ami3.forward.basis``)
+    in place of :func:`shifted_basis` and :func:`psf_gradient` (only with ``reach`` 0)."""
+    if (basis is None) != (gradient is None):
+        raise ValueError("give both basis and gradient, or neither")
+    if basis is not None and reach > 0:
+        raise ValueError("reach > 0 needs the built-in basis")
+    basis = shifted_basis(geom, centre) if basis is None else basis
+    move = (psf_gradient(geom, centre) if gradient is None else gradient).reshape(2, -1).T
     uniform = projection(basis)
     noise, model = fit_noise(sample, basis, uniform)
     peak = float(np.max(model))

@@ -481,24 +481,36 @@ def _collect(rows) -> dict[str, np.ndarray]:
 
 
 def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, reach,
-                tick=None):
+                tick=None, basis_builder=None):
     """As :func:`_run_chunks` for the ``fringe`` method: one fit operator for the exposure,
     noise-weighted from its first NOISE_SAMPLE integrations, those without missing pixels
     where any are complete (whatever ``chunk``; ``ami3.core.fringes``); also the weights'
-    read-noise term and the fit's response maps."""
+    read-noise term and the fit's response maps. ``basis_builder``: see
+    :func:`extract_raw`."""
     sample, bad = _clean(images[:NOISE_SAMPLE], "cpu", torch.float64)
     sample = sample.numpy()
-    op = fringe_operator(plan.geom, window_centre, sample[bad == 0] if np.any(bad == 0)
-                         else sample, weighted=weighted, reach=reach)
+    clean = sample[bad == 0] if np.any(bad == 0) else sample
+    custom = None if basis_builder is None else basis_builder(window_centre,
+                                                              _mean_image(images))
+    offset = None if custom is None else custom.offset
+    if offset is not None:
+        clean = clean - offset[None]
+    op = fringe_operator(plan.geom, window_centre, clean, weighted=weighted, reach=reach,
+                         basis=None if custom is None else custom.basis,
+                         gradient=None if custom is None else custom.gradient)
     if op.noise is not None:
         log.debug("fringe fit noise: var = %.4g model + %.4g", op.noise.a, op.noise.b)
     proj = torch.as_tensor(op.operator.T, dtype=dtype, device=device)
+    theta0 = None if offset is None else torch.as_tensor(
+        op.operator @ offset.ravel(), dtype=dtype, device=device)
 
     def rows():
         for sl in chunks(np.shape(images)[0], chunk):
             img, bad = _clean(images[sl], device, dtype)
-            vis, v2, bias, bis, dc, c = fringe_observables(
-                img.reshape(img.shape[0], -1) @ proj, op, plan)
+            theta = img.reshape(img.shape[0], -1) @ proj
+            if theta0 is not None:
+                theta = theta - theta0[None]
+            vis, v2, bias, bis, dc, c = fringe_observables(theta, op, plan)
             yield vis, v2, bias, bis, dc, c, bad
             if tick:
                 tick(sl.stop)
@@ -506,15 +518,19 @@ def _run_fringe(images, plan, *, device, dtype, chunk, window_centre, weighted, 
     cat = _collect(rows())
     cat["read_ratio"] = op.read_ratio
     cat["operator"] = op
+    cat["point_source"] = None if custom is None else custom.point_source
     return cat
 
 
-def fringe_response(plan: ExtractionPlan, op: FringeOperator) -> ResponseMaps:
+def fringe_response(plan: ExtractionPlan, op: FringeOperator,
+                    point_source: np.ndarray | None = None) -> ResponseMaps:
     """Response maps of the fringe fit ``op``: its projection rows (E, C, S) on the
-    basis's own point source, the window placed at the basis centre; with a reach, where
-    they stay smooth (``ami3.core.fringes.smooth_reach``)."""
+    basis's own point source (``point_source`` (Ny, Nx) on the padded grid when the basis
+    came from an instrument model), the window placed at the basis centre; with a reach,
+    where they stay smooth (``ami3.core.fringes.smooth_reach``)."""
     kernels = op.operator[:1 + 2 * N_BASELINES].reshape(-1, *plan.geom.shape)
-    maps = response_maps(centred_point_source(plan.geom), kernels,
+    psf = centred_point_source(plan.geom) if point_source is None else point_source
+    maps = response_maps(psf, kernels,
                          _placed_window(plan, op.centre), op.centre, plan.geom.freq)
     return replace(maps, smooth_px=smooth_reach(plan.options.fringe_reach))
 
@@ -606,7 +622,7 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
                 device: str = "cpu", chunk: int = 256,
                 dtype: torch.dtype = torch.float32,
                 fixed_window: bool | None = None, threads: int | None = 1,
-                progress: Progress | None = None) -> RawMeasurement:
+                progress: Progress | None = None, basis_builder=None) -> RawMeasurement:
     """Per-integration observables of a cube of cut images.
 
     Parameters
@@ -623,15 +639,19 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
     threads : torch and BLAS CPU threads while extracting (None: as set)
     progress : called with (integrations done, total) after each chunk; a second pass
         (re-centred windows) counts on from the first, its total then doubled
+    basis_builder : ``fringe`` only: called as ``f(window_centre, mean_image)``, returns
+        an object with ``basis`` (45, ny, nx), ``gradient`` (2, ny, nx), ``offset``
+        (ny, nx, subtracted from every image) and ``point_source`` (padded grid) that
+        replace the ideal mask's (an instrument model's, ``ami3.forward.basis``)
     """
     with cpu_threads(threads if str(device) == "cpu" else None):
         return _extract_raw(images, pixel_scale, filter_name, centres=centres, options=options,
                             device=device, chunk=chunk, dtype=dtype, fixed_window=fixed_window,
-                            progress=progress)
+                            progress=progress, basis_builder=basis_builder)
 
 
 def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, chunk, dtype,
-                 fixed_window, progress=None) -> RawMeasurement:
+                 fixed_window, progress=None, basis_builder=None) -> RawMeasurement:
     nints, ny, nx = np.shape(images)
     plan = make_plan((ny, nx), tuple(float(s) for s in pixel_scale), filter_name, options)
     n_iter = options.n_iter if options.n_iter is not None else (2 if centres is not None else 4)
@@ -648,7 +668,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
         wc = _placement(images, centres, plan, device)
         cat = _run_fringe(images, plan, window_centre=wc,
                           weighted=options.fringe_weights == "noise",
-                          reach=options.fringe_reach, **kw)
+                          reach=options.fringe_reach, basis_builder=basis_builder, **kw)
         if _spread(cat["c"]) > FIXED_WINDOW_MAX_SPREAD:  # jitter, or noisy centres
             log.info("centres spread by %.3f pixels: the fringe fit follows them to first "
                      "order only", _spread(cat["c"]))
@@ -670,7 +690,8 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
     # undersampled filters (F277W): the maps' band-limited shift aliases, and a table
     # known to be wrong is worse than none
     if get_filter(filter_name).nyquist:
-        response = (fringe_response(plan, cat["operator"]) if options.method == "fringe"
+        response = (fringe_response(plan, cat["operator"], cat["point_source"])
+                    if options.method == "fringe"
                     else fourier_response(plan, wc if use_fixed else tuple(
                         float(v) for v in np.median(cat["c"], axis=0))))
     vis = cat["vis"].astype(np.complex128)

@@ -1,13 +1,23 @@
 """Detector effects on a point source's image, differentiable (torch).
 
 The order follows the physics: the optical intensity is blurred by pointing jitter
-(Gaussian, in the Fourier domain of the sub-pixel samples), integrated over each pixel
-with an intra-pixel response, scaled by the pixel's flat field (quantum efficiency); the
-collected charge then migrates to the neighbours in proportion to the charge contrast
-(brighter-fatter), and the readout couples neighbours capacitively (IPC, 3 x 3).
+(Gaussian) and integrated over each pixel with its intra-pixel response (both as transfer
+functions on the spectrum of the sub-pixel samples), scaled by the pixel's flat field
+(quantum efficiency); the collected charge migrates to the neighbours as it accumulates
+up the ramp (brighter-fatter), and the readout couples neighbours capacitively (IPC,
+3 x 3).
 
-Images are (batch, ny, nx) tensors; every function keeps the shape (no cropping), and
-treats the box edge as open (no charge comes from outside).
+Charge migration up the ramp: the integration's charge arrives in ``ngroups`` equal
+steps; at each step a pixel holding Q e- (half the step included) deflects the fraction
+``s_a Q / (4 Q_ref)`` of its new charge to each of its two neighbours along axis a (x or
+y), so that at ``s_x = s_y = s`` it loses ``s Q / Q_ref`` in all, a quarter to each
+neighbour (``s`` is then the simulator's ``migration_strength``). The integration's
+value is the slope of the ramp between its first and last group reads, times NGROUPS
+(the pipeline's DN/s x NGROUPS x TFRAME). The charge a pixel loses grows with its own
+count and, at a given final count, falls slowly with the number of groups.
+
+Images are (batch, ny, nx) tensors; every function keeps the shape (no cropping) and
+treats the box edge as open (no charge comes from outside, what leaves is lost).
 """
 
 from __future__ import annotations
@@ -15,10 +25,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["gaussian_transfer", "bin_pixels", "charge_migration", "ipc", "ipc_kernel"]
+from ami3.instrument.detector import CHARGE_MIGRATION_LIMIT_E
+
+__all__ = ["CM_REFERENCE_E", "gaussian_transfer", "pixel_transfer", "charge_migration",
+           "ipc", "ipc_kernel"]
 
 #: Charge scale of the migration law, electrons.
-CM_REFERENCE_E = 1.0e4
+CM_REFERENCE_E = CHARGE_MIGRATION_LIMIT_E
 
 
 def gaussian_transfer(fx: torch.Tensor, fy: torch.Tensor, sigma_px: torch.Tensor) -> torch.Tensor:
@@ -28,32 +41,50 @@ def gaussian_transfer(fx: torch.Tensor, fy: torch.Tensor, sigma_px: torch.Tensor
     return torch.exp(-2.0 * np.pi**2 * sigma_px**2 * f2)
 
 
-def bin_pixels(samples: torch.Tensor, oversample: int, wx: torch.Tensor, wy: torch.Tensor
-               ) -> torch.Tensor:
-    """Pixel values (b, n, n) from sub-pixel samples (b, n os, n os): the mean over each
-    pixel's samples weighted by the separable intra-pixel response ``wy[p] wx[q]``
-    (os,) each, mean 1 (uniform response: ones)."""
-    b, ny, nx = samples.shape
-    s = samples.reshape(b, ny // oversample, oversample, nx // oversample, oversample)
-    return torch.einsum("bjpkq,p,q->bjk", s, wy, wx) / oversample**2
+def pixel_transfer(f: torch.Tensor, edge: torch.Tensor) -> torch.Tensor:
+    """Transfer (n,) along one axis, at ``f`` (n,) cycles/pixel, of a pixel whose response
+    across it is ``(1 - edge (2u)^2) / (1 - edge / 3)``, u in [-1/2, 1/2] (mean 1; edge 0:
+    the uniform box, sinc f). Its second moment, int u^2 cos(2 pi f u) du, has the closed
+    form below and, near f = 0, its Taylor series."""
+    w = 2.0 * np.pi * f
+    small = w.abs() < 0.1
+    ws = torch.where(small, torch.ones_like(w), w)
+    h = 0.5 * ws
+    second = 2.0 * (0.25 * torch.sin(h) / ws + torch.cos(h) / ws**2 - 2.0 * torch.sin(h) / ws**3)
+    second = torch.where(small, 1.0 / 12.0 - w**2 / 160.0 + w**4 / 10752.0, second)
+    return (torch.sinc(f) - 4.0 * edge * second) / (1.0 - edge / 3.0)
 
 
-def charge_migration(charge_e: torch.Tensor, strength: torch.Tensor,
+def _spread(x: torch.Tensor, frac_x: torch.Tensor, frac_y: torch.Tensor) -> torch.Tensor:
+    """Charge (b, ny, nx) after each pixel sends ``frac_x x / 2`` to each x neighbour and
+    ``frac_y x / 2`` to each y neighbour (open edges)."""
+    pad = torch.nn.functional.pad
+    sx, sy = 0.5 * frac_x * x, 0.5 * frac_y * x
+    out = x - 2.0 * (sx + sy)
+    out = out + pad(sx[..., :, :-1], (1, 0)) + pad(sx[..., :, 1:], (0, 1))
+    return out + pad(sy[..., :-1, :], (0, 0, 1, 0)) + pad(sy[..., 1:, :], (0, 0, 0, 1))
+
+
+def charge_migration(charge_e: torch.Tensor, strength: torch.Tensor, ngroups: int,
                      reference_e: float = CM_REFERENCE_E) -> torch.Tensor:
-    """Charge (b, ny, nx) e- after count-dependent migration to the four neighbours.
+    """Charge per integration (b, ny, nx) e- after migration up the ramp (module docstring).
 
-    Between neighbours i, j along axis a the charge ``strength[a] (Q_i^2 - Q_j^2) /
-    (2 Q_ref)`` moves from i to j: the charge a brighter pixel collects is pushed to its
-    fainter neighbours, by a fraction that grows with its own count (zero for a flat
-    image, conserving charge). ``strength`` (2,) is (x, y), dimensionless.
+    charge_e : (b, ny, nx) the integration's charge without migration; strength : (2,)
+    (s_x, s_y), dimensionless; ngroups : groups per integration (>= 1; one group: the
+    single read).
     """
-    q2 = charge_e * charge_e / (2.0 * reference_e)
-    out = charge_e.clone()
-    fx = strength[0] * (q2[..., :, :-1] - q2[..., :, 1:])  # flow from column k to k + 1
-    fy = strength[1] * (q2[..., :-1, :] - q2[..., 1:, :])
-    out = out - torch.nn.functional.pad(fx, (0, 1)) + torch.nn.functional.pad(fx, (1, 0))
-    out = out - torch.nn.functional.pad(fy, (0, 0, 0, 1)) + torch.nn.functional.pad(fy, (0, 0, 1, 0))
-    return out
+    n = max(int(ngroups), 1)
+    step = charge_e / n
+    q = torch.zeros_like(charge_e)
+    first = None
+    for _ in range(n):
+        level = (q + 0.5 * step) / reference_e
+        q = q + _spread(step, 0.5 * strength[0] * level, 0.5 * strength[1] * level)
+        if first is None:
+            first = q
+    if n == 1:
+        return q
+    return (q - first) * (n / (n - 1.0))
 
 
 def ipc_kernel(coupling: torch.Tensor) -> torch.Tensor:

@@ -28,8 +28,8 @@ from ami3.instrument.filters import FILTERS
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ImageSet", "FitResult", "images_from_exposure", "fit_model", "chi_square",
-           "MIN_INTEGRATIONS", "DEFAULT_FREE"]
+__all__ = ["ImageSet", "FitResult", "electrons_per_unit", "images_from_exposure", "fit_model",
+           "chi_square", "MIN_INTEGRATIONS", "DEFAULT_FREE"]
 
 #: Fewer integrations than this cannot give a per-pixel noise estimate worth weighting by.
 MIN_INTEGRATIONS = 5
@@ -47,7 +47,8 @@ class ImageSet:
     images, variance : (b, n, n) float64 tensors, data unit (DN/s); weight (b, n, n) 1/var
         where usable, 0 elsewhere
     grid : the data box; exposure : index of the model's pupil-phase set
-    electrons_per_unit : GAIN x integration time (e- per DN/s)
+    electrons_per_unit : GAIN x EFFINTTM (= NGROUPS x TFRAME): e- per DN/s at the end of
+        an integration; ngroups : groups per integration (charge migration up the ramp)
     """
 
     name: str
@@ -58,6 +59,7 @@ class ImageSet:
     exposure: int
     electrons_per_unit: float
     filter_name: str
+    ngroups: int = 1
     pointing: tuple[float, float] = (float("nan"), float("nan"))
     mode: str = "mean"
 
@@ -80,6 +82,13 @@ def _check_exposure(exp: Exposure, model: InstrumentModel) -> None:
     if exp.nints < MIN_INTEGRATIONS:
         raise InputDataError(f"{name}: only {exp.nints} integration(s); the instrument model "
                              f"needs at least {MIN_INTEGRATIONS} to estimate the pixel noise")
+
+
+def electrons_per_unit(exp: Exposure) -> float:
+    """e- per DN/s at the end of an integration: GAIN x EFFINTTM (NGROUPS x TFRAME)."""
+    tint = float(exp.meta.sci_header.get(
+        "EFFINTTM", exp.header.get("EFFINTTM", exp.meta.ngroups * exp.meta.tframe)))
+    return GAIN * tint
 
 
 def images_from_exposure(exp: Exposure, model: InstrumentModel, *, exposure: int = 0,
@@ -116,8 +125,7 @@ def images_from_exposure(exp: Exposure, model: InstrumentModel, *, exposure: int
     k = nvalid[box]
     m = mean[box]
     var1 = (np.where(g, (d - m) ** 2, 0.0).sum(0) / np.maximum(k - 1, 1))
-    tint = float(exp.header.get("EFFINTTM", exp.meta.ngroups * exp.meta.tframe))
-    epu = GAIN * tint
+    epu = electrons_per_unit(exp)
     floor = (READ_NOISE_E / epu) ** 2  # one read's noise, DN/s squared
     var1 = np.maximum(var1, floor)
     usable = inside & (k >= MIN_INTEGRATIONS) & (m != 0.0)
@@ -130,7 +138,8 @@ def images_from_exposure(exp: Exposure, model: InstrumentModel, *, exposure: int
     tt = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
     return ImageSet(exp.filename, tt(images), tt(var), tt(weight),
                     Grid(int(px - r), int(py - r), 2 * r + 1, model.oversample), exposure, epu,
-                    str(exp.meta.filter).upper(), exposure_pointing(exp.header), mode)
+                    str(exp.meta.filter).upper(), int(exp.meta.ngroups),
+                    exposure_pointing(exp.header), mode)
 
 
 @dataclass
@@ -166,7 +175,8 @@ class _ImageParams(torch.nn.Module):
         self.centre = torch.nn.Parameter(c.detach().clone())
         with torch.no_grad():
             unit = model.render(s.grid, self.centre, torch.ones(1, dtype=img.dtype),
-                                exposure=s.exposure, electrons_per_unit=s.electrons_per_unit)
+                                exposure=s.exposure, electrons_per_unit=s.electrons_per_unit,
+                                ngroups=s.ngroups)
             flux = (s.images * w).sum((1, 2)) / (unit * w).sum((1, 2)).clamp_min(1e-30)
         self.log_flux = torch.nn.Parameter(torch.log(flux.clamp_min(1e-30)))
         b = s.images.shape[0]
@@ -178,7 +188,7 @@ class _ImageParams(torch.nn.Module):
         flux = torch.exp(self.log_flux)
         # the charge migration depends on the absolute counts: the flux enters it
         return model.render(s.grid, self.centre, flux, exposure=s.exposure, shifts=sh,
-                            electrons_per_unit=s.electrons_per_unit)
+                            electrons_per_unit=s.electrons_per_unit, ngroups=s.ngroups)
 
 
 def chi_square(model: InstrumentModel, sets: list[ImageSet], nuis: list[_ImageParams]

@@ -18,12 +18,11 @@ Conventions (the same physics as the simulator, ami-facts)
   visibility at +(x_n - x_m) / lambda the phase phi_m - phi_n.
 - The intensity is normalised by ``sum_k a_k^2 area_k``: an image is the fraction of the
   photons entering the holes that lands in each pixel (times the flux).
-- Pixel integration: the intensity is sampled at ``oversample`` sub-pixel centres per
-  axis; its spectrum is multiplied by the sub-pixel box transfer sinc(f / oversample)
-  (and any blur), then the samples are summed with the intra-pixel weights. For uniform
-  weights the transfer is sinc(f / os) * sin(pi f) / (os sin(pi f / os)) = sinc(f), the
-  exact pixel box, because the intensity is band-limited (below 0.55 cycles/pixel for
-  every AMI filter) far below the sample grid's Nyquist frequency (os / 2).
+- Pixel integration: the intensity is sampled at ``oversample`` (odd) sub-pixel centres
+  per axis; its spectrum is multiplied by the pixel's transfer function (and any blur,
+  :mod:`ami3.forward.detector`) and the sample at each pixel centre is the pixel's value.
+  Exact, because the intensity is band-limited (below 0.55 cycles/pixel for every AMI
+  filter) below the sample grid's Nyquist frequency (os / 2).
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ import torch
 
 from ami3.instrument import HOLE_CENTRES_M, PIXEL_SCALE_MAS, detector_hole_centres, get_filter
 
-__all__ = ["MAS_TO_RAD", "Grid", "hexagon_ft", "optical_intensity", "subpixel_spectrum",
+__all__ = ["MAS_TO_RAD", "Grid", "hexagon_ft", "optical_intensity",
            "band_nodes", "nominal_holes"]
 
 MAS_TO_RAD = np.pi / (180.0 * 3600.0 * 1000.0)
@@ -77,7 +76,8 @@ def band_nodes(filter_name: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     return get_filter(filter_name).transmission(n)
 
 
-def _hexagon_edges(width: torch.Tensor, rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _hexagon_edges(width: torch.Tensor, rotation: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """Half-edge vectors and edge mid-points (..., 3, 2) of three consecutive edges.
 
     The hexagon has flat sides top and bottom before the counter-clockwise ``rotation``
@@ -150,6 +150,18 @@ def hexagon_ft_grid(ux: torch.Tensor, uy: torch.Tensor, width: torch.Tensor,
     return torch.where(small, area * (1.0 - q2 * 5.0 * big_r2 / 48.0), 4.0 * total / safe)
 
 
+def _frame(grid: Grid, centre: torch.Tensor, holes: torch.Tensor,
+           pixel_scale_mas: torch.Tensor, rotation: torch.Tensor):
+    """Sample angles tx (nx,), ty (ny,) rad from the source, rotated hole centres hx, hy
+    (nh,) m, and the pixel scale (2,) rad."""
+    ax, ay = grid.sample_axes(holes.dtype, holes.device)
+    scale = pixel_scale_mas * MAS_TO_RAD
+    tx, ty = (ax - centre[0]) * scale[0], (ay - centre[1]) * scale[1]
+    c, s = torch.cos(rotation), torch.sin(rotation)
+    return (tx, ty, c * holes[:, 0] - s * holes[:, 1], s * holes[:, 0] + c * holes[:, 1],
+            scale)
+
+
 def optical_intensity(
     grid: Grid, centre: torch.Tensor, wavelengths: torch.Tensor, weights: torch.Tensor, *,
     holes: torch.Tensor, widths: torch.Tensor, amplitudes: torch.Tensor,
@@ -158,8 +170,8 @@ def optical_intensity(
 ) -> torch.Tensor:
     """Polychromatic intensity (n os, n os) at the sub-pixel samples of ``grid``.
 
-    Each value is photon fraction per pixel area (so the pixel image is the mean of a
-    pixel's samples after :func:`subpixel_spectrum` filtering).
+    Each value is photon fraction per pixel area (the pixel image is this intensity
+    convolved with the pixel response, sampled at the pixel centres).
 
     centre : (2,) source position (x, y), detector pixels
     wavelengths, weights : (nwl,) m and photon weights (normalised here)
@@ -169,12 +181,7 @@ def optical_intensity(
     pixel_scale_mas : (2,) mas/pixel along x, y
     """
     dtype, dev = holes.dtype, holes.device
-    ax, ay = grid.sample_axes(dtype, dev)
-    scale = pixel_scale_mas * MAS_TO_RAD
-    tx, ty = (ax - centre[0]) * scale[0], (ay - centre[1]) * scale[1]
-    c, s = torch.cos(rotation), torch.sin(rotation)
-    hx = c * holes[:, 0] - s * holes[:, 1]
-    hy = s * holes[:, 0] + c * holes[:, 1]
+    tx, ty, hx, hy, scale = _frame(grid, centre, holes, pixel_scale_mas, rotation)
     w = weights / weights.sum()
     norm = (amplitudes**2 * (np.sqrt(3.0) / 2.0) * widths**2).sum()
     out = torch.zeros((len(ty), len(tx)), dtype=dtype, device=dev)
@@ -196,14 +203,44 @@ def optical_intensity(
     return out * (scale[0] * scale[1] / norm)
 
 
-def subpixel_spectrum(n_samples: int, oversample: int, dtype: torch.dtype,
-                      device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Frequencies (n_samples,) cycles/pixel of the sample grid's FFT axis and the
-    sub-pixel box transfer sinc(f / oversample) on it."""
-    f = torch.fft.fftfreq(n_samples, d=1.0 / oversample, dtype=dtype, device=device)
-    return f, torch.sinc(f / oversample)
-
-
 def nominal_pixel_scale() -> np.ndarray:
     """The distortion-corrected pixel scale (x, y), mas/pixel."""
     return np.array(PIXEL_SCALE_MAS, dtype=float)
+
+
+def optical_terms(
+    grid: Grid, centre: torch.Tensor, wavelengths: torch.Tensor, weights: torch.Tensor, *,
+    holes: torch.Tensor, widths: torch.Tensor, amplitudes: torch.Tensor,
+    tilts_nm: torch.Tensor, pixel_scale_mas: torch.Tensor, rotation: torch.Tensor,
+    pairs: list[tuple[int, int]], **_: object,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The envelope and the fringe terms of :func:`optical_intensity` without pupil phases.
+
+    Returns E (n os, n os) = sum_k |field_k|^2 and X (npair, n os, n os) complex =
+    field_m conj(field_n) per pair (m, n) of ``pairs``, band-summed and normalised like the
+    intensity, so that the intensity is E + 2 Re sum X and a pair's visibility V enters
+    as 2 Re(V X) (X ~ H_m H_n exp(2 pi i (x_n - x_m) . u), the phase convention of
+    :func:`optical_intensity`). Arguments as there (pistons are ignored).
+    """
+    dtype, dev = holes.dtype, holes.device
+    tx, ty, hx, hy, scale = _frame(grid, centre, holes, pixel_scale_mas, rotation)
+    w = weights / weights.sum()
+    norm = (amplitudes**2 * (np.sqrt(3.0) / 2.0) * widths**2).sum()
+    m_idx = torch.tensor([p[0] for p in pairs], device=dev)
+    n_idx = torch.tensor([p[1] for p in pairs], device=dev)
+    env_sum = torch.zeros((len(ty), len(tx)), dtype=dtype, device=dev)
+    cross = torch.zeros((len(pairs), len(ty), len(tx)), dtype=torch.complex128, device=dev)
+    half = widths / 2.0
+    for lam, wk in zip(wavelengths, w):
+        ux, uy = tx / lam, ty / lam
+        sx = ux[None, :] - (tilts_nm[:, 0] * 1e-9 / (half * lam))[:, None]
+        sy = uy[None, :] - (tilts_nm[:, 1] * 1e-9 / (half * lam))[:, None]
+        env = hexagon_ft_grid(sx, sy, widths, rotation) * amplitudes[:, None, None]
+        f = wk / (lam * lam)
+        env_sum = env_sum + f * (env * env).sum(0)
+        dx, dy = hx[n_idx] - hx[m_idx], hy[n_idx] - hy[m_idx]
+        ph = torch.exp(2j * np.pi * dy[:, None, None] * uy[None, :, None]) * torch.exp(
+            2j * np.pi * dx[:, None, None] * ux[None, None, :])
+        cross = cross + f * env[m_idx] * env[n_idx] * ph
+    k = scale[0] * scale[1] / norm
+    return env_sum * k, cross * k

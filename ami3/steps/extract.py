@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 from astropy.io import fits
@@ -27,7 +28,7 @@ from ami3.datamodels.observables import (
     RawObservables,
     response_table,
 )
-from ami3.errors import InputDataError
+from ami3.errors import ConfigError, InputDataError
 from ami3.instrument import get_filter
 from ami3.instrument.orientation import exposure_cd
 from ami3.stpipe import Param, Step, torch_device
@@ -68,9 +69,10 @@ def frames_table(m: RawMeasurement, mjd: np.ndarray) -> Table:
 
 
 def product_header(exposure: Exposure, opts: ExtractOptions,
-                   read_ratio: float | None = None) -> fits.Header:
+                   read_ratio: float | None = None, instrument_model: str = "") -> fits.Header:
     """Input's primary cards plus the AMI3* cards describing the extraction (for the
-    fringe fit also its weights' ``read_ratio``, ``ami3.core.fringes.FringeOperator``)."""
+    fringe fit also its weights' ``read_ratio``, ``ami3.core.fringes.FringeOperator``,
+    and the instrument model file its basis came from)."""
     h = fits.Header()
     for card in exposure.meta.header.cards:
         if not _STRUCTURAL.match(card.keyword):
@@ -88,6 +90,8 @@ def product_header(exposure: Exposure, opts: ExtractOptions,
         h["AMI3FWGT"] = (opts.fringe_weights if read_ratio is not None else "uniform",
                          "fringe-fit pixel weights")
         h["AMI3FRCH"] = (opts.fringe_reach, "[pix] fringe fit exact for sources this near")
+        h["AMI3IMOD"] = (Path(instrument_model).name[:60] if instrument_model else "NONE",
+                         "instrument model of the fringe basis")
         if read_ratio is not None:
             h["AMI3FRDR"] = (min(float(read_ratio), 1e30),
                              "fringe weights: var ~ PSF fraction + this")
@@ -127,6 +131,10 @@ class ExtractStep(Step):
               "F480M; beyond, the response varies within a pixel, which the maps cannot "
               "follow (0: the plain fit, companions attenuated by the hole envelope, "
               "smoothly)", bounds=(0.0, FRINGE_MAX_REACH)),
+        Param("instrument_model", str, "", "fringe method: build the fit's basis and "
+              "response from this learned instrument model (*_instmodel.fits, made by "
+              "ami3.forward for the data's filter, pupil and pixel scale); \"\" = the ideal "
+              "mask"),
         Param("window", str, "supergauss", "image-plane window", choices=WINDOW_KINDS),
         Param("window_radius", float, 24.0, "window radius, pixels (1/e radius of the "
               "super-Gaussian, half width of the Hanning)", bounds=(2.0, 500.0)),
@@ -172,6 +180,17 @@ class ExtractStep(Step):
         return ExtractOptions(**{**opts.__dict__, "rotation_deg": fit.rotation_deg,
                                  "scale": fit.scale})
 
+    def _basis_builder(self, exposure: Exposure, opts: ExtractOptions):
+        """The fringe basis from the instrument model file, for this exposure (one-line
+        errors: another method, a file that is no model or one made for other data)."""
+        from ami3.forward.basis import exposure_basis_builder
+
+        name = exposure.meta.filename
+        if opts.method != "fringe" or opts.fringe_reach > 0:
+            raise ConfigError(f"{name}: instrument_model needs method = \"fringe\" with "
+                              f"fringe_reach = 0 (got {opts.method!r}, {opts.fringe_reach:g})")
+        return exposure_basis_builder(self.instrument_model, exposure)
+
     def process(self, exposure: Exposure) -> RawObservables:
         name = exposure.meta.filename
         if self.input_name in (None, "input"):  # an Exposure has no ``filename`` attribute
@@ -191,9 +210,11 @@ class ExtractStep(Step):
         centres = _centres(exposure)
         if centres is None:
             self.log.info("%s: no CENTRES table; measuring the PSF centres", name)
+        builder = self._basis_builder(exposure, opts) if self.instrument_model else None
         m = extract_raw(exposure.sci, exposure.meta.pixel_scale, filt.name, centres=centres,
                         options=opts, device=self.device, chunk=self.chunk,
-                        threads=self.threads or None, progress=self.progress)
+                        threads=self.threads or None, progress=self.progress,
+                        basis_builder=builder)
         info = ObservationInfo.from_meta(exposure.meta)
         uv = sky_uv(m.plan.geom.freq, m.plan.geom.wavelength, exposure.meta.pixel_scale,
                     cd=exposure.meta.cd, pa_aper=exposure.meta.pa_aper)
@@ -207,7 +228,8 @@ class ExtractStep(Step):
             vis=m.vis, v2=m.v2, v2_bias=m.v2_bias, bispectrum=m.bispectrum, cp=m.cp, ca=m.ca,
             frames=frames_table(m, _mjd(exposure, info.int_time)), u=uv[:, 0], v=uv[:, 1],
             wavelength=m.plan.geom.wavelength, bandwidth=filt.bandwidth, info=info,
-            header=product_header(exposure, opts, m.read_ratio), filename=name,
+            header=product_header(exposure, opts, m.read_ratio, self.instrument_model),
+            filename=name,
             response=response)
         n_ok = int(m.usable.sum())
         if n_ok == 0:

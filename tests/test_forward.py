@@ -1,0 +1,251 @@
+"""The differentiable instrument model (ami3.forward) against independent truths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ami3.errors import InputDataError
+from ami3.forward import Grid, InstrumentModel, hexagon_ft
+from ami3.forward.fit import ImageSet, fit_model, images_from_exposure
+from ami3.forward.model_file import check_model_for, load_model, save_model
+from ami3.forward.optics import hexagon_ft_grid
+from ami3.instrument import DQ, get_filter
+
+F64 = torch.float64
+
+
+def t(x):
+    return torch.as_tensor(np.asarray(x, float), dtype=F64)
+
+
+def test_hexagon_transform_is_the_area_integral():
+    """The analytic hexagon transform equals a brute-force sum over points inside it."""
+    w = 0.82
+    n = 801
+    s = (np.arange(n) - (n - 1) / 2) * (1.2 * w / n)
+    xx, yy = np.meshgrid(s, s)
+    inside = np.ones_like(xx, bool)
+    for ang in (90.0, 30.0, -30.0):
+        a = np.deg2rad(ang)
+        inside &= np.abs(np.cos(a) * xx + np.sin(a) * yy) <= w / 2
+    da = (s[1] - s[0]) ** 2
+    u = np.array([0.0, 0.3, 1.1, -0.7, 2.0])
+    v = np.array([0.0, 0.2, -0.9, 1.5, 0.4])
+    brute = np.array([(np.cos(2 * np.pi * (a * xx + b * yy)) * inside).sum() * da
+                      for a, b in zip(u, v)])
+    ours = hexagon_ft(t(u), t(v), torch.tensor(w, dtype=F64)).numpy()
+    # the point grid resolves the edges to ~(pitch / w) of the area
+    np.testing.assert_allclose(ours, brute, atol=3e-3 * np.sqrt(3) / 2 * w * w)
+    np.testing.assert_allclose(ours[0], np.sqrt(3) / 2 * w * w, rtol=1e-12)
+    # the grid form (angle addition) equals the broadcast form
+    ux, uy = t(np.linspace(-3, 3, 13))[None], t(np.linspace(-2, 2.5, 11))[None]
+    g = hexagon_ft_grid(ux, uy, t([w]), 0.2)[0]
+    b = hexagon_ft(ux[0][None, :], uy[0][:, None], torch.tensor(w, dtype=F64), 0.2)
+    np.testing.assert_allclose(g.numpy(), b.numpy(), rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize("filt", ["F480M", "F380M"])
+def test_optics_match_the_simulator(filt):
+    """A perfect mask's point source: our analytic-hexagon MFT against the simulator's
+    drawn-tile MFT. Tolerance 3e-4 of the peak: the simulator's own 64- and 128-sample
+    tiles differ by 9e-5 of the peak (its hexagon is drawn, ours is exact)."""
+    from ami3.simulate import psf
+
+    wl, w = get_filter(filt).transmission(5)
+    m = InstrumentModel(filt, n_wavelengths=5, oversample=3)
+    img = m.render(Grid(18, 18, 45, 3), t([40.3, 39.8]), t([1.0]))[0].detach().numpy()
+    ref = psf(wl, w, offset=(0.3, -0.2), oversample=4)[18:63, 18:63]
+    assert np.abs(img - ref).max() < 3e-4 * ref.max()
+    assert abs(img.sum() / ref.sum() - 1) < 1e-3
+
+
+def _small_set(model, data, var, grid, r):
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    w = t((yy**2 + xx**2 <= r * r) / var.numpy())
+    return ImageSet("constructed", data, var, w, grid, 0, 1.61 * 0.68, model.filter_name)
+
+
+def test_gradients_match_finite_differences():
+    """Autograd gradient of the chi-square against central differences, every family."""
+    m = InstrumentModel("F380M", n_wavelengths=2, oversample=3, pad=2, flat_size=13)
+    rng = np.random.default_rng(3)
+    with torch.no_grad():
+        for p in m.raw.values():
+            p.copy_(t(rng.normal(0, 1, p.shape)))
+    g = Grid(36, 36, 9, 3)
+    c = t([40.2, 39.7])
+    flux = t([2e5])
+    with torch.no_grad():
+        data = m.render(g, c, flux * 1.01, electrons_per_unit=1.1, ngroups=4) + 1.0
+    var = data.clamp_min(1.0)
+    w = 1.0 / var
+    for p in m.raw.values():
+        p.requires_grad_(True)
+
+    def chi2():
+        r = data - m.render(g, c, flux, electrons_per_unit=1.1, ngroups=4)
+        return (w * r * r).sum()
+
+    loss = chi2()
+    loss.backward()
+    loss = float(loss.detach())
+    h = 1e-3  # raw steps: O(1) per parameter scale; smaller steps lose to round-off
+    for name, p in m.raw.items():
+        grad = p.grad.reshape(-1)
+        for i in range(min(3, p.numel())):
+            flat = p.data.view(-1)
+            with torch.no_grad():
+                flat[i] += h
+                up = float(chi2())
+                flat[i] -= 2 * h
+                down = float(chi2())
+                flat[i] += h
+            fd = (up - down) / (2 * h)
+            assert abs(fd - float(grad[i])) <= 1e-5 * max(abs(fd), 1e-3 * loss), name
+
+
+def test_fit_recovers_injected_pistons_ipc_jitter():
+    """Self-consistency: pistons, IPC and jitter injected in a model image come back."""
+    truth = InstrumentModel("F480M", n_wavelengths=3, oversample=3)
+    pist = np.array([20.0, -15, 5, 30, -10, 0, -30])
+    truth.set_value("piston", pist[None])
+    truth.set_value("ipc", [0.012, 0.008, 0.001])
+    truth.set_value("jitter", 0.15)
+    r = 15
+    g = Grid(40 - r, 40 - r, 2 * r + 1, 3)
+    with torch.no_grad():
+        data = truth.render(g, t([40.2, 39.9]), t([3e6]), electrons_per_unit=1.1)
+    var = data.clamp_min(10.0) / 1.1 / 60
+    s = _small_set(truth, data, var, g, r)  # noiseless data, photon-noise weights
+    m = InstrumentModel("F480M", n_wavelengths=3, oversample=3)
+    before, _ = fit_model(m, [s], free=())
+    res, nuis = fit_model(m, [s], free=("piston", "ipc", "jitter"), max_iter=200,
+                          max_seconds=200, prior=0.0)
+    assert before.chi2_red > 100 and res.chi2_red < 1e-3
+    proj = m._piston_proj.numpy()
+    np.testing.assert_allclose(proj @ m.value("piston").detach().numpy()[0], proj @ pist,
+                               atol=0.2)
+    np.testing.assert_allclose(m.value("ipc").detach().numpy(), [0.012, 0.008, 0.001],
+                               atol=5e-4)
+    assert abs(abs(float(m.value("jitter"))) - 0.15) < 0.01
+    np.testing.assert_allclose(nuis[0].centre.detach().numpy(), [40.2, 39.9], atol=2e-3)
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    """A simulated calibrator (ami3.simulate: independent optics, photon and read noise)."""
+    from ami3.datamodels.calints import read_calints
+    from ami3.simulate import SimParams, simulate_exposure
+
+    p = SimParams(filter="F480M", nints=20, photons=2e6, piston_rms_nm=15.0, seed=4,
+                  visit_seed=4, offset_px=(0.2, -0.1), n_wavelengths=5, is_psf=True)
+    path = tmp_path_factory.mktemp("fwd") / "sim_calints.fits"
+    simulate_exposure(p).write(path)
+    return read_calints(path)
+
+
+def test_fit_to_simulated_calints_reaches_the_noise(simulated):
+    """Fitting pupil pistons to an independent simulation leaves noise-level residuals."""
+    m = InstrumentModel("F480M", n_wavelengths=5, oversample=3)
+    s = images_from_exposure(simulated, m, radius=16)
+    before, _ = fit_model(m, [s], free=())
+    after, _ = fit_model(m, [s], free=("piston", "tilt"), max_iter=100, max_seconds=200)
+    assert before.chi2_red > 3.0
+    # the variance is estimated from 20 integrations: chi2_red scatters by ~sqrt(2/19)
+    assert 0.7 < after.chi2_red < 1.4
+
+
+def test_bad_input_one_line(simulated):
+    m = InstrumentModel("F480M", oversample=3)
+    few = simulated.replace(sci=simulated.sci[:3], dq=simulated.dq[:3])
+    with pytest.raises(InputDataError, match="only 3 integration") as e:
+        images_from_exposure(few, m)
+    assert "\n" not in str(e.value)
+    with pytest.raises(InputDataError, match="FILTER is F480M but the instrument model is "
+                       "for F380M"):
+        images_from_exposure(simulated, InstrumentModel("F380M", oversample=3))
+    dq = simulated.dq.copy()
+    dq[:, 40, 40] |= np.uint32(DQ.SATURATED)
+    with pytest.raises(InputDataError, match="SATURATED"):
+        images_from_exposure(simulated.replace(dq=dq), m)
+    s = images_from_exposure(simulated, m, radius=8)
+    with pytest.raises(InputDataError, match="one pointing cannot constrain a flat"):
+        fit_model(InstrumentModel("F480M", oversample=3, flat_size=8), [s], free=("flat",))
+
+
+def test_model_file_round_trip_and_refusal(tmp_path):
+    m = InstrumentModel("F480M", n_wavelengths=3, oversample=3)
+    m.set_value("piston", [[1.0, 2, 3, 4, 5, 6, 7]])
+    m.set_value("ipc", [0.01, 0.02, 0.003])
+    path = save_model(m, tmp_path / "a_instmodel.fits", inputs=("x_calints.fits",),
+                      chi2_red=(5.0, 1.1))
+    back = load_model(path)
+    for name in m.raw:
+        np.testing.assert_allclose(back.value(name).numpy(), m.value(name).numpy(), rtol=1e-12)
+    check_model_for(back, path, filter_name="F480M", pupil="NRM",
+                    pixel_scale=m.nominal_pixel_scale)
+    for kw, msg in (({"filter_name": "F380M"}, "is for F480M, not F380M"),
+                    ({"pupil": "CLEARP"}, "pupil NRM, not CLEARP"),
+                    ({"pixel_scale": (65.0, 65.7226)}, "pixel scale")):
+        args = dict(filter_name="F480M", pupil="NRM", pixel_scale=m.nominal_pixel_scale) | kw
+        with pytest.raises(InputDataError, match=msg) as e:
+            check_model_for(back, path, **args)
+        assert "\n" not in str(e.value)
+    (tmp_path / "junk.fits").write_bytes(b"not fits")
+    with pytest.raises(InputDataError, match="junk.fits"):
+        load_model(tmp_path / "junk.fits")
+
+
+@pytest.mark.parametrize("ngroups", [1, 5, 13])
+def test_charge_migration_is_the_simulators_law(ngroups):
+    """Up-the-ramp migration against the simulator's own implementation (away from the
+    array edge, below its cap), and the charge is conserved."""
+    from ami3.forward.detector import charge_migration
+    from ami3.simulate import psf
+    from ami3.simulate.detector import migrate_charge
+
+    wl, w = get_filter("F480M").transmission(3)
+    img = psf(wl, w, offset=(0.2, -0.1), oversample=3)
+    q = img / img.max() * 60000.0
+    ref = migrate_charge(q, ngroups, 0.02)[20:61, 20:61]
+    ours = charge_migration(t(q[None]), t([0.02, 0.02]), ngroups)[0].numpy()[20:61, 20:61]
+    np.testing.assert_allclose(ours, ref, rtol=1e-12, atol=1e-9 * q.max())
+    assert abs(ours.sum() / q[20:61, 20:61].sum() - 1) < 1e-4
+    # the brightest pixel loses more with fewer groups at the same total (the slope)
+    assert ours.max() < q.max()
+
+
+def _noiseless_sim(**kw):
+    from ami3.simulate import SimParams, simulate_exposure
+
+    p = SimParams(filter="F480M", nints=1, photons=2e6, piston_rms_nm=10.0, seed=2,
+                  n_wavelengths=5, noiseless=True, offset_px=(0.15, -0.2), **kw)
+    return p, simulate_exposure(p)
+
+
+@pytest.mark.slow
+def test_fit_recovers_simulated_detector_physics():
+    """Noiseless simulation (ami3.simulate, independent optics) with charge migration up a
+    5-group ramp and IPC on: the fit recovers the simulator's strengths. (The intra-pixel
+    response changes the pixel transfer at order f^2 like IPC, so the two are fitted
+    together only where the data separate them; left off here.)"""
+    p, sim = _noiseless_sim(charge_migration=True, ipc=True, ngroups=5)
+    r = 16
+    g = Grid(40 - r, 40 - r, 2 * r + 1, 3)
+    conv = p.gain * p.integration_time
+    data = t(sim.sci[:, 40 - r:41 + r, 40 - r:41 + r].astype(float))
+    var = (data * conv + p.read_noise_e**2) / conv**2  # photon + read noise of one frame
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    w = t((yy**2 + xx**2 <= r * r)[None] / var.numpy())
+    s = ImageSet("sim", data, var, w, g, 0, conv, "F480M", ngroups=5)
+    m = InstrumentModel("F480M", n_wavelengths=5, oversample=3)
+    res, _ = fit_model(m, [s], free=("piston", "tilt", "ipc", "cm"), max_iter=300,
+                       max_seconds=900, prior=0.0)
+    assert res.chi2_red < 0.01  # noiseless: a tiny fraction of one frame's photon noise
+    ipc = m.value("ipc").detach().numpy()
+    np.testing.assert_allclose(ipc, [p.ipc_edge, p.ipc_edge, p.ipc_diagonal], atol=3e-4)
+    cm = m.value("cm").detach().numpy()
+    assert abs(cm.mean() / p.migration_strength - 1) < 0.05
+    np.testing.assert_allclose(cm, [p.migration_strength] * 2, rtol=0.2)
