@@ -249,3 +249,94 @@ def test_fit_recovers_simulated_detector_physics():
     cm = m.value("cm").detach().numpy()
     assert abs(cm.mean() / p.migration_strength - 1) < 0.05
     np.testing.assert_allclose(cm, [p.migration_strength] * 2, rtol=0.2)
+
+
+def _cut_sim(tmp, name, photons, ngroups, noiseless, nints):
+    from ami3.datamodels.calints import read_calints
+    from ami3.simulate import SimParams, simulate_exposure
+
+    p = SimParams(filter="F480M", nints=nints, photons=photons, ngroups=ngroups,
+                  piston_rms_nm=20.0, visit_seed=7, seed=1 if name == "sci" else 2,
+                  noiseless=noiseless, charge_migration=True, n_wavelengths=5)
+    e = read_calints(simulate_exposure(p).write(tmp / f"{name}_{noiseless}_calints.fits"))
+    cut = (slice(None), slice(7, 74), slice(7, 74))
+    return e.replace(sci=e.sci[cut], dq=e.dq[cut], err=e.err[cut], origin=(7, 7))
+
+
+def _calibrated(sci, cal, **kw):
+    from ami3.steps.extract import ExtractStep
+
+    out = []
+    for e in (sci, cal):
+        s = ExtractStep(method="fringe", save_oi=False, **kw)
+        s.run(e)
+        out.append(s.mean)
+    v2 = out[0].v2 / out[1].v2
+    v2_err = v2 * np.hypot(out[0].v2_err / out[0].v2, out[1].v2_err / out[1].v2)
+    return v2, out[0].cp - out[1].cp, v2_err, np.hypot(out[0].cp_err, out[1].cp_err)
+
+
+@pytest.mark.slow
+def test_model_basis_removes_the_charge_migration_bias(tmp_path):
+    """A 13-group science at 62,000 e- calibrated by a 5-group calibrator at 25,000 e-
+    (ami3.simulate, charge migration on, point sources, shared pupil phases): the plain
+    fringe fit's calibrated V2 is biased by several sigma; through a model with the
+    simulator's migration strength, linearised at each exposure's own level, the bias
+    of V2 and CP is below 0.2 sigma (sigma from noisy twins, 20 integrations)."""
+    from ami3.forward.model_file import save_model
+
+    truth = InstrumentModel("F480M", n_wavelengths=5)
+    truth.set_value("cm", [0.02, 0.02])
+    path = save_model(truth, tmp_path / "cm_instmodel.fits")
+    ideal = save_model(InstrumentModel("F480M", n_wavelengths=5),
+                       tmp_path / "ideal_instmodel.fits")
+    quiet = [_cut_sim(tmp_path, n, f, g, True, 2) for n, f, g in
+             (("sci", 4e6, 13), ("cal", 1.6e6, 5))]
+    noisy = [_cut_sim(tmp_path, n, f, g, False, 20) for n, f, g in
+             (("sci", 4e6, 13), ("cal", 1.6e6, 5))]
+    v2_plain, cp_plain, *_ = _calibrated(*quiet)
+    v2_ideal, cp_ideal, *_ = _calibrated(*quiet, instrument_model=str(ideal))
+    v2_model, cp_model, *_ = _calibrated(*quiet, instrument_model=str(path))
+    _, _, v2_err, cp_err = _calibrated(*noisy, instrument_model=str(path))
+    # an ideal model's basis is the built-in one (to its band sampling)
+    np.testing.assert_allclose(v2_ideal, v2_plain, atol=1e-4)
+    np.testing.assert_allclose(cp_ideal, cp_plain, atol=1e-3)
+    assert np.max(np.abs(v2_plain - 1) / v2_err) > 2.0
+    assert np.max(np.abs(v2_model - 1) / v2_err) < 0.2
+    assert np.max(np.abs(cp_model) / cp_err) < 0.2
+
+
+def test_extract_refuses_a_model_for_other_data(tmp_path):
+    from ami3.errors import ConfigError
+    from ami3.forward.model_file import save_model
+    from ami3.steps.extract import ExtractStep
+
+    sci = _cut_sim(tmp_path, "sci", 1e6, 5, False, 5)
+    other = save_model(InstrumentModel("F380M"), tmp_path / "f380m_instmodel.fits")
+    with pytest.raises(InputDataError, match="instrument model is for F380M, not F480M") as e:
+        ExtractStep(method="fringe", save_oi=False, instrument_model=str(other)).run(sci)
+    assert "\n" not in str(e.value) and "f380m_instmodel.fits" in str(e.value)
+    with pytest.raises(ConfigError, match='instrument_model needs method = "fringe"'):
+        ExtractStep(save_oi=False, instrument_model=str(other)).run(sci)
+    (tmp_path / "junk_instmodel.fits").write_bytes(b"junk")
+    with pytest.raises(InputDataError, match="junk_instmodel.fits"):
+        ExtractStep(method="fringe", save_oi=False,
+                    instrument_model=str(tmp_path / "junk_instmodel.fits")).run(sci)
+
+
+@pytest.mark.parametrize("ngroups", [1, 2, 9])
+def test_charge_migration_tangent_is_its_derivative(ngroups):
+    """The migration's Jacobian-vector product (the extraction's linearisation) against
+    central differences of the migration itself."""
+    from ami3.forward.detector import charge_migration
+
+    rng = np.random.default_rng(5)
+    q = t(rng.uniform(0, 6e4, (1, 9, 9)))
+    v = t(rng.normal(0, 1e3, (1, 9, 9)))
+    s = t([0.03, 0.015])
+    m0, jv = charge_migration(q, s, ngroups, tangent=v)
+    np.testing.assert_allclose(m0.numpy(), charge_migration(q, s, ngroups).numpy(), rtol=1e-14)
+    h = 1e-3
+    up, down = charge_migration(q + h * v, s, ngroups), charge_migration(q - h * v, s, ngroups)
+    np.testing.assert_allclose(jv.numpy(), ((up - down) / (2 * h)).numpy(), rtol=1e-7,
+                               atol=1e-7 * float(v.abs().max()))

@@ -49,20 +49,15 @@ class ModelBasis:
     point_source: np.ndarray
 
 
-def _migration(model: InstrumentModel, ngroups: int):
-    s = model.value("cm").detach()
-    return lambda q: det.charge_migration(q, s, ngroups)
-
-
 def _detect(model: InstrumentModel, spec: torch.Tensor, big: Grid, level_e: torch.Tensor,
             electrons_per_unit: float, ngroups: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Detected images (b, N, N) of filtered sample spectra (b, ...), linearised around
     the collected charge ``level_e`` (N, N) e-, and the offset (N, N) data units,
     IPC(M(Q0) - J Q0) / electrons_per_unit."""
     img = model.pixels(spec, big)
-    migrate = _migration(model, ngroups)
-    jv = torch.func.jvp(migrate, (level_e.expand_as(img).contiguous(),), (img,))[1]
-    m0, j0 = torch.func.jvp(migrate, (level_e[None],), (level_e[None],))
+    s = model.value("cm").detach()
+    jv = det.charge_migration(level_e.expand_as(img), s, ngroups, tangent=img)[1]
+    m0, j0 = det.charge_migration(level_e[None], s, ngroups, tangent=level_e[None])
     return model.readout(jv), model.readout((m0 - j0) / electrons_per_unit)[0]
 
 
@@ -112,8 +107,8 @@ def fringe_basis(model: InstrumentModel, n: int, centre: tuple[float, float], *,
     pc = torch.full((2,), (padded_n - 1) / 2.0, dtype=torch.float64)
     pre = model.collected(Grid(0, 0, padded_n, model.oversample), pc,
                           torch.ones(1, dtype=torch.float64), exposure=None)
-    jv = torch.func.jvp(_migration(model, ngroups), (pre * (flux * electrons_per_unit),),
-                        (pre,))[1]
+    jv = det.charge_migration(pre * (flux * electrons_per_unit), model.value("cm").detach(),
+                              ngroups, tangent=pre)[1]
     ps = model.readout(jv)[0, p:p + padded_n, p:p + padded_n].numpy()
     return ModelBasis(basis, gradient, offset[p:p + n, p:p + n].numpy(), ps)
 

@@ -55,36 +55,46 @@ def pixel_transfer(f: torch.Tensor, edge: torch.Tensor) -> torch.Tensor:
     return (torch.sinc(f) - 4.0 * edge * second) / (1.0 - edge / 3.0)
 
 
-def _spread(x: torch.Tensor, frac_x: torch.Tensor, frac_y: torch.Tensor) -> torch.Tensor:
-    """Charge (b, ny, nx) after each pixel sends ``frac_x x / 2`` to each x neighbour and
-    ``frac_y x / 2`` to each y neighbour (open edges)."""
+def _moved(x: torch.Tensor, frac_x: torch.Tensor, frac_y: torch.Tensor) -> torch.Tensor:
+    """Change (b, ny, nx) of charge ``x`` when each pixel sends ``frac_x x / 2`` to each x
+    neighbour and ``frac_y x / 2`` to each y neighbour (open edges); bilinear."""
     pad = torch.nn.functional.pad
     sx, sy = 0.5 * frac_x * x, 0.5 * frac_y * x
-    out = x - 2.0 * (sx + sy)
-    out = out + pad(sx[..., :, :-1], (1, 0)) + pad(sx[..., :, 1:], (0, 1))
+    out = pad(sx[..., :, :-1], (1, 0)) + pad(sx[..., :, 1:], (0, 1)) - 2.0 * (sx + sy)
     return out + pad(sy[..., :-1, :], (0, 0, 1, 0)) + pad(sy[..., 1:, :], (0, 0, 0, 1))
 
 
 def charge_migration(charge_e: torch.Tensor, strength: torch.Tensor, ngroups: int,
-                     reference_e: float = CM_REFERENCE_E) -> torch.Tensor:
+                     reference_e: float = CM_REFERENCE_E, *,
+                     tangent: torch.Tensor | None = None
+                     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Charge per integration (b, ny, nx) e- after migration up the ramp (module docstring).
 
     charge_e : (b, ny, nx) the integration's charge without migration; strength : (2,)
     (s_x, s_y), dimensionless; ngroups : groups per integration (>= 1; one group: the
-    single read).
+    single read). With ``tangent`` (b, ny, nx) also returns the migration's Jacobian at
+    ``charge_e`` applied to it (the linearisation about a count level).
     """
     n = max(int(ngroups), 1)
     step = charge_e / n
     q = torch.zeros_like(charge_e)
-    first = None
+    dstep = None if tangent is None else tangent / n
+    dq = None if tangent is None else torch.zeros_like(tangent)
+    first = dfirst = None
     for _ in range(n):
         level = (q + 0.5 * step) / reference_e
-        q = q + _spread(step, 0.5 * strength[0] * level, 0.5 * strength[1] * level)
+        if dq is not None:  # before q moves on: d(level) needs this step's q
+            dlevel = (dq + 0.5 * dstep) / reference_e
+            dq = dq + dstep + _moved(dstep, 0.5 * strength[0] * level,
+                                     0.5 * strength[1] * level) + _moved(
+                step, 0.5 * strength[0] * dlevel, 0.5 * strength[1] * dlevel)
+        q = q + step + _moved(step, 0.5 * strength[0] * level, 0.5 * strength[1] * level)
         if first is None:
-            first = q
-    if n == 1:
-        return q
-    return (q - first) * (n / (n - 1.0))
+            first, dfirst = q, dq
+    if n > 1:
+        q = (q - first) * (n / (n - 1.0))
+        dq = None if dq is None else (dq - dfirst) * (n / (n - 1.0))
+    return q if tangent is None else (q, dq)
 
 
 def ipc_kernel(coupling: torch.Tensor) -> torch.Tensor:
