@@ -26,7 +26,16 @@ AMICAL column: ``--amical`` runs AMICAL on the same pairs in its own venv
 ``benchmarks/.venv-amical`` (``benchmarks/real_vs_amical.py`` shows how; it is made on
 first use, which needs the network); without it the column is left out.
 
-Products go under ``benchmarks/_work/real_null/``. About 3-4 minutes with --jobs 2.
+Instrument model: ``--method fringe`` extracts by the image-plane fringe fit, and
+``--instrument-model F480M=path`` (repeatable, one per filter; implies ``--method
+fringe``) builds that filter's fit basis from a learned ``*_instmodel.fits``
+(``benchmarks/real_instmodel.py`` learns them); pairs with a side the model was trained on
+are marked "train" (the others are held out). ``--abdor-ramp`` adds AB Dor's 13-group
+F480M exposure (03105) calibrated by its 5-group one (03102): V2 and CP chi2_red, which
+charge migration spoils.
+
+Products go under ``benchmarks/_work/real_null/`` (``real_null-<tag>/`` for another
+method or model). About 3-4 minutes with --jobs 2.
 """
 
 from __future__ import annotations
@@ -46,6 +55,10 @@ WORK = HERE / "_work" / "real_null"
 SEPS_MAS = (150.0, 400.0, 800.0, 1400.0)
 CAL_OBS = ("015", "016", "018", "020")
 ABDOR = "corr_jw01093012001_03102_00001_nis_calints.fits"
+ABDOR_13 = "corr_jw01093012001_03105_00001_nis_calints.fits"
+#: Pipeline overrides of this run (``--method``, ``--instrument-model``); set in main and
+#: passed to the workers with each task.
+CONFIG: dict = {}
 
 
 def _quiet() -> None:
@@ -76,19 +89,36 @@ def label(path: Path) -> str:
     return obs + (f"/{int(dither)}" if obs == "020" else "")
 
 
-def run_exposure(path: Path) -> Path:
+def _steps(path: Path, cfg: dict) -> dict:
+    """The ``steps`` overrides for one calints file: the method, and the instrument model
+    of its filter."""
+    from astropy.io import fits
+
+    ext: dict = {}
+    if cfg.get("method"):
+        ext["method"] = cfg["method"]
+    model = cfg.get("models", {}).get(str(fits.getheader(path)["FILTER"]).strip())
+    if model:
+        ext.update(method="fringe", instrument_model=str(model))
+    return {"extract": ext} if ext else {}
+
+
+def run_exposure(path: Path, cfg: dict | None = None) -> Path:
     """The exposure product (``*_oi.fits``) of one calints file (made once, then reused)."""
     from ami3.pipeline import build_pipeline
 
     _quiet()
-    out = WORK / "exposures"
+    cfg = CONFIG if cfg is None else cfg
+    out = cfg.get("work", WORK) / "exposures"
     product = out / path.name.replace("_calints.fits", "_oi.fits")
     if not product.exists():
-        build_pipeline({"output_dir": str(out)}).process_exposure(path)
+        build_pipeline({"output_dir": str(out), "steps": _steps(path, cfg)}
+                       ).process_exposure(path)
     return product
 
 
-def calibrate_pair(sci: Path, cals: list[Path], folder: Path, limits: bool) -> dict:
+def calibrate_pair(sci: Path, cals: list[Path], folder: Path, limits: bool,
+                   cfg: dict | None = None) -> dict:
     """Calibrate ``sci`` by ``cals`` (exposure products), measure, and fit (optionally limits)."""
     from astropy.io import fits
 
@@ -97,9 +127,11 @@ def calibrate_pair(sci: Path, cals: list[Path], folder: Path, limits: bool) -> d
     from ami3.pipeline import ExposureOutcome, build_pipeline
 
     _quiet()
+    cfg = CONFIG if cfg is None else cfg
     pipe = build_pipeline({"output_dir": str(folder)})
-    outcomes = [ExposureOutcome(sci, "science", load_exposure_product(run_exposure(sci)))]
-    outcomes += [ExposureOutcome(c, "calibrator", load_exposure_product(run_exposure(c)))
+    outcomes = [ExposureOutcome(sci, "science",
+                                load_exposure_product(run_exposure(sci, cfg)))]
+    outcomes += [ExposureOutcome(c, "calibrator", load_exposure_product(run_exposure(c, cfg)))
                  for c in cals]
     (res,) = pipe.calibrate_all(outcomes)
     if res.error:
@@ -149,6 +181,10 @@ def _task(args):
     return calibrate_pair(*args)
 
 
+def _exposure_task(args):
+    return run_exposure(*args)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(HERE.parent.parent / "shared/data/jwst-1093"))
@@ -158,28 +194,66 @@ def main() -> None:
     ap.add_argument("--no-null", action="store_true", help="skip the calibrator pairs")
     ap.add_argument("--amical", action="store_true",
                     help="AMICAL CP rms too (benchmarks/.venv-amical, made on first use)")
+    ap.add_argument("--method", default="", help="extract method (default: ami3's)")
+    ap.add_argument("--instrument-model", action="append", default=[], metavar="FILTER=PATH",
+                    help="learned instrument model of a filter (implies --method fringe)")
+    ap.add_argument("--filters", default="", help="comma-separated filters only")
+    ap.add_argument("--abdor-ramp", action="store_true",
+                    help="AB Dor 03105 (13 groups) calibrated by 03102 (5 groups)")
     args = ap.parse_args()
     _quiet()
+    models = dict(m.split("=", 1) for m in args.instrument_model)
+    tag = "-".join([args.method] * bool(args.method) + [Path(p).stem for p in models.values()])
+    CONFIG.update(method=args.method, models={k.upper(): str(Path(v).resolve())
+                                              for k, v in models.items()},
+                  work=WORK.with_name(f"real_null-{tag}") if tag else WORK)
+    CONFIG["trained"] = _trained(CONFIG["models"].values())
     root = Path(args.data)
     files = sorted(p for p in root.glob("corr_jw01093*_calints.fits")
                    if p.name[12:15] in CAL_OBS)
     if not files:
         sys.exit(f"{root}: no program-1093 calibrator files (see ../shared/data/README.md)")
+    if args.filters:
+        keep = {f.strip().upper() for f in args.filters.split(",")}
+        files = [p for p in files if exposure_info(p)["filter"] in keep]
     info = {p: exposure_info(p) for p in files}
     pairs = [] if args.no_null else [(a, b) for a, b in itertools.combinations(files, 2)
                                      if info[a]["filter"] == info[b]["filter"]]
     abdor = [] if args.no_abdor or not (root / ABDOR).exists() else abdor_cases(root, files)
+    ramp = args.abdor_ramp and (root / ABDOR_13).exists()
+    work = CONFIG["work"]
+    extra = [root / ABDOR] * bool(abdor or ramp) + [root / ABDOR_13] * ramp
     with ProcessPoolExecutor(max(args.jobs, 1)) as pool:
-        list(pool.map(run_exposure, files + [root / ABDOR] * bool(abdor)))
-        jobs = [(a, [b], WORK / "pairs" / f"{label(a)}-{label(b)}".replace("/", "d")
-                 / info[a]["filter"], not args.no_limits) for a, b in pairs]
-        jobs += [(root / ABDOR, cals, WORK / "abdor" / name, False) for name, cals in abdor]
+        list(pool.map(_exposure_task, [(p, CONFIG) for p in files + extra]))
+        jobs = [(a, [b], work / "pairs" / f"{label(a)}-{label(b)}".replace("/", "d")
+                 / info[a]["filter"], not args.no_limits, CONFIG) for a, b in pairs]
+        jobs += [(root / ABDOR, cals, work / "abdor" / name, False, CONFIG)
+                 for name, cals in abdor]
+        jobs += [(root / ABDOR_13, [root / ABDOR], work / "abdor-ramp", False, CONFIG)] * ramp
         results = list(pool.map(_task, jobs))
     amical = run_amical(pairs, info) if args.amical else None
     if pairs:
         print_null(pairs, info, results[:len(pairs)], amical, not args.no_limits)
     if abdor:
-        print_abdor(abdor, results[len(pairs):])
+        print_abdor(abdor, results[len(pairs):len(pairs) + len(abdor)])
+    if ramp:
+        r = results[-1]
+        print("\nAB Dor F480M 03105 (13 groups, ~62,000 e- peak) calibrated by 03102 (5 groups, "
+              "~24,000 e-)\n")
+        print("| V2 chi2_red (against 1) | CP rms (deg) | CP chi2_red |")
+        print("|---|---|---|")
+        print(f"| {r['chi2_v2']:.2f} | {r['cp_rms']:.3f} | {r['chi2_cp']:.2f} |")
+
+
+def _trained(models) -> set[str]:
+    """File names the instrument models were trained on (their INPUTnnn cards)."""
+    from astropy.io import fits
+
+    names: set[str] = set()
+    for path in models:
+        h = fits.getheader(path)
+        names |= {str(h[k]) for k in h if k.startswith("INPUT") and k != "INPUT"}
+    return names
 
 
 def abdor_cases(root: Path, files: list[Path]) -> list[tuple[str, list[Path]]]:
@@ -210,13 +284,15 @@ def run_amical(pairs, info) -> list[float]:
 
 def print_null(pairs, info, results, amical, limits: bool) -> None:
     seps = "/".join(f"{s:.0f}" for s in SEPS_MAS)
-    head = ["filter", "pair", "pointing A", "pointing B", "same", "CP rms (deg)",
+    head = ["filter", "pair", "train", "pointing A", "pointing B", "same", "CP rms (deg)",
             "floor (deg)", "rms/floor", "CP chi2_red", "V2 chi2_red"]
     if amical is not None:
         head.append("AMICAL CP rms")
     if limits:
         head += [f"3σ Δmag fit @{seps} mas", "3σ Δmag photon floor"]
-    print("Calibrator against calibrator, program 1093 (A calibrated by B; ami3 defaults)\n")
+    how = ", ".join(f"{k}={v}" for k, v in CONFIG.items() if k in ("method", "models") and v)
+    print("Calibrator against calibrator, program 1093 (A calibrated by B; "
+          f"{how or 'ami3 defaults'})\n")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     order = sorted(range(len(pairs)), key=lambda k: (info[pairs[k][0]]["filter"], k))
@@ -225,7 +301,9 @@ def print_null(pairs, info, results, amical, limits: bool) -> None:
         ia, ib = info[a], info[b]
         fl = floor_deg(ia, r["frames"], ib, r["cal_frames"][0])
         same = np.hypot(*np.subtract(ia["xy"], ib["xy"])) <= 0.05
-        row = [ia["filter"], f"{label(a)} / {label(b)}", _where(ia["xy"]), _where(ib["xy"]),
+        train = "/".join(x for x, p in (("A", a), ("B", b)) if p.name in CONFIG.get("trained", ()))
+        row = [ia["filter"], f"{label(a)} / {label(b)}", train or "-", _where(ia["xy"]),
+               _where(ib["xy"]),
                "yes" if same else "NO", f"{r['cp_rms']:.3f}", f"{fl:.3f}",
                f"{r['cp_rms'] / fl:.2f}", f"{r['chi2_cp']:.2f}", f"{r['chi2_v2']:.2f}"]
         if amical is not None:

@@ -220,35 +220,44 @@ def test_charge_migration_is_the_simulators_law(ngroups):
 def _noiseless_sim(**kw):
     from ami3.simulate import SimParams, simulate_exposure
 
-    p = SimParams(filter="F480M", nints=1, photons=2e6, piston_rms_nm=10.0, seed=2,
-                  n_wavelengths=5, noiseless=True, offset_px=(0.15, -0.2), **kw)
+    p = SimParams(filter="F480M", nints=1, piston_rms_nm=10.0, seed=2, visit_seed=2,
+                  n_wavelengths=3, noiseless=True, offset_px=(0.15, -0.2), **kw)
     return p, simulate_exposure(p)
+
+
+def _sim_set(p, sim, index: int, r: int, nints: int) -> ImageSet:
+    """ImageSet of a noiseless simulation weighted as the mean of ``nints`` frames."""
+    conv = p.gain * p.integration_time
+    data = t(sim.sci[:, 40 - r:41 + r, 40 - r:41 + r].astype(float))
+    var = (data * conv + p.read_noise_e**2) / conv**2 / nints
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    w = t((yy**2 + xx**2 <= r * r)[None] / var.numpy())
+    return ImageSet(f"sim{index}", data, var, w, Grid(40 - r, 40 - r, 2 * r + 1, 3), index,
+                    conv, "F480M", ngroups=p.ngroups)
 
 
 @pytest.mark.slow
 def test_fit_recovers_simulated_detector_physics():
-    """Noiseless simulation (ami3.simulate, independent optics) with charge migration up a
-    5-group ramp and IPC on: the fit recovers the simulator's strengths. (The intra-pixel
-    response changes the pixel transfer at order f^2 like IPC, so the two are fitted
-    together only where the data separate them; left off here.)"""
-    p, sim = _noiseless_sim(charge_migration=True, ipc=True, ngroups=5)
-    r = 16
-    g = Grid(40 - r, 40 - r, 2 * r + 1, 3)
-    conv = p.gain * p.integration_time
-    data = t(sim.sci[:, 40 - r:41 + r, 40 - r:41 + r].astype(float))
-    var = (data * conv + p.read_noise_e**2) / conv**2  # photon + read noise of one frame
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-    w = t((yy**2 + xx**2 <= r * r)[None] / var.numpy())
-    s = ImageSet("sim", data, var, w, g, 0, conv, "F480M", ngroups=5)
-    m = InstrumentModel("F480M", n_wavelengths=5, oversample=3)
-    res, _ = fit_model(m, [s], free=("piston", "tilt", "ipc", "cm"), max_iter=300,
-                       max_seconds=900, prior=0.0)
-    assert res.chi2_red < 0.01  # noiseless: a tiny fraction of one frame's photon noise
+    """Two noiseless simulations (ami3.simulate, independent optics) with charge migration
+    up the ramp and IPC on, a 5-group one peaking at 31,000 e- and a 13-group one at
+    62,000 e- (as AB Dor's two F480M exposures), weighted as 60-frame means: the joint fit
+    recovers the simulator's IPC and migration strengths. (At one count level migration
+    and IPC are nearly degenerate; several levels separate them. The intra-pixel
+    response changes the pixel transfer at order f^2 like IPC: left off here.)"""
+    r = 12
+    sets = []
+    for i, (photons, ngroups) in enumerate(((2e6, 5), (4e6, 13))):
+        p, sim = _noiseless_sim(charge_migration=True, ipc=True, photons=photons,
+                                ngroups=ngroups)
+        sets.append(_sim_set(p, sim, i, r, 60))
+    m = InstrumentModel("F480M", n_exposures=2, n_wavelengths=3, oversample=3)
+    res, _ = fit_model(m, sets, free=("piston", "tilt", "ipc", "cm"), max_iter=400,
+                       max_seconds=1200, prior=0.0)
+    assert res.chi2_red < 0.05  # noiseless: far below the photon noise of 60 frames
     ipc = m.value("ipc").detach().numpy()
     np.testing.assert_allclose(ipc, [p.ipc_edge, p.ipc_edge, p.ipc_diagonal], atol=3e-4)
     cm = m.value("cm").detach().numpy()
-    assert abs(cm.mean() / p.migration_strength - 1) < 0.05
-    np.testing.assert_allclose(cm, [p.migration_strength] * 2, rtol=0.2)
+    np.testing.assert_allclose(cm, [p.migration_strength] * 2, rtol=0.1)
 
 
 def _cut_sim(tmp, name, photons, ngroups, noiseless, nints):
@@ -340,3 +349,31 @@ def test_charge_migration_tangent_is_its_derivative(ngroups):
     up, down = charge_migration(q + h * v, s, ngroups), charge_migration(q - h * v, s, ngroups)
     np.testing.assert_allclose(jv.numpy(), ((up - down) / (2 * h)).numpy(), rtol=1e-7,
                                atol=1e-7 * float(v.abs().max()))
+
+
+def test_learn_refuses_mixed_filters_and_nothing(tmp_path):
+    from ami3.forward.learn import learn_model
+    from ami3.simulate import SimParams, simulate_exposure
+
+    paths = []
+    for f in ("F480M", "F380M"):
+        p = SimParams(filter=f, nints=5, photons=1e6, seed=1)
+        paths.append(simulate_exposure(p).write(tmp_path / f"{f}_calints.fits"))
+    with pytest.raises(InputDataError, match="F380M_calints.fits: FILTER F380M differs") as e:
+        learn_model(paths)
+    assert "\n" not in str(e.value)
+    with pytest.raises(InputDataError, match="no calibrator exposures"):
+        learn_model([])
+
+
+def test_instmodel_figure():
+    from ami3.forward.learn import parameter_rows
+    from ami3.plotting.instmodel import plot_instmodel
+
+    rng = np.random.default_rng(0)
+    data = rng.uniform(1, 2, (9, 9))
+    rows = parameter_rows(InstrumentModel("F480M"))
+    assert [r[0] for r in rows][:2] == ["hole_offset", "hole_width"]
+    fig = plot_instmodel(data, data * 0.9, data * 0.99, np.full((9, 9), 0.1), rows,
+                         title="x", chi2=(10.0, 1.1))
+    assert len(fig.axes) == 7  # three images, their colour bars, the table

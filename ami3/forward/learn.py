@@ -37,6 +37,9 @@ class LearnResult:
     inputs: tuple[str, ...]
     sets: list
     nuisances: list
+    #: per exposure: (data, ideal-mask model, learned model, sigma), each (n, n), the
+    #: first image of the set (the mean image in "mean" mode)
+    images: list = None
 
 
 def learn_model(paths: list[str | os.PathLike], out: str | os.PathLike | None = None, *,
@@ -71,8 +74,12 @@ def learn_model(paths: list[str | os.PathLike], out: str | os.PathLike | None = 
             for i, e in enumerate(exposures)]
     ideal, nuis = fit_model(model, sets, free=("piston", "tilt"), max_iter=max_iter,
                             max_seconds=max_seconds / 3)
+    before = _first_images(model, sets, nuis)
     res, nuis = fit_model(model, sets, free=DEFAULT_FREE if free is None else free,
                           max_iter=max_iter, max_seconds=max_seconds, nuisances=nuis)
+    after = _first_images(model, sets, nuis)
+    images = [(s.images[0].numpy(), b, a, np.sqrt(s.variance[0].numpy()) * (
+        s.weight[0].numpy() > 0)) for s, b, a in zip(sets, before, after, strict=True)]
     inputs = tuple(str(p) for p in paths)
     path = None
     if out is not None:
@@ -81,7 +88,14 @@ def learn_model(paths: list[str | os.PathLike], out: str | os.PathLike | None = 
         log.info("wrote %s (training chi2_red %.3f with the ideal mask, %.3f with the model)",
                  path, ideal.chi2_red, res.chi2_red)
     return LearnResult(model, path, ideal.chi2_red, res.chi2_red, time.perf_counter() - t0,
-                       inputs, sets, nuis)
+                       inputs, sets, nuis, images)
+
+
+def _first_images(model, sets, nuis) -> list[np.ndarray]:
+    import torch
+
+    with torch.no_grad():
+        return [p.render(model, s)[0].numpy() for s, p in zip(sets, nuis, strict=True)]
 
 
 def parameter_rows(model) -> list[tuple[str, str, str]]:
