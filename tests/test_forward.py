@@ -377,3 +377,36 @@ def test_instmodel_figure():
     fig = plot_instmodel(data, data * 0.9, data * 0.99, np.full((9, 9), 0.1), rows,
                          title="x", chi2=(10.0, 1.1))
     assert len(fig.axes) == 7  # three images, their colour bars, the table
+
+
+def test_ideal_model_basis_is_the_built_in_basis():
+    """The basis of a model with the designed mask and an ideal detector against
+    ami3.core.fringes' (independent code: band interpolation, its own hexagon): all 45
+    images to 4e-4 of the envelope's peak (the two sample the band differently, and the
+    model's FFT filtering wraps the light at its box edge, ``pad`` pixels out)."""
+    from ami3.core.fringes import centred_point_source, psf_gradient, shifted_basis
+    from ami3.core.response import padded_shape
+    from ami3.core.splodges import splodge_geometry
+    from ami3.forward.basis import fringe_basis
+
+    n, c = 21, (0.2, -0.1)
+    geom = splodge_geometry((n, n), (65.3249, 65.7226), "F480M")
+    m = InstrumentModel("F480M", n_wavelengths=5)
+    mb = fringe_basis(m, n, c, image_sum=1.0, electrons_per_unit=1.0, ngroups=5,
+                      padded_n=padded_shape((n, n))[0])
+    ref = shifted_basis(geom, c)
+    peak = np.abs(ref[0]).max()
+    assert np.abs(mb.basis - ref).max() < 4e-4 * peak
+    grad = psf_gradient(geom, c)  # the derivative weights the highest fringe frequencies,
+    # where the two band samplings differ most: 5e-4 of its peak measured
+    assert np.abs(mb.gradient - grad).max() < 1e-3 * np.abs(grad).max()
+    ps = centred_point_source(geom)
+    assert np.abs(mb.point_source - ps).max() < 4e-4 * ps.max()
+    assert np.all(mb.offset == 0)  # no migration, nothing to subtract
+
+
+def test_cli_instmodel_refuses_a_bad_name(tmp_path, capsys):
+    from ami3.cli import main
+
+    assert main(["instmodel", "x_calints.fits", "-o", str(tmp_path / "model.fits")]) == 2
+    assert "_instmodel.fits" in capsys.readouterr().err

@@ -25,7 +25,7 @@ from ami3 import __version__
 from ami3.errors import Ami3Error, Interrupted
 
 COMMANDS: tuple[str, ...] = ("run", "step", "config", "info", "demo", "fit", "simulate", "plan",
-                             "compare")
+                             "compare", "instmodel")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 log = logging.getLogger("ami3")

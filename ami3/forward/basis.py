@@ -29,7 +29,10 @@ from ami3.forward.model import InstrumentModel
 from ami3.forward.optics import Grid, optical_terms
 from ami3.instrument import baseline_pairs
 
-__all__ = ["ModelBasis", "fringe_basis"]
+__all__ = ["BASIS_PAD", "ModelBasis", "fringe_basis"]
+
+#: Pixels computed around the cut when building a basis (at least; the model's pad if more).
+BASIS_PAD = 6
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,9 @@ def fringe_basis(model: InstrumentModel, n: int, centre: tuple[float, float], *,
     count level and ramp of the charge-migration linearisation); padded_n : side of the
     padded grid of the response maps (the point source is centred on it).
     """
-    p = model.pad
+    # a wider margin than the fit's: the FFT filtering wraps the light at the box edge
+    # (7e-4 of the envelope's peak in its gradients at 3 pixels, 2e-4 at 6)
+    p = model.pad if model.flat_size else max(model.pad, BASIS_PAD)
     big = Grid(-p, -p, n + 2 * p, model.oversample)
     c = torch.tensor([(n - 1) / 2.0 + centre[0], (n - 1) / 2.0 + centre[1]], dtype=torch.float64)
     pairs = baseline_pairs(7)
@@ -109,7 +114,8 @@ def fringe_basis(model: InstrumentModel, n: int, centre: tuple[float, float], *,
                           torch.ones(1, dtype=torch.float64), exposure=None)
     jv = det.charge_migration(pre * (flux * electrons_per_unit), model.value("cm").detach(),
                               ngroups, tangent=pre)[1]
-    ps = model.readout(jv)[0, p:p + padded_n, p:p + padded_n].numpy()
+    q = model.pad
+    ps = model.readout(jv)[0, q:q + padded_n, q:q + padded_n].numpy()
     return ModelBasis(basis, gradient, offset[p:p + n, p:p + n].numpy(), ps)
 
 
