@@ -90,8 +90,8 @@ def product_header(exposure: Exposure, opts: ExtractOptions,
         h["AMI3FWGT"] = (opts.fringe_weights if read_ratio is not None else "uniform",
                          "fringe-fit pixel weights")
         h["AMI3FRCH"] = (opts.fringe_reach, "[pix] fringe fit exact for sources this near")
-        h["AMI3IMOD"] = (Path(instrument_model).name[:60] if instrument_model else "NONE",
-                         "instrument model of the fringe basis")
+        h["AMI3IMOD"] = (Path(instrument_model).name[-44:] if instrument_model else "NONE",
+                         "fringe basis model")
         if read_ratio is not None:
             h["AMI3FRDR"] = (min(float(read_ratio), 1e30),
                              "fringe weights: var ~ PSF fraction + this")
