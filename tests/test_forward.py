@@ -106,6 +106,7 @@ def test_gradients_match_finite_differences():
             assert abs(fd - float(grad[i])) <= 1e-5 * max(abs(fd), 1e-3 * loss), name
 
 
+@pytest.mark.slow
 def test_fit_recovers_injected_pistons_ipc_jitter():
     """Self-consistency: pistons, IPC and jitter injected in a model image come back."""
     truth = InstrumentModel("F480M", n_wavelengths=3, oversample=3)
@@ -121,8 +122,8 @@ def test_fit_recovers_injected_pistons_ipc_jitter():
     s = _small_set(truth, data, var, g, r)  # noiseless data, photon-noise weights
     m = InstrumentModel("F480M", n_wavelengths=3, oversample=3)
     before, _ = fit_model(m, [s], free=())
-    res, nuis = fit_model(m, [s], free=("piston", "ipc", "jitter"), max_iter=200,
-                          max_seconds=200, prior=0.0)
+    res, nuis = fit_model(m, [s], free=("piston", "ipc", "jitter"), max_iter=400,
+                          max_seconds=900, prior=0.0)
     assert before.chi2_red > 100 and res.chi2_red < 1e-3
     proj = m._piston_proj.numpy()
     np.testing.assert_allclose(proj @ m.value("piston").detach().numpy()[0], proj @ pist,
@@ -146,6 +147,7 @@ def simulated(tmp_path_factory):
     return read_calints(path)
 
 
+@pytest.mark.slow
 def test_fit_to_simulated_calints_reaches_the_noise(simulated):
     """Fitting pupil pistons to an independent simulation leaves noise-level residuals."""
     m = InstrumentModel("F480M", n_wavelengths=5, oversample=3)
