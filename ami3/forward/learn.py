@@ -44,7 +44,7 @@ class LearnResult:
 
 def learn_model(paths: list[str | os.PathLike], out: str | os.PathLike | None = None, *,
                 free: tuple[str, ...] | None = None, radius: int = 16, mode: str = "mean",
-                n_wavelengths: int = 5, max_seconds: float = 600.0, max_iter: int = 200,
+                n_wavelengths: int = 5, max_seconds: float = 600.0, max_iter: int = 600,
                 overwrite: bool = False) -> LearnResult:
     """Fit an instrument model to calibrator calints ``paths`` (one filter, NRM) and write
     it to ``out`` (None: not written). ``free``: parameter families to fit (default
