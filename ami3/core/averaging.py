@@ -163,3 +163,21 @@ def mean_observables(vis, v2, bispectrum, *, keep=None,
         cp=np.rad2deg(cp), cp_err=np.sqrt(np.diag(cp_cov_deg)), cp_cov=cp_cov_deg,
         ca=ca, ca_err=ca_err, n_used=n, keep=keep,
     )
+
+
+def channel_cp_covariance(bispectra, *, keep=None) -> np.ndarray:
+    """Joint covariance (nchan * ntri, nchan * ntri) deg^2 of the mean closure phases of
+    several channels measured in the same integrations (e.g. splodges sampled at several
+    frequency scales), channel-major (index ``k * ntri + t``).
+
+    ``bispectra``: sequence of nchan (nints, ntri) complex bispectra, one per channel;
+    ``keep`` (nints,) bool as in :func:`mean_observables`. The linearised error of
+    arg(mean B) as there, over all channels together: the diagonal blocks equal each
+    channel's ``cp_cov``; the off-diagonal blocks are the correlations the shared pixels
+    and noise induce between channels.
+    """
+    b = [_numpy(x).astype(complex) for x in bispectra]
+    keep = _select(keep, b[0].shape[0])
+    z = np.concatenate([x[keep] for x in b], axis=1)
+    _, _, _, cov = complex_mean(z)
+    return np.rad2deg(np.rad2deg(cov))

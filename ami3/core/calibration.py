@@ -445,3 +445,29 @@ def calibrate(target: ObservableSet, calibrators: Sequence[ObservableSet], *,
                  len(used), np.rad2deg(tau))
     return CalibrationResult(observables=ObservableSet(**out), combined=combined,
                              decision=decision)
+
+
+def channel_phase_covariance(target_cov: np.ndarray, cal_covs: Sequence[np.ndarray],
+                             weights: np.ndarray, blocks: Sequence[np.ndarray]) -> np.ndarray:
+    """Joint covariance (n, n) of calibrated phases of several channels calibrated one
+    channel at a time (n = nchan * m, channel-major).
+
+    target_cov : (n, n) the target's joint covariance; cal_covs : one (n, n) per used
+    calibrator; weights : (ncal, n) each channel's combination weights W (as
+    ``Combined.weights``), concatenated; blocks : nchan (m, m) covariances of each
+    calibrated channel (statistical plus scatter terms). Calibrated phases are
+    t - sum_j W_j c_j, so the statistical covariance is C_t + sum_j (W_j W_j^T) o C_j;
+    its diagonal blocks are replaced by ``blocks`` (which add the calibrator-to-calibrator
+    scatter, an excess variance within each channel: none is assumed between channels).
+    """
+    w = np.asarray(weights, dtype=float)
+    total = np.asarray(target_cov, dtype=float) + _combined_cov(
+        w, np.zeros_like(w), list(cal_covs))
+    off = 0
+    for b in blocks:
+        m = b.shape[0]
+        total[off:off + m, off:off + m] = b
+        off += m
+    if off != total.shape[0]:
+        raise ValueError(f"blocks cover {off} of {total.shape[0]} elements")
+    return total

@@ -583,7 +583,7 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
                 device: str = "cpu", chunk: int = 256,
                 dtype: torch.dtype = torch.float32,
                 fixed_window: bool | None = None, threads: int | None = 1,
-                progress: Progress | None = None) -> RawMeasurement:
+                progress: Progress | None = None, response: bool = True) -> RawMeasurement:
     """Per-integration observables of a cube of cut images.
 
     Parameters
@@ -600,15 +600,16 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
     threads : torch and BLAS CPU threads while extracting (None: as set)
     progress : called with (integrations done, total) after each chunk; a second pass
         (re-centred windows) counts on from the first, its total then doubled
+    response : also compute the response maps (``RawMeasurement.response``; None if False)
     """
     with cpu_threads(threads if str(device) == "cpu" else None):
         return _extract_raw(images, pixel_scale, filter_name, centres=centres, options=options,
                             device=device, chunk=chunk, dtype=dtype, fixed_window=fixed_window,
-                            progress=progress)
+                            progress=progress, want_response=response)
 
 
 def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, chunk, dtype,
-                 fixed_window, progress=None) -> RawMeasurement:
+                 fixed_window, progress=None, want_response=True) -> RawMeasurement:
     nints, ny, nx = np.shape(images)
     plan = make_plan((ny, nx), tuple(float(s) for s in pixel_scale), filter_name, options)
     n_iter = options.n_iter if options.n_iter is not None else (2 if centres is not None else 4)
@@ -646,7 +647,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
     response = None
     # undersampled filters (F277W): the maps' band-limited shift aliases, and a table
     # known to be wrong is worse than none
-    if get_filter(filter_name).nyquist:
+    if want_response and get_filter(filter_name).nyquist:
         response = (fringe_response(plan, cat["operator"]) if options.method == "fringe"
                     else fourier_response(plan, wc if use_fixed else tuple(
                         float(v) for v in np.median(cat["c"], axis=0))))

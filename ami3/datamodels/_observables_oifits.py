@@ -8,6 +8,7 @@ import numpy as np
 from astropy.io import fits
 from astropy.table import Table
 
+from ami3.datamodels.observables import CENTRE_CHANNEL_KEY, centre_index, channel_list
 from ami3.datamodels.observation import RESPONSE_EXTNAME, ObservationInfo
 from ami3.datamodels.oifits import (
     ObsContext,
@@ -70,7 +71,23 @@ def _primary(product, mjd_end: float) -> fits.Header:
     h["AMI3PSCY"] = (float(info.pixel_scale[1]), "[mas/pix] y pixel scale")
     h["AMI3INTT"] = (float(info.int_time), "[s] integration time")
     h["AMI3PSF"] = (bool(info.is_psf), "calibrator (IS_PSF)")
+    if product.side_channels:
+        h[CENTRE_CHANNEL_KEY] = (centre_index(product) + 1, "channel of the splodge centres")
+    elif CENTRE_CHANNEL_KEY in h:
+        del h[CENTRE_CHANNEL_KEY]
     return h
+
+
+def _stack(chans: list, get) -> np.ndarray:
+    """``get(channel)`` of every channel stacked on a last (wavelength) axis."""
+    return np.stack([np.asarray(get(c)) for c in chans], axis=-1)
+
+
+def _file_order(ntri: int, nchan: int) -> np.ndarray:
+    """Index into a channel-major vector (k * ntri + t) of each OI_CORR element, whose
+    order is row-major over (triangle t, channel k): element t * nchan + k."""
+    t, k = np.meshgrid(np.arange(ntri), np.arange(nchan), indexing="ij")
+    return (k * ntri + t).ravel()
 
 
 def _common(product, mjd, int_time, mjd_end):
@@ -83,7 +100,9 @@ def _common(product, mjd, int_time, mjd_end):
     target = make_target_table(info.target or "UNKNOWN", info.ra if np.isfinite(info.ra) else 0.0,
                                info.dec if np.isfinite(info.dec) else 0.0,
                                category="CAL" if info.is_psf else "SCI")
-    wave = {insname: make_wavelength_table(insname, [product.wavelength], [product.bandwidth])}
+    chans = channel_list(product)
+    wave = {insname: make_wavelength_table(insname, [c.wavelength for c in chans],
+                                           [c.bandwidth for c in chans])}
     ctx = ObsContext(date_obs=info.date_obs or "2000-01-01", insname=insname, mjd=mjd,
                      int_time_s=int_time)
     oi = OIFits(primary=_primary(product, mjd_end), target=target, array=array,
@@ -105,23 +124,35 @@ def _phase_scatter(z: np.ndarray) -> np.ndarray:
 
 
 def raw_to_oifits(raw) -> OIFits:
-    """Multi-integration OIFITS of a RawObservables."""
+    """Multi-integration OIFITS of a RawObservables (all its channels)."""
     mjd = np.asarray(raw.frames["MJD"], dtype=float)
     oi, ctx, (uv_bl, uv_t3, uv_q4), (s_bl, s_t3, s_q4) = _common(
         raw, mjd, raw.info.int_time, float(np.nanmax(mjd)) if mjd.size else raw.info.mjd)
+    chans = channel_list(raw)
     flag = ~np.asarray(raw.frames["USABLE"], dtype=bool)
-    amp = np.abs(raw.vis)
-    oi.vis.append(make_vis_table(amp, _sem_rows(amp), np.rad2deg(np.angle(raw.vis)),
-                                 _phase_scatter(raw.vis), uv_m=uv_bl, sta_index=s_bl, ctx=ctx,
-                                 flag=np.repeat(flag[:, None], amp.shape[1], axis=1)))
-    oi.vis2.append(make_vis2_table(raw.v2, _sem_rows(raw.v2), uv_m=uv_bl, sta_index=s_bl,
-                                   ctx=ctx, flag=np.repeat(flag[:, None], amp.shape[1], axis=1)))
-    t3amp = np.abs(raw.bispectrum)
-    oi.t3.append(make_t3_table(t3amp, _sem_rows(t3amp), raw.cp, _phase_scatter(raw.bispectrum),
-                               uv_m=uv_t3, sta_index=s_t3, ctx=ctx,
-                               flag=np.repeat(flag[:, None], t3amp.shape[1], axis=1)))
-    oi.q4.append(make_q4_table(raw.ca, _sem_rows(raw.ca), uv_m=uv_q4, sta_index=s_q4, ctx=ctx,
-                               flag=np.repeat(flag[:, None], raw.ca.shape[1], axis=1)))
+
+    def rows_flag(nobs: int) -> np.ndarray:
+        return np.broadcast_to(flag[:, None, None], (flag.size, nobs, len(chans)))
+
+    def stack(get):
+        return _stack(chans, get)
+
+    amp = stack(lambda c: np.abs(c.vis))
+    oi.vis.append(make_vis_table(amp, stack(lambda c: _sem_rows(np.abs(c.vis))),
+                                 stack(lambda c: np.rad2deg(np.angle(c.vis))),
+                                 stack(lambda c: _phase_scatter(c.vis)), uv_m=uv_bl,
+                                 sta_index=s_bl, ctx=ctx, flag=rows_flag(amp.shape[1])))
+    oi.vis2.append(make_vis2_table(stack(lambda c: c.v2), stack(lambda c: _sem_rows(c.v2)),
+                                   uv_m=uv_bl, sta_index=s_bl, ctx=ctx,
+                                   flag=rows_flag(amp.shape[1])))
+    t3amp = stack(lambda c: np.abs(c.bispectrum))
+    oi.t3.append(make_t3_table(t3amp, stack(lambda c: _sem_rows(np.abs(c.bispectrum))),
+                               stack(lambda c: c.cp),
+                               stack(lambda c: _phase_scatter(c.bispectrum)), uv_m=uv_t3,
+                               sta_index=s_t3, ctx=ctx, flag=rows_flag(t3amp.shape[1])))
+    ca = stack(lambda c: c.ca)
+    oi.q4.append(make_q4_table(ca, stack(lambda c: _sem_rows(c.ca)), uv_m=uv_q4,
+                               sta_index=s_q4, ctx=ctx, flag=rows_flag(ca.shape[1])))
     cols = {name: np.asarray(raw.frames[name]) for name in raw.frames.colnames}
     cols["V2BIAS"] = np.asarray(raw.v2_bias, dtype=float)
     oi.extra["AMI3_FRAMES"] = make_extra_table(
@@ -162,17 +193,34 @@ def _info_from(oi: OIFits):
         date_obs=str(h.get("DATE-OBS", "")), program=str(h.get("PROG_ID", "")))
 
 
-def _wave(oi: OIFits) -> tuple[float, float]:
+def _waves(oi: OIFits) -> tuple[np.ndarray, np.ndarray, int]:
+    """EFF_WAVE, EFF_BAND (nchan,) m and the 0-based centre channel."""
     w = next(iter(oi.wavelength.values()))
-    return float(w["EFF_WAVE"][0]), float(w["EFF_BAND"][0])
+    wave = np.atleast_1d(np.asarray(w["EFF_WAVE"], dtype=float))
+    band = np.atleast_1d(np.asarray(w["EFF_BAND"], dtype=float))
+    centre = int(oi.primary.get(CENTRE_CHANNEL_KEY, 1)) - 1 if wave.size > 1 else 0
+    if not 0 <= centre < wave.size:
+        from ami3.errors import InputDataError
+
+        raise InputDataError(f"{oi.filename or 'OIFITS'}: {CENTRE_CHANNEL_KEY} = "
+                             f"{centre + 1} outside the {wave.size} channels")
+    return wave, band, centre
 
 
-def _col(tab: Table, name: str, nobs: int) -> np.ndarray:
-    return np.asarray(tab[name], dtype=float)[:, 0].reshape(-1, nobs)
+def _col(tab: Table, name: str, nobs: int, k: int = 0) -> np.ndarray:
+    a = np.asarray(tab[name], dtype=float)
+    return (a[:, k] if a.ndim == 2 else a).reshape(-1, nobs)
+
+
+def _assemble_channels(products: list, centre: int):
+    """The centre product with the others as its ``side_channels``."""
+    main = products[centre]
+    main.side_channels = [p for k, p in enumerate(products) if k != centre]
+    return main
 
 
 def raw_from_oifits(cls, oi: OIFits):
-    """RawObservables from a rawoi OIFits."""
+    """RawObservables (with its side channels) from a rawoi OIFits."""
     vis_t, v2_t = _first(oi.vis, "OI_VIS", oi.filename), _first(oi.vis2, "OI_VIS2", oi.filename)
     t3_t, q4_t = _first(oi.t3, "OI_T3", oi.filename), _first(oi.q4, "OI_Q4", oi.filename)
     frames = oi.extra.get("AMI3_FRAMES")
@@ -186,32 +234,58 @@ def raw_from_oifits(cls, oi: OIFits):
     if "V2BIAS" in frames.colnames:
         frames.remove_column("V2BIAS")
     frames["USABLE"] = np.asarray(frames["USABLE"], dtype=bool)
-    vis = _col(vis_t, "VISAMP", 21) * np.exp(1j * np.deg2rad(_col(vis_t, "VISPHI", 21)))
-    bis = _col(t3_t, "T3AMP", 35) * np.exp(1j * np.deg2rad(_col(t3_t, "T3PHI", 35)))
-    wl, bw = _wave(oi)
-    return cls(vis=vis, v2=_col(v2_t, "VIS2DATA", 21), v2_bias=bias, bispectrum=bis,
-               cp=_col(t3_t, "T3PHI", 35), ca=_col(q4_t, "Q4AMP", 35), frames=frames,
-               u=np.asarray(vis_t["UCOORD"][:21], dtype=float),
-               v=np.asarray(vis_t["VCOORD"][:21], dtype=float), wavelength=wl, bandwidth=bw,
-               info=_info_from(oi), header=oi.primary.copy(), filename=oi.filename or "",
-               response=_get_response(oi))
+    waves, bands, centre = _waves(oi)
+    info, header = _info_from(oi), oi.primary.copy()
+    products = []
+    for k in range(waves.size):
+        vis = _col(vis_t, "VISAMP", 21, k) * np.exp(1j * np.deg2rad(_col(vis_t, "VISPHI", 21, k)))
+        bis = _col(t3_t, "T3AMP", 35, k) * np.exp(1j * np.deg2rad(_col(t3_t, "T3PHI", 35, k)))
+        products.append(cls(
+            vis=vis, v2=_col(v2_t, "VIS2DATA", 21, k), v2_bias=bias, bispectrum=bis,
+            cp=_col(t3_t, "T3PHI", 35, k), ca=_col(q4_t, "Q4AMP", 35, k), frames=frames,
+            u=np.asarray(vis_t["UCOORD"][:21], dtype=float),
+            v=np.asarray(vis_t["VCOORD"][:21], dtype=float), wavelength=float(waves[k]),
+            bandwidth=float(bands[k]), info=info, header=header, filename=oi.filename or "",
+            response=_get_response(oi) if k == centre else None))
+    return _assemble_channels(products, centre)
+
+
+def _joint_cov_valid(cov) -> bool:
+    cov = np.asarray(cov, dtype=float)
+    return bool(cov.ndim == 2 and np.all(np.isfinite(cov)) and np.all(np.diag(cov) > 0))
 
 
 def mean_to_oifits(mean) -> OIFits:
-    """Per-exposure OIFITS v2 of a MeanObservables."""
+    """Per-exposure OIFITS v2 of a MeanObservables (all its channels)."""
     info = mean.info
     oi, ctx, (uv_bl, uv_t3, uv_q4), (s_bl, s_t3, s_q4) = _common(
         mean, info.mjd, info.int_time * max(int(mean.n_frames), 1), info.mjd)
-    oi.vis.append(make_vis_table(mean.vis_amp, mean.vis_amp_err, mean.vis_phi, mean.vis_phi_err,
-                                 uv_m=uv_bl, sta_index=s_bl, ctx=ctx))
-    oi.vis2.append(make_vis2_table(mean.v2, mean.v2_err, uv_m=uv_bl, sta_index=s_bl, ctx=ctx))
-    cov = np.asarray(mean.cp_cov, dtype=float)
-    has_corr = bool(np.all(np.isfinite(cov)) and np.all(np.diag(cov) > 0))
-    oi.t3.append(make_t3_table(mean.t3amp, mean.t3amp_err, mean.cp, mean.cp_err, uv_m=uv_t3,
-                               sta_index=s_t3, ctx=ctx,
+    chans = channel_list(mean)
+
+    def stack(name):
+        return _stack(chans, lambda c: getattr(c, name))
+
+    oi.vis.append(make_vis_table(stack("vis_amp"), stack("vis_amp_err"), stack("vis_phi"),
+                                 stack("vis_phi_err"), uv_m=uv_bl, sta_index=s_bl, ctx=ctx))
+    oi.vis2.append(make_vis2_table(stack("v2"), stack("v2_err"), uv_m=uv_bl, sta_index=s_bl,
+                                   ctx=ctx))
+    nchan, ntri = len(chans), np.size(mean.cp)
+    if nchan > 1:
+        cov = mean.channel_cp_cov
+        has_corr = cov is not None and _joint_cov_valid(cov)
+        if has_corr:
+            order = _file_order(ntri, nchan)
+            cov = np.asarray(cov, dtype=float)[np.ix_(order, order)]
+    else:
+        cov = np.asarray(mean.cp_cov, dtype=float)
+        has_corr = _joint_cov_valid(cov)
+    oi.t3.append(make_t3_table(stack("t3amp"), stack("t3amp_err"), stack("cp"), stack("cp_err"),
+                               uv_m=uv_t3, sta_index=s_t3, ctx=ctx,
                                corrname=CORRNAME if has_corr else None,
-                               corrindx={"T3PHI": np.arange(1, 36)} if has_corr else None))
-    oi.q4.append(make_q4_table(mean.ca, mean.ca_err, uv_m=uv_q4, sta_index=s_q4, ctx=ctx))
+                               corrindx={"T3PHI": 1 + nchan * np.arange(ntri)}
+                               if has_corr else None))
+    oi.q4.append(make_q4_table(stack("ca"), stack("ca_err"), uv_m=uv_q4, sta_index=s_q4,
+                               ctx=ctx))
     if has_corr:
         oi.corr.append(make_corr_table(CORRNAME, cov))
     _put_response(oi, mean.response)
@@ -219,29 +293,45 @@ def mean_to_oifits(mean) -> OIFits:
 
 
 def mean_from_oifits(cls, oi: OIFits):
-    """MeanObservables from an oi OIFits."""
+    """MeanObservables (with its side channels and their joint CP covariance) from an
+    oi OIFits."""
     from ami3.datamodels.oifits import covariance_from_corr
 
     vis_t, v2_t = _first(oi.vis, "OI_VIS", oi.filename), _first(oi.vis2, "OI_VIS2", oi.filename)
     t3_t, q4_t = _first(oi.t3, "OI_T3", oi.filename), _first(oi.q4, "OI_Q4", oi.filename)
+    waves, bands, centre = _waves(oi)
+    nchan = waves.size
 
-    def c(tab, name):
-        return np.asarray(tab[name], dtype=float)[:, 0]
+    def c(tab, name, k):
+        a = np.asarray(tab[name], dtype=float)
+        return a[:, k] if a.ndim == 2 else a
 
-    cp_err = c(t3_t, "T3PHIERR")
+    ntri = len(t3_t)
+    err = np.stack([c(t3_t, "T3PHIERR", k) for k in range(nchan)], axis=-1)  # (ntri, nchan)
     corr = [t for t in oi.corr if t.meta.get("CORRNAME") == t3_t.meta.get("CORRNAME")]
+    joint = None
     if corr and "CORRINDX_T3PHI" in t3_t.colnames:
-        cov = covariance_from_corr(corr[0], cp_err, int(t3_t["CORRINDX_T3PHI"][0]))
-    else:
-        cov = np.diag(cp_err**2)
-    wl, bw = _wave(oi)
-    return cls(vis_amp=c(vis_t, "VISAMP"), vis_amp_err=c(vis_t, "VISAMPERR"),
-               vis_phi=c(vis_t, "VISPHI"), vis_phi_err=c(vis_t, "VISPHIERR"),
-               v2=c(v2_t, "VIS2DATA"), v2_err=c(v2_t, "VIS2ERR"), t3amp=c(t3_t, "T3AMP"),
-               t3amp_err=c(t3_t, "T3AMPERR"), cp=c(t3_t, "T3PHI"), cp_err=cp_err, cp_cov=cov,
-               ca=c(q4_t, "Q4AMP"), ca_err=c(q4_t, "Q4AMPERR"),
-               n_frames=int(oi.primary.get("AMI3NFRM", 0)),
-               u=np.asarray(vis_t["UCOORD"], dtype=float),
-               v=np.asarray(vis_t["VCOORD"], dtype=float),
-               wavelength=wl, bandwidth=bw, info=_info_from(oi), header=oi.primary.copy(),
-               filename=oi.filename or "", response=_get_response(oi))
+        file_cov = covariance_from_corr(corr[0], err.ravel(), int(t3_t["CORRINDX_T3PHI"][0]))
+        order = np.argsort(_file_order(ntri, nchan))  # channel-major index -> file index
+        joint = file_cov[np.ix_(order, order)]
+    info, header = _info_from(oi), oi.primary.copy()
+    products = []
+    for k in range(nchan):
+        cov = (joint[k * ntri:(k + 1) * ntri, k * ntri:(k + 1) * ntri] if joint is not None
+               else np.diag(err[:, k] ** 2))
+        products.append(cls(
+            vis_amp=c(vis_t, "VISAMP", k), vis_amp_err=c(vis_t, "VISAMPERR", k),
+            vis_phi=c(vis_t, "VISPHI", k), vis_phi_err=c(vis_t, "VISPHIERR", k),
+            v2=c(v2_t, "VIS2DATA", k), v2_err=c(v2_t, "VIS2ERR", k),
+            t3amp=c(t3_t, "T3AMP", k), t3amp_err=c(t3_t, "T3AMPERR", k),
+            cp=c(t3_t, "T3PHI", k), cp_err=err[:, k], cp_cov=cov,
+            ca=c(q4_t, "Q4AMP", k), ca_err=c(q4_t, "Q4AMPERR", k),
+            n_frames=int(oi.primary.get("AMI3NFRM", 0)),
+            u=np.asarray(vis_t["UCOORD"], dtype=float),
+            v=np.asarray(vis_t["VCOORD"], dtype=float),
+            wavelength=float(waves[k]), bandwidth=float(bands[k]), info=info, header=header,
+            filename=oi.filename or "", response=_get_response(oi) if k == centre else None))
+    main = _assemble_channels(products, centre)
+    if nchan > 1:
+        main.channel_cp_cov = joint
+    return main

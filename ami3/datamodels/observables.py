@@ -11,6 +11,15 @@
   (with real T3AMP), OI_Q4 (closure amplitudes, non-standard) and OI_CORR (the 35x35
   closure-phase correlation matrix referenced by OI_T3's CORRINDX_T3PHI).
 
+Several spectral channels (``side_channels``): the extraction can sample every splodge
+at s times its centre frequency as well; sampling baseline B at s x its frequency is
+observing it at wavelength lambda / s, so each scale is an OI_WAVELENGTH channel
+(EFF_WAVE = lambda / s, the same UCOORD/VCOORD) of the same tables, and OI_CORR holds the
+closure-phase correlations within and between channels. The product object is the
+centre channel (s = 1, what a single-channel file holds); ``side_channels`` are the
+others (objects of the same class, one channel each, no response table). The card
+``AMI3CHAN`` names the centre channel (1-based) in the files.
+
 Index conventions follow ``ami3.instrument.mask``: baselines are hole pairs (m, n), m < n,
 in ``baseline_pairs()`` order; triangles (i, j, k) in ``closure_triangles()`` order with
 closure phase arg(V_ij V_jk conj(V_ik)); quads in ``closure_quads()`` order. STA_INDEX in
@@ -39,6 +48,20 @@ from ami3.instrument.mask import baseline_pairs, closure_quads, closure_triangle
 FRAME_COLUMNS = ("INT", "MJD", "FLUX", "FRINGE_POWER", "DX", "DY", "BADFRAC", "USABLE")
 #: EXTNAME of the per-integration metrics table in a rawoi file.
 FRAMES_EXTNAME = "AMI3_FRAMES"
+#: Primary card: 1-based OI_WAVELENGTH channel of the splodge centres (several channels).
+CENTRE_CHANNEL_KEY = "AMI3CHAN"
+
+
+def channel_list(product) -> list:
+    """The product's channels in file order: the centre (``product``) and its
+    ``side_channels``, by decreasing wavelength (increasing splodge scale)."""
+    return sorted([product, *product.side_channels], key=lambda c: -float(c.wavelength))
+
+
+def centre_index(product) -> int:
+    """0-based index of the centre channel in :func:`channel_list`."""
+    return next(k for k, c in enumerate(channel_list(product)) if c is product)
+
 @dataclass
 class RawObservables:
     """Per-integration observables of one exposure (the ``rawoi`` product).
@@ -77,6 +100,8 @@ class RawObservables:
     header: fits.Header = field(default_factory=fits.Header)
     filename: str = ""
     response: Table | None = None
+    #: the other splodge-scale channels (RawObservables each, empty side_channels)
+    side_channels: list = field(default_factory=list)
 
     @property
     def nints(self) -> int:
@@ -133,7 +158,8 @@ class MeanObservables:
     ca, ca_err : (nquad,) closure amplitudes and errors
     n_frames : integrations used; keep : (nints,) bool mask of those used
     u, v : (nbl,) m on the sky; wavelength, bandwidth : m
-    info, header, filename, response : as in RawObservables
+    info, header, filename, response, side_channels : as in RawObservables
+    channel_cp_cov : joint closure-phase covariance of all channels (see the field)
     """
 
     vis_amp: np.ndarray
@@ -159,6 +185,11 @@ class MeanObservables:
     header: fits.Header = field(default_factory=fits.Header)
     filename: str = ""
     response: Table | None = None
+    #: the other splodge-scale channels (MeanObservables each, empty side_channels)
+    side_channels: list = field(default_factory=list)
+    #: (nchan * ntri, nchan * ntri) deg^2 closure-phase covariance of all channels in
+    #: ``channel_list`` order, channel-major; None when single-channel
+    channel_cp_cov: np.ndarray | None = None
 
     _MEAN_FIELDS = ("vis_amp", "vis_amp_err", "vis_phi", "vis_phi_err", "v2", "v2_err",
                     "t3amp", "t3amp_err", "cp", "cp_err", "cp_cov", "ca", "ca_err")
@@ -171,6 +202,8 @@ class MeanObservables:
 
             means = mean_observables(raw.vis, raw.v2, raw.bispectrum, keep=mask)
             product = MeanObservables.from_raw(raw, means)
+
+        Side channels are not averaged here (``ami3.steps.means.mean_product`` does).
         """
         values = {k: np.asarray(getattr(means, k)) for k in cls._MEAN_FIELDS}
         header = raw.header.copy()

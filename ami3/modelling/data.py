@@ -28,6 +28,9 @@ log = logging.getLogger(__name__)
 SMEAR_KEY = "AMI3SMR"
 #: Header keyword (ami3): number of integrations averaged (sample size of OI_CORR).
 NFRAMES_KEY = "AMI3NFRM"
+#: Header keyword (ami3 extract with several splodge scales): 1-based OI_WAVELENGTH channel
+#: of the splodge centres; the other channels sample the same splodges off centre.
+CENTRE_CHANNEL_KEY = "AMI3CHAN"
 
 
 @dataclass
@@ -78,6 +81,22 @@ class FitData:
     ca_group: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     #: the extraction's own response maps when its product has them (ami3's products do)
     response: Any = None
+    #: wavelength (m) of the splodge-centre channel when the other channels sample the
+    #: same splodges off centre (ami3 ``splodge_scales``; card AMI3CHAN), else None
+    centre_wave: float | None = None
+
+    def centre_channel(self) -> FitData:
+        """The cells of the splodge-centre channel only (``self`` when not multi-scale)."""
+        if self.centre_wave is None:
+            return self
+        near = 1e-6 * self.centre_wave
+        out = self.subset(v2=np.abs(self.v2_wave - self.centre_wave) < near,
+                          cp=np.abs(self.cp_wave - self.centre_wave) < near)
+        ca = np.abs(self.ca_wave - self.centre_wave) < near
+        for key in ("ca_uv", "ca_wave", "ca_band", "lca", "lca_err", "ca_sta", "ca_group"):
+            setattr(out, key, getattr(self, key)[ca])
+        out.centre_wave = None
+        return out
 
     @property
     def nv2(self) -> int:
@@ -129,7 +148,7 @@ class FitData:
         kw: dict[str, Any] = {"name": self.name, "corr": self.corr, "window": self.window,
                               "filter_name": self.filter_name,
                               "band_smeared": self.band_smeared, "nframes": self.nframes,
-                              "response": self.response}
+                              "response": self.response, "centre_wave": self.centre_wave}
         for key in ("v2_u", "v2_v", "v2_wave", "v2_band", "v2", "v2_err"):
             kw[key] = getattr(self, key)[v2]
         for key in ("cp_u1", "cp_v1", "cp_u2", "cp_v2", "cp_wave", "cp_band", "cp",
@@ -333,6 +352,12 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
             log.warning("%s: unreadable %s table (%s); modelling the field from the "
                         "header's window cards instead",
                         name, RESPONSE_EXTNAME, exc)
+    centre_wave = None
+    if header is not None and CENTRE_CHANNEL_KEY in header and oif.wavelength:
+        waves = np.atleast_1d(np.asarray(next(iter(oif.wavelength.values()))["EFF_WAVE"], float))
+        k = int(header[CENTRE_CHANNEL_KEY]) - 1
+        if waves.size > 1 and 0 <= k < waves.size:
+            centre_wave = float(waves[k])
     return FitData(
         name=name, v2_u=v2["u"], v2_v=v2["v"], v2_wave=v2["wave"], v2_band=v2["band"],
         v2=v2["v2"], v2_err=v2["err"], cp_u1=t3["u1"], cp_v1=t3["v1"], cp_u2=t3["u2"],
@@ -341,7 +366,8 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
         v2_corrindx=v2["ci"].astype(int) if corr is not None else None,
         cp_corrindx=t3["ci"].astype(int) if corr is not None else None,
         corr=corr, window=window, filter_name=filt, band_smeared=smeared,
-        nframes=int(nframes) if nframes else None, response=response, **ca,
+        nframes=int(nframes) if nframes else None, response=response,
+        centre_wave=centre_wave, **ca,
     )
 
 

@@ -27,6 +27,7 @@ from ami3.modelling.search import (
     default_rmax,
     make_grid,
     make_terms,
+    merge_minima,
     refine,
     refine_multi,
     resolution_mas,
@@ -177,17 +178,47 @@ def _with_companion(terms: list[Term], m: Minimum) -> list[Term]:
     return out
 
 
+def _rescored(terms: list[Term], res: SearchResult, fit_diameter: bool) -> SearchResult:
+    """``res`` (a search of the splodge-centre channels) with its minima refined again,
+    and chi2, degrees of freedom and significances, on all channels of ``terms``."""
+    kept = [m for m in (refine(terms, m.dra, m.ddec, m.flux, fit_diameter=fit_diameter)
+                        for m in res.minima) if res.grid.contains(m.dra, m.ddec)]
+    minima = sorted(merge_minima(kept, 0.5 * resolution_mas(terms)), key=lambda m: m.chi2)
+    chi2_single = sum(t.chi2_base() for t in terms)
+    ndof = sum(t.ndof for t in terms)
+    npar = 2 + len(terms) + int(fit_diameter)
+    for m in minima:
+        red = m.chi2 / max(ndof - npar, 1)
+        m.nsigma = nsigma(chi2_single, m.chi2, 2 + len(terms), red)
+        m.nsigma_global = nsigma_global(chi2_single, m.chi2, 2 + len(terms), res.n_eff, red)
+    return replace(res, minima=minima, chi2_single=chi2_single, ndof=ndof)
+
+
 def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> FitResult:
-    """Search for one companion jointly in ``datas`` (one position, one flux per file)."""
-    terms = make_terms(datas, set(options.observables), cov_model=options.cov_model,
-                       fit_diameter=options.fit_diameter, smear=options.smear,
-                       v2_scale=options.v2_scale)
+    """Search for one companion jointly in ``datas`` (one position, one flux per file).
+
+    Files with several splodge-scale channels (``FitData.centre_wave``) are searched on
+    their centre channel (the grid, its trials factor, the residual search's grid), and
+    every minimum and lattice alternative is then refitted and scored on all channels.
+    """
+    def make(ds: list[FitData]) -> list[Term]:
+        return make_terms(ds, set(options.observables), cov_model=options.cov_model,
+                          fit_diameter=options.fit_diameter, smear=options.smear,
+                          v2_scale=options.v2_scale)
+
+    terms = make(datas)
+    centre = [d.centre_channel() for d in datas]
+    multi = any(c is not d for c, d in zip(centre, datas, strict=True))
+    search_terms = make(centre) if multi else terms
     fit_d = bool(terms[0].diameter_mas > 0 or options.fit_diameter) and any(
         t.whitener.use_v2 for t in terms)
-    grid = make_grid(terms, sep_range=options.sep_range, step=options.step, box=options.box)
+    grid = make_grid(search_terms, sep_range=options.sep_range, step=options.step,
+                     box=options.box)
     log.info("grid %d x %d (%d cells), step %.3g mas", grid.dra.size, grid.ddec.size,
              int(grid.inside.sum()), grid.step)
-    res = search(terms, grid, nrefine=options.nrefine, fit_diameter=fit_d)
+    res = search(search_terms, grid, nrefine=options.nrefine, fit_diameter=fit_d)
+    if multi and res.minima:
+        res = _rescored(terms, res, fit_d)
     if not res.minima:
         from ami3.errors import ProcessingError
 
@@ -225,7 +256,8 @@ def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> F
     if np.any(np.isfinite(out.v2_scale)):
         log.info("V2 calibration factors (profiled): %s", np.round(out.v2_scale, 5))
     if options.residual_search:
-        out.second = _second_companion(terms, with_comp, grid, res, npar)
+        grid_comp = _with_companion(search_terms, res.minima[0]) if multi else with_comp
+        out.second = _second_companion(terms, grid_comp, grid, res, npar)
     if options.mcmc:
         out.mcmc = run_mcmc(terms, res.minima[0], ndof=res.ndof, fit_diameter=fit_d,
                             nwalkers=options.mcmc_walkers, nsteps=options.mcmc_steps,
@@ -288,7 +320,8 @@ def alternatives(terms: list[Term], res: SearchResult, grid: Grid, chi2_red: flo
 
 def _second_companion(terms: list[Term], with_comp: list[Term], grid, res: SearchResult,
                       npar: int) -> Companion | None:
-    """Grid search with the best companion in the scene, then a joint refinement of both."""
+    """Grid search with the best companion in the scene (``with_comp``: may hold only the
+    centre channels), then a joint refinement of both on ``terms``."""
     # the pair's significance comes from the joint refinement below, not the grid's trials
     r2 = search(with_comp, grid, nrefine=3, fit_diameter=False, trials=False)
     if not r2.minima:

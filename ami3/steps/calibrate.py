@@ -9,7 +9,7 @@ framework still logs, stamps provenance and saves ``<science stem>_caloi.fits``)
     CalibrateStep.call("sci_oi.fits", calibrators=["cal_oi.fits"], save_results=True)
 
 Targets and calibrators are ``MeanObservables``, ``RawObservables`` (averaged first with
-the extraction's :func:`ami3.core.averaging.mean_observables`, usable frames only) or
+``ami3.steps.means.mean_product``, usable frames only) or
 paths of ``*_oi.fits`` / ``*_rawoi.fits`` files. Calibrators given to ``run_with`` (or in
 the tuple) win over the ``calibrators`` parameter; with none at all the product is the
 *uncalibrated* target, flagged ``AMI3CAL = F``, ``CALSTAT = 'UNCALIBRATED'``, the reason
@@ -36,9 +36,10 @@ from ami3.core.calibration import (
     Measured,
     ObservableSet,
     calibrate,
+    channel_phase_covariance,
 )
 from ami3.datamodels.calints import POINTING_TOL_ARCSEC, exposure_pointing
-from ami3.datamodels.observables import MeanObservables, RawObservables
+from ami3.datamodels.observables import MeanObservables, RawObservables, channel_list
 from ami3.errors import InputDataError
 from ami3.stpipe import Param, Step
 from ami3.stpipe.provenance import file_checksum
@@ -91,12 +92,11 @@ def load_observables(source: Any) -> MeanObservables:
         source = kind.from_oifits(oi)
         source.filename = Path(source.filename).name
     if isinstance(source, RawObservables):
-        from ami3.core.averaging import mean_observables
+        from ami3.steps.means import mean_product
 
         if not source.usable.any():
             raise InputDataError(f"{source.filename}: no usable integration to average")
-        means = mean_observables(source.vis, source.v2, source.bispectrum, keep=source.usable)
-        return MeanObservables.from_raw(source, means)
+        return mean_product(source, source.usable)
     if not isinstance(source, MeanObservables):
         raise InputDataError(f"calibrate: cannot use a {type(source).__name__} as observables")
     return source
@@ -118,7 +118,7 @@ def _mode(obs: MeanObservables) -> tuple[str, str]:
 #: Extraction header cards (ami3 extract) a calibrator must share with its target, with
 #: the value a product from before the card was written had (None: unknown, not compared).
 EXTRACTION_KEYS = {"AMI3MTHD": None, "AMI3WTYP": None, "AMI3WSIZ": None, "AMI3WORD": None,
-                   "AMI3FRCH": 0.0}
+                   "AMI3FRCH": 0.0, "AMI3SPLS": "1"}
 
 
 def check_compatible(target: MeanObservables, cal: MeanObservables) -> None:
@@ -163,6 +163,32 @@ def calibrated_product(target: MeanObservables, cal: ObservableSet) -> MeanObser
         vis_phi=deg(cal.visphi.value), vis_phi_err=deg(cal.visphi.err),
         t3amp=cal.t3amp.value, t3amp_err=cal.t3amp.err, ca=cal.ca.value, ca_err=cal.ca.err,
         info=replace(target.info, is_psf=False), header=target.header.copy())
+
+
+def calibrate_channels(target: MeanObservables, cals: list[MeanObservables],
+                       result: CalibrationResult, centre: MeanObservables, *,
+                       scatter: str) -> MeanObservables:
+    """``centre`` (the calibrated centre channel, from ``result``) with every side channel
+    of ``target`` calibrated by the same channel of the calibrators ``result`` kept, and
+    the joint closure-phase covariance of the calibrated channels (None unless the target
+    and every kept calibrator carry theirs)."""
+    if not target.side_channels:
+        return centre
+    kept = [channel_list(cals[j]) for j in result.decision.kept]
+    chans, weights, blocks = [], [], []
+    for k, t in enumerate(channel_list(target)):
+        r = result if t is target else calibrate(
+            observable_set(t), [observable_set(c[k]) for c in kept], clip=False,
+            scatter=scatter)
+        p = centre if t is target else calibrated_product(t, r.observables)
+        chans.append(p)
+        weights.append(r.combined["cp"].weights.reshape(len(kept), -1))
+        blocks.append(np.asarray(p.cp_cov, dtype=float))
+    centre.side_channels = [p for p in chans if p is not centre]
+    covs = [target.channel_cp_cov] + [cals[j].channel_cp_cov for j in result.decision.kept]
+    centre.channel_cp_cov = None if any(c is None for c in covs) else channel_phase_covariance(
+        covs[0], covs[1:], np.concatenate(weights, axis=1), blocks)
+    return centre
 
 
 def calibrator_key(stem: str, n: int) -> str:
@@ -309,7 +335,9 @@ class CalibrateStep(Step):
         for j in result.decision.rejected:
             self.log.warning("calibrator %s rejected as discrepant (z = %.1f)",
                              _name(cals[j]), result.decision.z[j])
-        product = calibrated_product(target, result.observables)
+        product = calibrate_channels(target, cals, result,
+                                     calibrated_product(target, result.observables),
+                                     scatter=self.scatter)
         offsets = pointing_offsets(target, cals)
         if pointing_status(offsets, list(result.decision.kept)) == "MISMATCHED":
             far = [f'{_name(cals[j])} ({offsets[j]:.3f}")' for j in result.decision.kept

@@ -1,9 +1,10 @@
 """The ``clip`` step: frame selection and sigma clipping, then the per-exposure mean again.
 
 Takes the extraction's per-integration ``RawObservables`` (or a ``*_rawoi.fits`` path),
-selects frames with :func:`ami3.core.clipping.select_frames` and re-averages the kept ones
-with the extraction's own :func:`ami3.core.averaging.mean_observables`. The product is a
-``MeanObservables`` (suffix ``oi``, so it replaces the extraction's first average) that
+selects frames with :func:`ami3.core.clipping.select_frames` (on the centre channel) and
+re-averages the kept ones, every channel, with :func:`ami3.steps.means.mean_product`.
+The product is a ``MeanObservables`` (suffix ``oi``, replacing the extraction's first
+average) that
 also carries the table ``AMI3_CLIP``: one row per integration with KEEP, REASON and the
 metrics and z-scores the decision used.
 """
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from astropy.table import Table
 
-from ami3.core.averaging import mean_observables, too_few_integrations
+from ami3.core.averaging import too_few_integrations
 from ami3.core.clipping import (
     OBSERVABLES,
     ClipOptions,
@@ -27,6 +28,7 @@ from ami3.core.clipping import (
 )
 from ami3.datamodels.observables import MeanObservables, RawObservables
 from ami3.errors import ConfigError, InputDataError, ProcessingError
+from ami3.steps.means import mean_product
 from ami3.stpipe import Param, Step
 
 CLIP_EXTNAME = "AMI3_CLIP"
@@ -161,8 +163,7 @@ class ClipStep(Step):
             raise ProcessingError(f"{name}: only {sel.n_kept} of {raw.nints} integrations "
                                   f"survive clipping (rejected: {sel.counts()}); loosen "
                                   "steps.clip")
-        means = mean_observables(raw.vis, raw.v2, raw.bispectrum, keep=sel.keep)
-        mean = MeanObservables.from_raw(raw, means)
+        mean = mean_product(raw, sel.keep)  # the centre channel's selection for all
         table = clip_table(sel, np.asarray(raw.frames["INT"]))
         product = ClippedObservables(**{k: getattr(mean, k) for k in mean.__dataclass_fields__},
                                      clip_table=table)

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 
 import numpy as np
 from astropy.io import fits
 from astropy.table import Table
 
-from ami3.core.averaging import mean_observables, too_few_integrations
+from ami3.core.averaging import too_few_integrations
 from ami3.core.observables import (
     FRINGE_MAX_REACH,
     FRINGE_WEIGHTS,
@@ -27,9 +28,10 @@ from ami3.datamodels.observables import (
     RawObservables,
     response_table,
 )
-from ami3.errors import InputDataError
+from ami3.errors import ConfigError, InputDataError
 from ami3.instrument import HOLE_FLAT_TO_FLAT_M, MAS_PER_DEG, get_filter
 from ami3.instrument.orientation import exposure_cd
+from ami3.steps.means import mean_product
 from ami3.stpipe import Param, Step, torch_device
 
 _STRUCTURAL = re.compile(r"^(SIMPLE|BITPIX|NAXIS\d*|EXTEND|PCOUNT|GCOUNT|XTENSION|CHECKSUM"
@@ -98,6 +100,29 @@ def product_header(exposure: Exposure, opts: ExtractOptions,
     return h
 
 
+#: Splodge-sampling scales an extraction accepts (``splodge_scales``).
+SPLODGE_SCALE_BOUNDS = (0.8, 1.25)
+
+
+def _check_scales(scales: list[float]) -> str | None:
+    """Why ``splodge_scales`` is not usable (None when it is)."""
+    lo, hi = SPLODGE_SCALE_BOUNDS
+    if 1.0 not in scales:
+        return "must contain 1.0 (the splodge centres)"
+    if len(set(scales)) != len(scales):
+        return "has a repeated value"
+    if any(not lo <= s <= hi for s in scales):
+        return f"values must lie in [{lo}, {hi}]"
+    return None
+
+
+def scale_header(header: fits.Header, scales: list[float]) -> None:
+    """Record the splodge-sampling scales (card AMI3SPLS) when there are several."""
+    if len(scales) > 1:
+        header["AMI3SPLS"] = (",".join(f"{s:g}" for s in sorted(scales)),
+                              "splodges also sampled at these x centre freq.")
+
+
 #: The diagnostic plots ``save_plots`` writes: ``<stem>_extract_<tag>.png``.
 PLOT_TAGS = ("power", "v2", "cp")
 
@@ -144,6 +169,12 @@ class ExtractStep(Step):
         Param("rotation_range", float, 2.0, "search half-range, deg", bounds=(0.0, 10.0)),
         Param("scale_range", float, 0.02, "search half-range of the scale", bounds=(0.0, 0.1)),
         Param("flat_to_flat", float, HOLE_FLAT_TO_FLAT_M, "hole size, m", bounds=(0.5, 1.0)),
+        Param("splodge_scales", list, [1.0], "sample every splodge at these multiples of its "
+              "centre frequency, each written as an OI_WAVELENGTH channel at EFF_WAVE = "
+              "lambda / scale (same u, v; OI_CORR holds the closure-phase covariance between "
+              "channels); [0.95, 1.0, 1.05] breaks the lattice aliasing of one file (costs "
+              "one extraction per scale; only the centre 1.0 has response maps)", item=float,
+              validator=_check_scales),
         Param("save_plots", bool, False, "write diagnostic PNGs"),
         Param("save_oi", bool, True, "also write the per-exposure _oi.fits (off in the pipeline, "
               "where the clip step writes the final one)"),
@@ -187,6 +218,9 @@ class ExtractStep(Step):
             self.log.warning("%s: %s is undersampled; long-baseline splodges alias and "
                              "overlap, so its observables are unreliable (and its products "
                              "carry no AMI3_RESPONSE table)", name, filt.name)
+        if self.method == "fringe" and len(self.splodge_scales) > 1:
+            raise ConfigError("steps.extract: splodge_scales needs a Fourier method (dft or "
+                              "mft); the fringe fit models the fringes at the splodge centres")
         opts = self._options(exposure)
         centres = _centres(exposure)
         if centres is None:
@@ -194,6 +228,13 @@ class ExtractStep(Step):
         m = extract_raw(exposure.sci, exposure.meta.pixel_scale, filt.name, centres=centres,
                         options=opts, device=self.device, chunk=self.chunk,
                         threads=self.threads or None, progress=self.progress)
+        sides = [(s, extract_raw(exposure.sci, exposure.meta.pixel_scale, filt.name,
+                                 centres=centres, options=replace(opts, scale=opts.scale * s),
+                                 device=self.device, chunk=self.chunk,
+                                 threads=self.threads or None, response=False))
+                 for s in sorted(self.splodge_scales) if s != 1.0]
+        for _, ms in sides:  # one frame selection for all channels
+            m.usable &= ms.usable
         info = ObservationInfo.from_meta(exposure.meta)
         uv = sky_uv(m.plan.geom.freq, m.plan.geom.wavelength, exposure.meta.pixel_scale,
                     cd=exposure.meta.cd, pa_aper=exposure.meta.pa_aper)
@@ -209,11 +250,17 @@ class ExtractStep(Step):
             wavelength=m.plan.geom.wavelength, bandwidth=filt.bandwidth, info=info,
             header=product_header(exposure, opts, m.read_ratio), filename=name,
             response=response)
+        scale_header(raw.header, list(self.splodge_scales))
+        # sampling at s x the centre frequency = observing at lambda / s on the same (u, v)
+        raw.side_channels = [
+            replace(raw, vis=ms.vis, v2=ms.v2, v2_bias=ms.v2_bias, bispectrum=ms.bispectrum,
+                    cp=ms.cp, ca=ms.ca, wavelength=raw.wavelength / s,
+                    bandwidth=raw.bandwidth / s, response=None, side_channels=[])
+            for s, ms in sides]
         n_ok = int(m.usable.sum())
         if n_ok == 0:
             raise InputDataError(f"{name}: no usable integration (all frames bad)")
-        means = mean_observables(raw.vis, raw.v2, raw.bispectrum, keep=m.usable)
-        mean = MeanObservables.from_raw(raw, means)
+        mean = mean_product(raw, m.usable)
         self.log.info("%s: %d/%d usable integrations, mean |CP| rms %.3f deg, median CP err "
                       "%.3f deg", name, n_ok, exposure.nints, float(np.sqrt(np.mean(mean.cp**2))),
                       float(np.median(mean.cp_err)))
