@@ -42,9 +42,12 @@ from ami3.simulate import SimParams, simulate_exposure
 
 #: extraction settings; several: one calibrated product each, fitted together (one position,
 #: one flux each); ``dft3``: every splodge sampled at 0.95, 1 and 1.05 times its centre
-#: frequency (the mask scale), three "channels" whose lattices differ
+#: frequency (the mask scale), three "channels" whose lattices differ; ``scales3``: the
+#: same samples as OI_WAVELENGTH channels of one product (``splodge_scales``), their joint
+#: closure-phase covariance in OI_CORR
 METHODS = {"dft": [{"method": "dft"}], "fringe6": [{"method": "fringe", "fringe_reach": 6.0}],
-           "dft3": [{"scale": 0.95}, {}, {"scale": 1.05}]}
+           "dft3": [{"scale": 0.95}, {}, {"scale": 1.05}],
+           "scales3": [{"splodge_scales": [0.95, 1.0, 1.05]}]}
 
 
 def alias_spacing(filt: str) -> float:

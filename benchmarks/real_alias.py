@@ -40,9 +40,11 @@ ABDOR_C = (328.0, 280.5)  # sep mas, PA deg
 NEAR_C_MAS = 30.0
 #: extraction settings; several: one calibrated product each, fitted together (one position,
 #: one flux each): ``dft3`` samples every splodge at 0.95, 1 and 1.05 times its centre
-#: frequency (the mask scale; triangles still close), as three "channels"
+#: frequency (the mask scale; triangles still close), as three "channels"; ``scales3``: the
+#: same as three OI_WAVELENGTH channels of one product (``splodge_scales``, joint OI_CORR)
 EXTRACT = {"dft": [{}], "fringe6": [{"method": "fringe", "fringe_reach": 6.0}],
-           "dft3": [{"scale": 0.95}, {}, {"scale": 1.05}]}
+           "dft3": [{"scale": 0.95}, {}, {"scale": 1.05}],
+           "scales3": [{"splodge_scales": [0.95, 1.0, 1.05]}]}
 
 
 def _quiet() -> None:
