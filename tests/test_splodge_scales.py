@@ -153,3 +153,50 @@ def test_bad_scales_are_refused():
     for bad in ([0.95, 1.05], [1.0, 1.0], [1.0, 1.5]):
         with pytest.raises(ConfigError, match="splodge_scales"):
             ExtractStep(splodge_scales=bad)
+
+
+@pytest.fixture(scope="module")
+def alias_case(tmp_path_factory):
+    """A F480M binary one alias-lattice spacing from its star (dmag 3) and its
+    calibrator, through the default pipeline with three splodge scales."""
+    from ami3.instrument import FILTERS
+    from ami3.instrument.mask import HOLE_CENTRES_M, baseline_pairs
+    from ami3.modelling.aliases import lattice_vectors
+    from ami3.pipeline import build_pipeline
+    from ami3.simulate import SimParams, simulate_exposure
+
+    d = tmp_path_factory.mktemp("alias")
+    b = np.array([HOLE_CENTRES_M[n] - HOLE_CENTRES_M[m] for m, n in baseline_pairs()])
+    sep = float(np.hypot(*lattice_vectors(b[:, 0], b[:, 1], FILTERS["F480M"].pivot,
+                                          3000.0)[0]))
+    common = dict(filter="F480M", nints=8, photons=1e7, visit_seed=11, piston_rms_nm=10.0,
+                  roll_deg=30.0)
+    cal = d / "jw09999002001_01101_00001_nis_calints.fits"
+    sci = d / "jw09999001001_01101_00001_nis_calints.fits"
+    simulate_exposure(SimParams(scene="point", seed=12, target_name="CAL", is_psf=True,
+                                **common)).write(cal)
+    simulate_exposure(SimParams(scene="binary", sep_mas=sep, pa_deg=140.0, dmag=3.0, seed=11,
+                                target_name="BIN", **common)).write(sci)
+    build_pipeline({"output_dir": str(d), "steps": {
+        "extract": {"splodge_scales": SCALES}, "calibrate": {"save_results": True}}}
+    ).run_inputs([sci], [cal], progress=False)
+    return d / "jw09999001001_01101_00001_nis_caloi.fits", sep
+
+
+def test_fit_decides_an_alias_the_centre_channel_cannot(alias_case):
+    from ami3.modelling import FitOptions, fit_companion, load_fitdata
+    from ami3.modelling.models import SceneModel
+
+    path, sep = alias_case
+    data = load_fitdata(path)
+    assert data.centre_wave is not None and len(np.unique(data.cp_wave)) == 3
+    assert SceneModel(data, smear=False).response is not None  # the product's maps
+    truth = np.array(sep_pa_to_radec(sep, 140.0))
+    opts = FitOptions(residual_search=False)
+    centre = fit_companion([data.centre_channel()], opts)  # = the default extraction
+    assert centre.ambiguous
+    fit = fit_companion([data], opts)
+    assert not fit.ambiguous
+    assert np.hypot(fit.best.dra_mas - truth[0], fit.best.ddec_mas - truth[1]) < 10.0
+    assert abs(fit.best.dmag[0] - 3.0) < 0.3
+    assert min(a.dchi2_scaled for a in fit.alternatives if a.lattice) > 25.0

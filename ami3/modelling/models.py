@@ -144,8 +144,10 @@ class SceneModel:
         #: exact per-baseline window response (exact-frequency extractions in one channel)
         self.response: WindowResponse | None = None
         single = bool(self.u.size) and np.ptp(self.wave) == 0
-        if single and data.response is not None:
-            # the extraction's own maps (every ami3 product): its band smearing is in them
+        if data.response is not None and (single or data.centre_wave is not None):
+            # the extraction's own maps (every ami3 product): its band smearing is in them;
+            # splodge-scale channels (same u, v) get the centre channel's maps, an
+            # approximation (the maps of a sample off the splodge centre differ slightly)
             self.response = data.response.for_points(self.u, self.v)
             self.smear = self.smear and self.response is None
         if self.response is None and not data.band_smeared and single:
