@@ -25,6 +25,7 @@ from ami3.modelling.search import (
     SearchResult,
     Term,
     default_rmax,
+    grid_chi2,
     make_grid,
     make_terms,
     merge_minima,
@@ -178,15 +179,32 @@ def _with_companion(terms: list[Term], m: Minimum) -> list[Term]:
     return out
 
 
+#: Minima of a centre-channel search whose all-channel chi2 (flux profiled at the centre
+#: channel's position) is within this multiple of ``AMBIGUOUS_DCHI2`` (scaled) of the
+#: lowest are refitted on all channels; the others keep that chi2 (an upper bound).
+RESCORE_MARGIN = 4.0
+
+
 def _rescored(terms: list[Term], res: SearchResult, fit_diameter: bool) -> SearchResult:
-    """``res`` (a search of the splodge-centre channels) with its minima refined again,
-    and chi2, degrees of freedom and significances, on all channels of ``terms``."""
-    kept = [m for m in (refine(terms, m.dra, m.ddec, m.flux, fit_diameter=fit_diameter)
-                        for m in res.minima) if res.grid.contains(m.dra, m.ddec)]
-    minima = sorted(merge_minima(kept, 0.5 * resolution_mas(terms)), key=lambda m: m.chi2)
+    """``res`` (a search of the splodge-centre channels) scored on all channels of
+    ``terms``: every minimum's chi2 with its fluxes profiled at its position, the
+    competitive ones refined again (``RESCORE_MARGIN``), then degrees of freedom and
+    significances."""
     chi2_single = sum(t.chi2_base() for t in terms)
     ndof = sum(t.ndof for t in terms)
     npar = 2 + len(terms) + int(fit_diameter)
+    x = np.array([m.dra for m in res.minima])
+    y = np.array([m.ddec for m in res.minima])
+    chi2, flux = grid_chi2(terms, x, y)
+    red = max(float(chi2.min()) / max(ndof - npar, 1), 1.0)
+    near = chi2 - chi2.min() < RESCORE_MARGIN * AMBIGUOUS_DCHI2 * red
+    kept = []
+    for m, c, f, close in zip(res.minima, chi2, flux, near, strict=True):
+        m = (refine(terms, m.dra, m.ddec, f, fit_diameter=fit_diameter) if close else
+             replace(m, flux=np.asarray(f, float), chi2=float(c), cov=None))
+        if res.grid.contains(m.dra, m.ddec):
+            kept.append(m)
+    minima = sorted(merge_minima(kept, 0.5 * resolution_mas(terms)), key=lambda m: m.chi2)
     for m in minima:
         red = m.chi2 / max(ndof - npar, 1)
         m.nsigma = nsigma(chi2_single, m.chi2, 2 + len(terms), red)

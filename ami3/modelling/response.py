@@ -71,6 +71,9 @@ class WindowResponse:
     #: windowed flux (n, n) that weights the centring when it is not ``gain`` (a fringe
     #: fit: its window places the fit, the fit gives the flux)
     centring_gain: np.ndarray | None = None
+    #: (npoints,) row of ``rho`` for each point when points share maps (splodge-scale
+    #: channels: one map per baseline), else None (one row per point)
+    point_index: np.ndarray | None = None
 
     def _weights(self, dra: np.ndarray, ddec: np.ndarray):
         a, h = self.axis, self.axis[1] - self.axis[0]
@@ -91,7 +94,8 @@ class WindowResponse:
 
     def splodge(self, dra: np.ndarray, ddec: np.ndarray) -> np.ndarray:
         """rho_b (..., npoints) complex at offsets (...) mas from the window centre."""
-        return self._interp(self.rho, dra, ddec)
+        rho = self._interp(self.rho, dra, ddec)
+        return rho if self.point_index is None else rho[..., self.point_index]
 
     def flux(self, dra: np.ndarray, ddec: np.ndarray) -> np.ndarray:
         """G (...) at offsets (...) mas from the window centre."""
@@ -184,19 +188,27 @@ class ProductResponse:
         """Maps for model points (u, v) (npoints,) m: each point's baseline, conjugated
         where the point is its mirror (V(-u) = conj V(u)); None when a point matches no
         baseline."""
-        rho = []
+        keys = []  # (baseline, mirrored) of each point
         for pu, pv in zip(u, v, strict=True):
             same = np.hypot(self.u - pu, self.v - pv) < tol_m
             mirror = np.hypot(self.u + pu, self.v + pv) < tol_m
             if same.any():
-                rho.append(self.rho[np.argmax(same)])
+                keys.append((int(np.argmax(same)), False))
             elif mirror.any():
-                rho.append(np.conj(self.rho[np.argmax(mirror)]))
+                keys.append((int(np.argmax(mirror)), True))
             else:
                 return None
+        unique = sorted(set(keys))
+        rho = np.array([np.conj(self.rho[b]) if m else self.rho[b] for b, m in unique])
+        index = None
+        if len(unique) < len(keys):  # points sharing a baseline's maps: interpolate once
+            row = {k: i for i, k in enumerate(unique)}
+            index = np.array([row[k] for k in keys])
+        else:
+            rho = np.array([np.conj(self.rho[b]) if m else self.rho[b] for b, m in keys])
         moment = np.einsum("ij,jab->iab", self.cd, self.moment)  # pixels -> sky mas
-        return DetectorResponse(self.offsets, np.array(rho), self.gain, moment,
-                                self.centring_gain, np.linalg.inv(self.cd))
+        return DetectorResponse(self.offsets, rho, self.gain, moment, self.centring_gain,
+                                index, np.linalg.inv(self.cd))
 
 
 def window_profile(r: np.ndarray, window: FovWindow) -> np.ndarray:
