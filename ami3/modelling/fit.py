@@ -11,6 +11,7 @@ import numpy as np
 from ami3.instrument.orientation import radec_to_sep_pa
 from ami3.modelling.aliases import (
     AMBIGUOUS_DCHI2,
+    UNAMBIGUOUS_NSIGMA,
     Alternative,
     effective_wave,
     is_ambiguous,
@@ -181,7 +182,8 @@ def _with_companion(terms: list[Term], m: Minimum) -> list[Term]:
 
 #: Minima of a centre-channel search whose all-channel chi2 (flux profiled at the centre
 #: channel's position) is within this multiple of ``AMBIGUOUS_DCHI2`` (scaled) of the
-#: lowest are refitted on all channels; the others keep that chi2 (an upper bound).
+#: best are refitted on all channels; the others keep that chi2 (an upper bound), and so
+#: do all when the best is below ``UNAMBIGUOUS_NSIGMA`` (the verdict is "ambiguous").
 RESCORE_MARGIN = 4.0
 
 
@@ -196,12 +198,17 @@ def _rescored(terms: list[Term], res: SearchResult, fit_diameter: bool) -> Searc
     x = np.array([m.dra for m in res.minima])
     y = np.array([m.ddec for m in res.minima])
     chi2, flux = grid_chi2(terms, x, y)
-    red = max(float(chi2.min()) / max(ndof - npar, 1), 1.0)
-    near = chi2 - chi2.min() < RESCORE_MARGIN * AMBIGUOUS_DCHI2 * red
+    k = int(np.argmin(chi2))
+    first = refine(terms, x[k], y[k], flux[k], fit_diameter=fit_diameter)
+    red = max(first.chi2 / max(ndof - npar, 1), 1.0)
+    near = chi2 - first.chi2 < RESCORE_MARGIN * AMBIGUOUS_DCHI2 * red
+    if nsigma(chi2_single, first.chi2, 2 + len(terms), red) < UNAMBIGUOUS_NSIGMA:
+        near[:] = False  # ambiguous whatever the others' exact chi2: no refits
     kept = []
-    for m, c, f, close in zip(res.minima, chi2, flux, near, strict=True):
-        m = (refine(terms, m.dra, m.ddec, f, fit_diameter=fit_diameter) if close else
-             replace(m, flux=np.asarray(f, float), chi2=float(c), cov=None))
+    for i, (m, c, f) in enumerate(zip(res.minima, chi2, flux, strict=True)):
+        m = first if i == k else (
+            refine(terms, m.dra, m.ddec, f, fit_diameter=fit_diameter) if near[i] else
+            replace(m, flux=np.asarray(f, float), chi2=float(c), cov=None))
         if res.grid.contains(m.dra, m.ddec):
             kept.append(m)
     minima = sorted(merge_minima(kept, 0.5 * resolution_mas(terms)), key=lambda m: m.chi2)
