@@ -299,8 +299,9 @@ def alternatives(terms: list[Term], res: SearchResult, grid: Grid, chi2_red: flo
 
     The field is the default search annulus or the searched one, whichever reaches
     further: a narrowed search range (a prior) never hides an alias. Lattice vectors come
-    from each file's baselines at its effective wavelength (``aliases``; the union over
-    files: several filters each have their own lattice). A refit that falls back onto
+    from each file's baselines at its effective wavelength (its splodge-centre channel's
+    where it has splodge-scale channels; ``aliases``; the union over files: several
+    filters each have their own lattice). A refit that falls back onto
     the best (within half a resolution element) is dropped.
     """
     best = res.minima[0]
@@ -311,8 +312,9 @@ def alternatives(terms: list[Term], res: SearchResult, grid: Grid, chi2_red: flo
     shifts: list[np.ndarray] = []
     for t in terms:
         u, v, _, _ = t.data.uv_points()
-        wave = effective_wave(np.concatenate([t.data.v2_wave, t.data.cp_wave]),
-                              np.concatenate([t.data.v2_band, t.data.cp_band]))
+        wave = t.data.centre_wave or effective_wave(  # splodge-scale files: the centre's
+            np.concatenate([t.data.v2_wave, t.data.cp_wave]),
+            np.concatenate([t.data.v2_band, t.data.cp_band]))
         for sh in lattice_vectors(u, v, wave, rfield + r_best):
             if all(np.hypot(*(sh - o)) > 0.25 * res_mas for o in shifts):
                 shifts.append(sh)
