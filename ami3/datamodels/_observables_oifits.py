@@ -8,7 +8,7 @@ import numpy as np
 from astropy.io import fits
 from astropy.table import Table
 
-from ami3.datamodels.observables import CENTRE_CHANNEL_KEY, centre_index, channel_list
+from ami3.datamodels.channels import CENTRE_CHANNEL_KEY, centre_index, channel_list
 from ami3.datamodels.observation import RESPONSE_EXTNAME, ObservationInfo
 from ami3.datamodels.oifits import (
     ObsContext,

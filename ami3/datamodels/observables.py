@@ -41,6 +41,7 @@ import numpy as np
 from astropy.io import fits
 from astropy.table import Table
 
+from ami3.datamodels.channels import CENTRE_CHANNEL_KEY, centre_index, channel_list
 from ami3.datamodels.observation import RESPONSE_EXTNAME, ObservationInfo
 from ami3.instrument.mask import baseline_pairs, closure_quads, closure_triangles
 
@@ -48,20 +49,8 @@ from ami3.instrument.mask import baseline_pairs, closure_quads, closure_triangle
 FRAME_COLUMNS = ("INT", "MJD", "FLUX", "FRINGE_POWER", "DX", "DY", "BADFRAC", "USABLE")
 #: EXTNAME of the per-integration metrics table in a rawoi file.
 FRAMES_EXTNAME = "AMI3_FRAMES"
-#: Primary card: 1-based OI_WAVELENGTH channel of the splodge centres (several channels).
-CENTRE_CHANNEL_KEY = "AMI3CHAN"
-
-
-def channel_list(product) -> list:
-    """The product's channels in file order: the centre (``product``) and its
-    ``side_channels``, by decreasing wavelength (increasing splodge scale)."""
-    return sorted([product, *product.side_channels], key=lambda c: -float(c.wavelength))
-
-
-def centre_index(product) -> int:
-    """0-based index of the centre channel in :func:`channel_list`."""
-    return next(k for k, c in enumerate(channel_list(product)) if c is product)
-
+__all__ = ["CENTRE_CHANNEL_KEY", "FRAMES_EXTNAME", "FRAME_COLUMNS", "MeanObservables",
+           "RawObservables", "centre_index", "channel_list", "response_table"]
 @dataclass
 class RawObservables:
     """Per-integration observables of one exposure (the ``rawoi`` product).

@@ -28,9 +28,6 @@ log = logging.getLogger(__name__)
 SMEAR_KEY = "AMI3SMR"
 #: Header keyword (ami3): number of integrations averaged (sample size of OI_CORR).
 NFRAMES_KEY = "AMI3NFRM"
-#: Header keyword (ami3 extract with several splodge scales): 1-based OI_WAVELENGTH channel
-#: of the splodge centres; the other channels sample the same splodges off centre.
-CENTRE_CHANNEL_KEY = "AMI3CHAN"
 
 
 @dataclass
@@ -352,6 +349,8 @@ def fitdata_from_oifits(oif: Any, name: str = "", *, target_id: int | None = Non
             log.warning("%s: unreadable %s table (%s); modelling the field from the "
                         "header's window cards instead",
                         name, RESPONSE_EXTNAME, exc)
+    from ami3.datamodels.channels import CENTRE_CHANNEL_KEY
+
     centre_wave = None
     if header is not None and CENTRE_CHANNEL_KEY in header and oif.wavelength:
         waves = np.atleast_1d(np.asarray(next(iter(oif.wavelength.values()))["EFF_WAVE"], float))
