@@ -133,7 +133,9 @@ def test_each_channel_calibrated_by_its_own(bright):
 def test_multichannel_products_round_trip(bright):
     d, raws, _ = bright
     raw = raws["sci"]
-    back = RawObservables.from_oifits(read_oifits(d / "jw_sci_nis_rawoi.fits"))
+    rawoi = read_oifits(d / "jw_sci_nis_rawoi.fits")
+    assert validate_oifits(rawoi) == [] and rawoi.t3[0]["T3PHI"].shape == (raw.nints * 35, 3)
+    back = RawObservables.from_oifits(rawoi)
     assert len(back.side_channels) == 2 and back.response is not None
     for a, b in zip(channel_list(raw), channel_list(back), strict=True):
         assert np.allclose(a.vis, b.vis, rtol=1e-6, atol=1e-9)
@@ -200,3 +202,15 @@ def test_fit_decides_an_alias_the_centre_channel_cannot(alias_case):
     assert np.hypot(fit.best.dra_mas - truth[0], fit.best.ddec_mas - truth[1]) < 10.0
     assert abs(fit.best.dmag[0] - 3.0) < 0.3
     assert min(a.dchi2_scaled for a in fit.alternatives if a.lattice) > 25.0
+
+
+def test_an_independent_reader_sees_three_channels(bright):
+    oifits = pytest.importorskip("oifits")
+    import warnings
+
+    d, _, _ = bright
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        o = oifits.open(str(d / "jw_sci_nis_caloi.fits"), quiet=True)
+    assert len(o.t3) == 35 and len(o.vis2) == 21
+    assert np.asarray(o.t3[0].t3phi).shape == (3,)
