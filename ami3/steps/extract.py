@@ -172,8 +172,8 @@ class ExtractStep(Step):
         Param("splodge_scales", list, [1.0], "sample every splodge at these multiples of its "
               "centre frequency, each written as an OI_WAVELENGTH channel at EFF_WAVE = "
               "lambda / scale (same u, v; OI_CORR holds the closure-phase covariance between "
-              "channels); [0.95, 1.0, 1.05] breaks the lattice aliasing of one file (costs "
-              "one extraction per scale; only the centre 1.0 has response maps)", item=float,
+              "channels); [0.95, 1.0, 1.05] breaks the lattice aliasing of one file (one "
+              "extraction per scale; the response maps are the centre's, used for all)", item=float,
               validator=_check_scales),
         Param("save_plots", bool, False, "write diagnostic PNGs"),
         Param("save_oi", bool, True, "also write the per-exposure _oi.fits (off in the pipeline, "
