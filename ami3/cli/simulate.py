@@ -7,7 +7,7 @@ import textwrap
 
 from ami3.cli import add_verbose
 from ami3.errors import ConfigError
-from ami3.simulate.params import (
+from ami3.simulate.constants import (
     NIRISS_INTRAPIXEL_EDGE,
     NIRISS_IPC_DIAGONAL,
     NIRISS_IPC_EDGE,
@@ -16,7 +16,7 @@ from ami3.simulate.params import (
 
 #: flag -> SimParams field
 _FLAGS = {
-    "filter": "filter", "nints": "nints", "photons": "photons", "scene": "scene",
+    "filter": "filter", "pupil": "pupil", "nints": "nints", "photons": "photons", "scene": "scene",
     "sep": "sep_mas", "pa": "pa_deg", "dmag": "dmag", "size": "size_mas", "roll": "roll_deg",
     "offset": "offset_px", "jitter": "jitter_px", "piston_rms": "piston_rms_nm",
     "visit_seed": "visit_seed", "bad_pixels": "bad_pixels", "hot_pixels": "hot_pixels",
@@ -59,14 +59,22 @@ configuration files (ami3 simulate CONFIG.toml [CONFIG2.toml ...]):
 
 
 def _config_help() -> str:
-    from ami3.simulate import config
+    """The file format of ``ami3.simulate.config``'s docstring, read from its source: importing
+    the simulator (scipy and all) for ``ami3 --help`` would cost more than the rest."""
+    import ast
+    from pathlib import Path
 
-    part = (config.__doc__ or "").split("Format::", 1)[-1].strip("\n")
+    import ami3
+
+    source = Path(ami3.__file__).parent / "simulate" / "config.py"
+    doc = ast.get_docstring(ast.parse(source.read_text(encoding="utf-8")), clean=False)
+    part = (doc or "").split("Format::", 1)[-1].strip("\n")
     block, _, rest = part.partition("\n\nKeys")
     return textwrap.dedent(block) + "\n\nKeys" + rest.replace(":class:", "").replace("``", "")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``ami3 simulate`` (configuration files, or ``--out`` with scene flags)."""
     p = sub.add_parser(
         "simulate",
         help="simulate NIRISS AMI calints files (point, binary, extended; noise, defects)",
@@ -79,6 +87,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="configuration files with [[exposure]] tables (instead of --out)")
     p.add_argument("--out", metavar="FILE", help="output calints file")
     p.add_argument("--filter", help="F277W, F380M, F430M or F480M (default F480M)")
+    p.add_argument("--pupil", type=str.upper, choices=["NRM", "CLEARP"],
+                   help="NRM (the mask, default) or CLEARP (the full pupil, for kernel phase)")
     p.add_argument("--nints", type=int, help="integrations (default 50)")
     p.add_argument("--photons", type=float, help="scene photons per integration (default 1e7)")
     p.add_argument("--scene", choices=["point", "binary", "disk", "gaussian", "ring"],
@@ -140,6 +150,8 @@ def _params_from_flags(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    """Write simulated calints files (from CONFIG.toml files, or one from the flags) and print
+    what each holds; returns 0."""
     from ami3.simulate import read_truth, run_config, simulate_exposure
 
     used = [f"--{flag.replace('_', '-')}" for flag in _FLAGS if getattr(args, flag) is not None]

@@ -75,7 +75,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 
 import numpy as np
-from scipy.special import ndtri_exp
 
 from ami3.instrument import wrap_phase
 
@@ -135,10 +134,12 @@ class Combined:
 
     @property
     def ncal(self) -> int:
+        """Number of calibrators combined."""
         return int(self.weights.shape[0])
 
     @property
     def sum_w2(self) -> np.ndarray:
+        """Sum over calibrators of the squared weights, shape of one calibrator's values."""
         return np.sum(self.weights**2, axis=0)
 
     @property
@@ -342,6 +343,7 @@ def _chi2_point_source(x: Measured, kind: str, rank_tol: float = 1e-10) -> tuple
 def _z_from_chi2(chi2: float, dof: int) -> float:
     if dof <= 0:
         return float("nan")
+    from scipy.special import ndtri_exp
     from scipy.stats import chi2 as chi2_dist  # lazy: scipy.stats costs ~1 s to import
 
     return float(-ndtri_exp(chi2_dist.logsf(chi2, dof)))

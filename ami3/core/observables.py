@@ -39,6 +39,7 @@ from ami3.core.fringes import (
     fringe_operator,
     smooth_reach,
 )
+from ami3.core.names import FRINGE_MAX_REACH, FRINGE_WEIGHTS  # noqa: F401  (re-exported)
 from ami3.core.response import ResponseMaps, padded_point_source, response_maps
 from ami3.core.splodges import (
     GRID_METHODS,
@@ -55,11 +56,6 @@ from ami3.instrument.mask import triangle_baselines
 from ami3.threads import cpu_threads
 
 log = logging.getLogger(__name__)
-
-
-FRINGE_WEIGHTS = ("noise", "uniform")
-#: Largest ``fringe_reach``, pixels (the moved point sources stay well inside the padding).
-FRINGE_MAX_REACH = 12.0
 
 
 @dataclass(frozen=True)
@@ -124,6 +120,7 @@ class ExtractionPlan:
 
     @property
     def n_splodge_cols(self) -> int:
+        """DFT columns for the 21 splodges: 21 for the ``dft`` method, else 0."""
         return 21 if self.options.method == "dft" else 0
 
     def kernel(self, device, dtype, window_centre: tuple[float, float] | None = None

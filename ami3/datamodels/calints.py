@@ -15,11 +15,10 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from astropy.io import fits
-from astropy.table import Table
-from astropy.time import Time
 
 from ami3.datamodels.io import atomic_write_hdulist, atomic_write_stream
 from ami3.datamodels.streaming import IntegrationCube, RawCube, is_lazy
@@ -27,9 +26,14 @@ from ami3.errors import InputDataError
 from ami3.instrument import DQ, NIRISS_V3I_YANG_DEG, NIRISS_VPARITY, PIXEL_SCALE_MAS, aperture_pa
 from ami3.instrument.orientation import pixel_scale_from_cd
 
+if TYPE_CHECKING:  # astropy.table and astropy.time load where a table or a date is read
+    from astropy.table import Table
+
 log = logging.getLogger(__name__)
 
 AMI_EXP_TYPES = ("NIS_AMI",)
+#: Pupil-wheel elements ami3 reduces: the mask (AMI) and the full pupil (kernel phase).
+PUPILS = ("NRM", "CLEARP")
 
 
 @dataclass
@@ -93,6 +97,7 @@ class Exposure:
 
     @property
     def nints(self) -> int:
+        """Number of integrations (the first axis of ``sci``)."""
         return int(self.sci.shape[0])
 
     @property
@@ -239,6 +244,8 @@ def _mjd_and_problem(header: fits.Header) -> tuple[float, str | None]:
     if not date:
         return float("nan"), "no observation time (none of EXPMID, EXPSTART, DATE-OBS)"
     text = f"{date}T{time}" if "T" not in str(date) else str(date)
+    from astropy.time import Time
+
     try:
         return float(Time(text, scale="utc").mjd), None
     except ValueError:
@@ -292,7 +299,7 @@ def peak_counts(path: Path, *, max_ints: int = 32) -> float:
 
 def mode_problem(path: Path, header: fits.Header) -> str | None:
     """One line saying why a (merged primary + SCI) header is no usable NIRISS AMI exposure
-    (not NIRISS, not AMI, not the NRM, no valid observation time), or None."""
+    (not NIRISS, not AMI, PUPIL neither NRM nor CLEARP, no valid observation time), or None."""
     instrument = str(header.get("INSTRUME", "")).strip()
     if instrument != "NIRISS":
         return f"{path}: INSTRUME is {instrument or 'absent'!r}, not NIRISS"
@@ -301,8 +308,9 @@ def mode_problem(path: Path, header: fits.Header) -> str | None:
         return (f"{path}: EXP_TYPE is {exp_type or 'absent'!r}, not an AMI exposure "
                 f"({', '.join(AMI_EXP_TYPES)})")
     pupil = str(header.get("PUPIL", "")).strip()
-    if pupil != "NRM":
-        return f"{path}: PUPIL is {pupil or 'absent'!r}; ami3 needs the NRM"
+    if pupil not in PUPILS:
+        return (f"{path}: PUPIL is {pupil or 'absent'!r}; ami3 needs NRM (aperture masking) "
+                "or CLEARP (kernel phase)")
     when = time_problem(header)
     return f"{path}: {when}" if when else None
 
@@ -421,6 +429,8 @@ class FileTables(Mapping):
                     warnings.simplefilter("ignore")
                     hdu = hdul[item]
                     hdu.verify("silentfix")
+                from astropy.table import Table
+
                 item = self._items[name] = Table.read(hdu)
         return item
 
@@ -441,6 +451,8 @@ def _tables_and_origin(hdul: fits.HDUList, sci_h: fits.Header, lazy: Path | None
                        ) -> tuple[Mapping[str, Table], tuple[int, int]]:
     """The extra binary tables by EXTNAME (read now, or on first use from the file
     ``lazy``: :class:`FileTables`), and the cube's origin in the SUB80 frame."""
+    from astropy.table import Table
+
     found = {h.name: k for k, h in enumerate(hdul) if k and isinstance(h, fits.BinTableHDU)}
     tables = (FileTables(lazy, found) if lazy is not None
               else {name: Table.read(hdul[k]) for name, k in found.items()})
@@ -531,6 +543,7 @@ class NonFiniteDQ(IntegrationCube):
         return self._flag(dq, sci)
 
     def section(self, i0: int, i1: int, rows: slice, cols: slice) -> np.ndarray:
+        """``dq[i0:i1, rows, cols]``, DO_NOT_USE set where SCI is not finite (reads only that)."""
         sci = self.sci.section(i0, i1, rows, cols)
         dq = (self.dq.section(i0, i1, rows, cols) if self.dq is not None
               else np.zeros(sci.shape, np.uint32))

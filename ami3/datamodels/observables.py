@@ -94,18 +94,22 @@ class RawObservables:
 
     @property
     def nints(self) -> int:
+        """Number of integrations."""
         return int(self.vis.shape[0])
 
     @property
     def baselines(self) -> tuple[tuple[int, int], ...]:
+        """The 21 hole pairs (m, n), m < n, in the order of the baseline axis."""
         return baseline_pairs(7)
 
     @property
     def triangles(self) -> tuple[tuple[int, int, int], ...]:
+        """The 35 hole triples (i, j, k), i < j < k, in the order of the closure-phase axis."""
         return closure_triangles(7)
 
     @property
     def quads(self) -> tuple[tuple[int, int, int, int], ...]:
+        """The 35 hole quadruples (i, j, k, l) in the order of the closure-amplitude axis."""
         return closure_quads(7)
 
     @property
@@ -228,6 +232,32 @@ class MeanObservables:
 
         write_oifits(self.to_oifits(), path, overwrite=overwrite)
         return Path(path)
+
+
+#: EXTNAME of the clip step's per-integration selection table.
+CLIP_EXTNAME = "AMI3_CLIP"
+
+
+@dataclass
+class ClippedObservables(MeanObservables):
+    """A MeanObservables that also writes the frame-selection table (EXTNAME AMI3_CLIP).
+
+    (The clip step's product; kept until MeanObservables grows a general ``tables`` field.)
+    """
+
+    clip_table: Table = field(default_factory=Table)
+
+    def to_oifits(self):
+        """The OIFITS data of the mean observables, plus the AMI3_CLIP frame-selection table."""
+        from ami3.datamodels.oifits import make_extra_table
+
+        oi = super().to_oifits()
+        t = self.clip_table
+        oi.extra[CLIP_EXTNAME] = make_extra_table(
+            CLIP_EXTNAME, {name: np.asarray(t[name]) for name in t.colnames},
+            units={name: str(t[name].unit) for name in t.colnames if t[name].unit},
+            comment="ami3 clip step: integrations kept and rejected (REASON)")
+        return oi
 
 
 def response_table(offsets: np.ndarray, rho: np.ndarray, gain: np.ndarray,

@@ -138,7 +138,10 @@ class SceneModel:
         self.icp = inverse[self.nv2:n3].reshape(3, self.ncp)
         self.scp = sign[self.nv2:n3].reshape(3, self.ncp)
         self.nca = data.nca
-        self.ica = inverse[n3:].reshape(4, self.nca)
+        n4 = n3 + 4 * self.nca
+        self.ica = inverse[n3:n4].reshape(4, self.nca)
+        self.nkp = data.nkp
+        self.ikp, self.skp = inverse[n4:], sign[n4:]
         self._ud_cache: dict[float, np.ndarray] = {}
         self.wave0 = float(np.median(w)) if w.size else 1e-6
         #: exact per-baseline window response (exact-frequency extractions in one channel)
@@ -150,12 +153,13 @@ class SceneModel:
             # approximation (the maps of a sample off the splodge centre differ slightly)
             self.response = data.response.for_points(self.u, self.v)
             self.smear = self.smear and self.response is None
-        if self.response is None and not data.band_smeared and single:
+        if self.response is None and not data.band_smeared and single and not data.nkp:
             self.response = window_response(data.window, self.u, self.v, self.wave0,
                                             float(np.median(self.band)))
 
     @property
     def npoints(self) -> int:
+        """Number of model (u, v) points."""
         return int(self.u.size)
 
     def primary(self, diameter_mas: float = 0.0) -> np.ndarray:
@@ -243,6 +247,16 @@ class SceneModel:
         dla = np.real(dvis / vis)
         i = self.ica
         return dla[..., i[0]] + dla[..., i[1]] - dla[..., i[2]] - dla[..., i[3]]
+
+    def split_kp(self, vis: np.ndarray) -> np.ndarray:
+        """Kernel phases (..., nkp) rad of a complex visibility (..., npoints)."""
+        phi = np.angle(vis[..., self.ikp]) * self.skp
+        return phi @ self.data.kp_K.T
+
+    def split_kp_derivative(self, vis: np.ndarray, dvis: np.ndarray) -> np.ndarray:
+        """Derivative of the kernel phases for ``dvis`` (..., npoints)."""
+        dphi = np.imag(dvis[..., self.ikp] / vis[..., self.ikp]) * self.skp
+        return dphi @ self.data.kp_K.T
 
     def binary(self, dra: np.ndarray, ddec: np.ndarray, flux: np.ndarray,
                diameter_mas: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

@@ -85,6 +85,7 @@ class Term:
     v2: np.ndarray | None = None  # data actually fitted (may differ from data: injection)
     cp: np.ndarray | None = None
     lca: np.ndarray | None = None
+    kp: np.ndarray | None = None
     #: profile a free V2 calibration factor of this file (module notes)
     v2_scale: bool = True
 
@@ -99,6 +100,7 @@ class Term:
         return self.whitener.ndof - int(self.scaled)
 
     def observables(self, vis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's (V2 (..., nv2), CP (..., ncp) rad) of a complex visibility (..., nuv)."""
         return self.model.split(vis)
 
     def _pad_v2(self, v2: np.ndarray) -> np.ndarray:
@@ -111,7 +113,8 @@ class Term:
         with the file's V2 scale profiled when ``scaled``."""
         v2, cp = self.model.split(vis)
         lca = self.model.split_ca(vis) if self.whitener.use_ca else None
-        a = self.whitener.whiten(self.residual(v2, cp, lca))
+        kp = self.model.split_kp(vis) if self.whitener.use_kp else None
+        a = self.whitener.whiten(self.residual(v2, cp, lca, kp))
         if not self.scaled:
             return Profile(a)
         b = self.whitener.whiten(self._pad_v2(v2))
@@ -134,8 +137,10 @@ class Term:
         j = self.whitener.whiten(d)
         return j - np.sum(j * prof.u, axis=-1)[..., None] * prof.u
 
-    def residual(self, v2: np.ndarray, cp: np.ndarray, lca: np.ndarray | None = None
-                 ) -> np.ndarray:
+    def residual(self, v2: np.ndarray, cp: np.ndarray, lca: np.ndarray | None = None,
+                 kp: np.ndarray | None = None) -> np.ndarray:
+        """Residuals (..., n) data minus model in the residual layout [V2, CP (rad, wrapped
+        into [-pi, pi]), log CA, kernel phases (rad)], the observables used only."""
         parts = []
         if self.whitener.use_v2:
             parts.append((self.data.v2 if self.v2 is None else self.v2) - v2)
@@ -145,9 +150,12 @@ class Term:
             parts.append(r - (2 * np.pi) * np.rint(r * (0.5 / np.pi)))
         if self.whitener.use_ca:
             parts.append((self.data.lca if self.lca is None else self.lca) - lca)
+        if self.whitener.use_kp:
+            parts.append((self.data.kp if self.kp is None else self.kp) - kp)
         return np.concatenate(parts, axis=-1)
 
     def chi2_base(self) -> float:
+        """chi2 of the scene so far (``base / n0``, without the companion being fitted)."""
         w = self.whitened(self.base / self.n0)
         return float(np.sum(w * w))
 
@@ -221,6 +229,8 @@ def _flux_derivative(term: Term, vis: np.ndarray, e: np.ndarray, f: np.ndarray
         parts.append(dcp)
     if term.whitener.use_ca:
         parts.append(term.model.split_ca_derivative(vis, dv))
+    if term.whitener.use_kp:
+        parts.append(term.model.split_kp_derivative(vis, dv))
     return np.concatenate(parts, axis=-1)
 
 
@@ -269,6 +279,7 @@ class Grid:
 
     @property
     def step(self) -> float:
+        """Grid spacing, mas (1.0 for a one-column grid)."""
         return float(abs(self.dra[1] - self.dra[0])) if self.dra.size > 1 else 1.0
 
     def contains(self, dra: float, ddec: float, margin: float = 1.0) -> bool:
@@ -342,9 +353,12 @@ def default_rmax(terms: list[Term]) -> float:
     out = []
     for t in terms:
         d = t.data
-        w = np.concatenate([d.v2_wave, d.cp_wave])
-        b = np.concatenate([d.v2_band, d.cp_band])
+        w = np.concatenate([d.v2_wave, d.cp_wave, d.kp_wave])
+        b = np.concatenate([d.v2_band, d.cp_band, d.kp_band])
         r_smear = float(np.median(w / np.maximum(b, 1e-12))) * d.min_wave / d.max_baseline
+        if d.nkp and d.window.radius_mas > 0:  # kernel phase: half the window's radius
+            out.append(min(r_smear / MAS, 0.5 * d.window.radius_mas))
+            continue
         hole = d.window.hole_m if d.window.hole_m > 0 else HOLE_FLAT_TO_FLAT_M
         out.append(min(r_smear, 1.2 * float(np.max(w)) / hole) / MAS)
     return float(min(out))
@@ -366,6 +380,7 @@ class Minimum:
 
     @property
     def sep_pa(self) -> tuple[float, float]:
+        """(separation mas, position angle deg east of north in [0, 360)) of (dra, ddec)."""
         s, p = radec_to_sep_pa(self.dra, self.ddec)
         return float(s), float(p)
 

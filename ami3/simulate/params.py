@@ -16,17 +16,21 @@ from ami3.instrument import (
     READ_NOISE_E,
     TFRAME_SUB80,
 )
+from ami3.simulate.constants import (
+    NIRISS_INTRAPIXEL_EDGE,
+    NIRISS_IPC_DIAGONAL,
+    NIRISS_IPC_EDGE,
+    NIRISS_MIGRATION_STRENGTH,
+)
 from ami3.simulate.detector import FLAT_MARGIN
 from ami3.simulate.scene import SCENE_KINDS
 
-__all__ = ["SimParams", "NIRISS_IPC_EDGE", "NIRISS_IPC_DIAGONAL", "NIRISS_INTRAPIXEL_EDGE",
-           "NIRISS_MIGRATION_STRENGTH"]
+__all__ = ["PUPILS", "SimParams", "NIRISS_IPC_EDGE", "NIRISS_IPC_DIAGONAL",
+           "NIRISS_INTRAPIXEL_EDGE", "NIRISS_MIGRATION_STRENGTH"]
 
-#: Detector-physics defaults, near measured NIRISS values (sources in the SimParams docs).
-NIRISS_MIGRATION_STRENGTH = 0.02
-NIRISS_IPC_EDGE = 0.006
-NIRISS_IPC_DIAGONAL = 0.0006
-NIRISS_INTRAPIXEL_EDGE = 0.03
+#: Pupil-wheel elements the simulator knows.
+PUPILS = ("NRM", "CLEARP")
+
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,12 @@ class SimParams:
         ``hot_pixels`` (``hot_pixel_e`` x U(0.5, 1.5) e- in every integration) and
         ``unflagged_cosmic_rays``. ``defect_radius_px``: put defects within this radius of
         the primary (None: anywhere in the illuminated rows).
+    Pupil
+        ``pupil``: 'NRM' (the 7-hole mask) or 'CLEARP' (the full JWST pupil with the
+        pupil alignment reference's obscuration, :mod:`ami3.instrument.clearp`; for kernel
+        phase). With CLEARP, ``photons`` counts the photons entering the full pupil, the
+        wavefront errors are per segment (18), ``pupil_samples`` * 4 cells span the 6.8 m
+        pupil grid, and ``flat_to_flat_m`` / ``distortion`` do not apply.
     Optics
         ``n_wavelengths`` (>= 11 recommended), ``oversample`` (>= 2; 4 default),
         ``pupil_samples`` (tile points per hole), ``mask_rotation_deg``,
@@ -100,6 +110,7 @@ class SimParams:
     """
 
     filter: str = "F480M"
+    pupil: str = "NRM"
     nints: int = 50
     photons: float = 1e7
     scene: str = "point"
@@ -163,6 +174,7 @@ class SimParams:
     def __post_init__(self) -> None:
         object.__setattr__(self, "filter", str(self.filter).strip().upper())
         object.__setattr__(self, "scene", str(self.scene).strip().lower())
+        object.__setattr__(self, "pupil", str(self.pupil).strip().upper())
         object.__setattr__(self, "offset_px", tuple(float(v) for v in self.offset_px))
         object.__setattr__(self, "pixel_scale_mas", tuple(float(v) for v in self.pixel_scale_mas))
         object.__setattr__(self, "pointing_arcsec", tuple(float(v) for v in self.pointing_arcsec))
@@ -180,10 +192,12 @@ class SimParams:
 
     @property
     def effective_visit_seed(self) -> int:
+        """The seed of the static wavefront and flat error: ``visit_seed``, else ``seed``."""
         return self.seed if self.visit_seed is None else int(self.visit_seed)
 
     @property
     def effective_flat_seed(self) -> int:
+        """The seed of the flat-field error map: ``flat_seed``, else the visit seed."""
         return self.effective_visit_seed if self.flat_seed is None else int(self.flat_seed)
 
     @property
@@ -210,6 +224,7 @@ class SimParams:
 
     @property
     def effective_drift_nm(self) -> float:
+        """Per-exposure piston drift rms, nm: ``drift_rms_nm``, else 10 % of ``piston_rms_nm``."""
         return 0.1 * self.piston_rms_nm if self.drift_rms_nm is None else float(self.drift_rms_nm)
 
     @property
@@ -248,6 +263,8 @@ def _problems(p: SimParams) -> list[str]:
     out = []
     if p.filter not in FILTERS:
         out.append(f"filter {p.filter!r} not one of {', '.join(FILTERS)}")
+    if p.pupil not in PUPILS:
+        out.append(f"pupil {p.pupil!r} not one of {', '.join(PUPILS)}")
     if p.scene not in SCENE_KINDS:
         out.append(f"scene {p.scene!r} not one of {', '.join(sorted(SCENE_KINDS))}")
     if p.scene == "multiple" and not p.companions:

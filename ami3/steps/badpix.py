@@ -10,27 +10,24 @@ USABLE = False in ``BADPIX``, for frame selection downstream.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from astropy.table import Table
-from scipy.ndimage import maximum_filter, uniform_filter
 
-from ami3.core.badpix import (
-    BadPixCorrector,
-    BadPixOptions,
-    BadPixResult,
-    bad_pixel_mask,
-    null_region,
-)
+from ami3._lazy import lazy_function
 from ami3.core.cubes import chunks, nanmedian_frame
 from ami3.core.robust import nanmedian0
-from ami3.datamodels.calints import Exposure, read_calints
 from ami3.datamodels.streaming import SpillCube, is_lazy
 from ami3.errors import InputDataError
 from ami3.instrument import DQ, GAIN, READ_NOISE_E, SUB80_REFERENCE_ROWS
 from ami3.instrument.detector import AMI_BAD_BITS
 from ami3.stpipe import Param, Step, torch_device, unknown_value
+
+if TYPE_CHECKING:  # the science (torch, scipy) is imported when a step runs
+    from astropy.table import Table
+
+    from ami3.core.badpix import BadPixOptions, BadPixResult
+    from ami3.datamodels.calints import Exposure
 
 _DQ_NAMES = tuple(m.name for m in DQ)
 
@@ -41,6 +38,8 @@ def window_slices(image: np.ndarray, size: int, first_row: int) -> tuple[slice, 
     Rows below ``first_row`` (reference pixels) are excluded; the window is shifted to fit
     and shrunk when the frame is smaller.
     """
+    from scipy.ndimage import uniform_filter
+
     ny, nx = image.shape
     size = min(size, ny - first_row, nx)
     smooth = uniform_filter(np.nan_to_num(image, nan=0.0), 5)
@@ -83,6 +82,8 @@ def expected_noise(exposure: Exposure, win: tuple[slice, slice]) -> np.ndarray:
     sigma = np.sqrt(var)
     missing = ~np.isfinite(sigma)
     if missing.any():
+        from scipy.ndimage import maximum_filter
+
         near = maximum_filter(np.where(missing, 0.0, sigma), 5)
         fill = float(np.median(sigma[~missing])) if (~missing).any() else 1.0
         sigma = np.where(missing, np.where(near > 0, near, fill), sigma)
@@ -102,10 +103,12 @@ class BadPixCounts:
     usable: list = field(default_factory=list)
 
     def add(self, result: BadPixResult) -> None:
+        """Append one block's per-integration counts and usability."""
         for name in ("n_flagged", "n_corrected", "n_new", "usable"):
             getattr(self, name).append(getattr(result, name))
 
     def array(self, name: str) -> np.ndarray:
+        """The named count over every block so far, (nints,) int (``usable``: bool)."""
         parts = getattr(self, name)
         return np.concatenate(parts) if parts else np.zeros(0, bool if name == "usable" else int)
 
@@ -113,6 +116,8 @@ class BadPixCounts:
 def badpix_table(counts: BadPixCounts, win: tuple[slice, slice], origin: tuple[int, int],
                  options: BadPixOptions, noise_scale: float, n_iter: int) -> Table:
     """The BADPIX table: per-integration counts and usability."""
+    from astropy.table import Table
+
     usable = counts.array("usable")
     table = Table()
     table["INT"] = np.arange(len(usable), dtype=np.int32)
@@ -148,13 +153,13 @@ class _Sink:
     """Where the corrected chunks go: arrays for an in-memory exposure, temporary
     files (``SpillCube``) for a file-backed one."""
 
-    def __init__(self, exposure: Exposure, folder) -> None:
+    def __init__(self, exposure: Exposure, folder, keep_err: bool = True) -> None:
         self.lazy = exposure.is_lazy
         shape = exposure.sci.shape
         kinds = {"sci": np.float32, "err": np.float32, "dq": np.uint32}
         self.out = {}
         for name, dtype in kinds.items():
-            if getattr(exposure, name) is None:
+            if getattr(exposure, name) is None or (name == "err" and not keep_err):
                 self.out[name] = None
             elif self.lazy:
                 self.out[name] = SpillCube(shape, dtype, folder, prefix=f".ami3_badpix_{name}_")
@@ -169,7 +174,8 @@ class _Sink:
             return np.asarray(a[sl]) if is_lazy(a) else np.array(a[sl])
         sci = get(exposure.sci)
         dq = exposure.dq.block(sl, sci) if hasattr(exposure.dq, "block") else get(exposure.dq)
-        return {"sci": sci, "err": get(exposure.err), "dq": dq}
+        err = get(exposure.err) if self.out["err"] is not None else None
+        return {"sci": sci, "err": err, "dq": dq}
 
     def write(self, sl: slice, arrays: dict[str, np.ndarray | None]) -> None:
         for name, out in self.out.items():
@@ -202,7 +208,11 @@ class BadPixStep(Step):
 
     class_alias = "badpix"
     default_suffix = "badpix"
-    input_loader = staticmethod(read_calints)
+    input_loader = staticmethod(lazy_function("ami3.datamodels.calints:read_calints"))
+    #: Whether the product keeps the corrected ERR. The pipeline drops it when neither
+    #: this product nor the crop's is saved: nothing after them reads ERR, and a streamed
+    #: exposure then writes one temporary cube less.
+    keep_err = True
     spec = (
         Param("dq_bits", list, [m.name for m in DQ if m & AMI_BAD_BITS], "JWST DQ flag "
               "names that mark a pixel bad (NaN pixels are always bad)", item=str,
@@ -226,9 +236,16 @@ class BadPixStep(Step):
     )
 
     def plot_names(self) -> tuple[str, ...]:
+        """``badpix_int*`` (one integration's before/after PNG) with ``save_plots``, else none."""
         return ("badpix_int*",) if self.save_plots else ()
 
     def process(self, exposure: Exposure) -> Exposure:
+        """Find and correct the bad pixels of ``exposure`` in a window around the PSF, block by
+        block; returns the corrected exposure with its BADPIX table."""
+        import torch
+
+        from ami3.core.badpix import BadPixCorrector, BadPixOptions, bad_pixel_mask, null_region
+
         name = exposure.meta.filename
         if not exposure.meta.filter:
             raise InputDataError(f"{name}: FILTER keyword absent; the null region needs it")
@@ -236,7 +253,8 @@ class BadPixStep(Step):
         win = window_slices(nanmedian_frame(exposure.sci), self.window, first_row)
         region = null_region((win[0].stop - win[0].start, win[1].stop - win[1].start),
                              exposure.meta.pixel_scale, exposure.meta.filter,
-                             threshold=self.threshold, dilate=self.dilate)
+                             threshold=self.threshold, dilate=self.dilate,
+                             pupil=exposure.meta.pupil or "NRM")
         options = BadPixOptions(n_sigma=self.n_sigma, max_iter=self.max_iter,
                                 detect=self.max_iter > 0, chunk=self.chunk)
         bits = _dq_bits(self.dq_bits)
@@ -245,7 +263,7 @@ class BadPixStep(Step):
         folder = self.resolved_output_dir
         if exposure.is_lazy:
             folder.mkdir(parents=True, exist_ok=True)
-        sink, counts, pick = _Sink(exposure, folder), BadPixCounts(), _PlotPick()
+        sink, counts, pick = _Sink(exposure, folder, self.keep_err), BadPixCounts(), _PlotPick()
         cube = (slice(None),) + win
         for sl in chunks(exposure.nints, self.chunk):
             arrays = sink.read(exposure, sl)

@@ -25,10 +25,9 @@ import os
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from astropy.io import fits
 
 from ami3.core.calibration import (
     SCATTER_MODES,
@@ -38,11 +37,15 @@ from ami3.core.calibration import (
     calibrate,
     channel_phase_covariance,
 )
-from ami3.datamodels.calints import POINTING_TOL_ARCSEC, exposure_pointing
-from ami3.datamodels.observables import MeanObservables, RawObservables, channel_list
+from ami3.datamodels.channels import channel_list
 from ami3.errors import InputDataError
 from ami3.stpipe import Param, Step
 from ami3.stpipe.provenance import file_checksum
+
+if TYPE_CHECKING:
+    from astropy.io import fits
+
+    from ami3.datamodels.observables import MeanObservables
 
 _CAL_CARD = re.compile(r"^(CALNAME|CALFILE|CALUSED|CALSUM|CALZ|CALDPT|CALNA|CALFI|CALUS|CALSU|"
                        r"CALDP)\d+$")
@@ -75,15 +78,19 @@ class CalibrationInput:
 
     @property
     def filename(self) -> str:
+        """The target's file name ("" when it has none)."""
         return getattr(self.target, "filename", "") or ""
 
     @property
     def header(self) -> fits.Header | None:
+        """The target's header (None when it has none)."""
         return getattr(self.target, "header", None)
 
 
 def load_observables(source: Any) -> MeanObservables:
     """A MeanObservables from a MeanObservables, a RawObservables or an OIFITS path."""
+    from ami3.datamodels.observables import MeanObservables, RawObservables
+
     if isinstance(source, (str, os.PathLike)):
         from ami3.datamodels.oifits import read_oifits
 
@@ -209,6 +216,8 @@ def _checksum(source: Any) -> str | None:
 def pointing_offsets(target: MeanObservables, cals: list[MeanObservables]) -> np.ndarray:
     """Distance of each calibrator's pointing (XOFFSET/YOFFSET) from the target's, arcsec;
     NaN where a header lacks them."""
+    from ami3.datamodels.calints import exposure_pointing
+
     tx, ty = exposure_pointing(target.header)
     return np.array([np.hypot(cx - tx, cy - ty)
                      for cx, cy in (exposure_pointing(c.header) for c in cals)], dtype=float)
@@ -217,6 +226,8 @@ def pointing_offsets(target: MeanObservables, cals: list[MeanObservables]) -> np
 def pointing_status(offsets: np.ndarray, used: list[int]) -> str:
     """MATCHED (every used calibrator within POINTING_TOL_ARCSEC of the target), MISMATCHED
     (one or more beyond it) or UNKNOWN (a pointing missing from a header)."""
+    from ami3.datamodels.calints import POINTING_TOL_ARCSEC
+
     d = offsets[used]
     if np.any(d > POINTING_TOL_ARCSEC):
         return "MISMATCHED"
@@ -294,6 +305,7 @@ class CalibrateStep(Step):
     )
 
     def output_path(self, product: Any, suffix: str | None = None) -> Path:
+        """Where ``product`` goes (:func:`calibrate_output_path`: an uncalibrated one apart)."""
         return calibrate_output_path(self, product, suffix)
 
     def run_with(self, target: Any, calibrators: Any) -> MeanObservables:
@@ -301,10 +313,14 @@ class CalibrateStep(Step):
         return self.run(CalibrationInput(target, tuple(calibrators)))
 
     def run(self, input: Any) -> Any:
+        """Run on ``input`` (see :meth:`resolve_input`); returns the calibrated observables."""
         product = super().run(input)
         return product.target if isinstance(product, CalibrationInput) else product
 
     def resolve_input(self, input: Any) -> CalibrationInput:
+        """A CalibrationInput from ``input``: one already, a (target, calibrators) pair, or a
+        target alone (calibrators from the ``calibrators`` parameter); the target is read if a
+        path."""
         if isinstance(input, tuple) and len(input) == 2 and isinstance(input[1], (list, tuple)):
             input = CalibrationInput(input[0], tuple(input[1]))
         if not isinstance(input, CalibrationInput):
@@ -315,6 +331,8 @@ class CalibrateStep(Step):
         return CalibrationInput(target, tuple(input.calibrators))
 
     def process(self, bundle: CalibrationInput) -> MeanObservables:
+        """Calibrate the target by the calibrators (the UNCALIBRATED product when there are
+        none); the header records the calibrators used and whether their pointing matches."""
         target = load_observables(bundle.target)
         cals = [load_observables(c) for c in bundle.calibrators]
         for cal in cals:
@@ -340,6 +358,8 @@ class CalibrateStep(Step):
                                      scatter=self.scatter)
         offsets = pointing_offsets(target, cals)
         if pointing_status(offsets, list(result.decision.kept)) == "MISMATCHED":
+            from ami3.datamodels.calints import POINTING_TOL_ARCSEC
+
             far = [f'{_name(cals[j])} ({offsets[j]:.3f}")' for j in result.decision.kept
                    if offsets[j] > POINTING_TOL_ARCSEC]
             self.log.warning("%s calibrated ACROSS POINTINGS (CALPOINT = 'MISMATCHED'): %s "

@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ami3.datamodels.oifits import read_oifits
 from ami3.stpipe import Param, Step, product_stem, unknown_value
 
 if TYPE_CHECKING:  # the modelling stack (emcee, matplotlib) loads only when a fit runs
@@ -36,13 +35,21 @@ def observables_problem(text: str) -> str | None:
     return unknown_value(unknown[0], FIT_OBSERVABLES, "observable") if unknown else None
 
 
+def read_calibrated(path) -> Any:
+    """A calibrated product from disk: KPFITS (kernel phases) or OIFITS."""
+    from ami3.datamodels.kpfits import is_kpfits, read_kpfits
+    from ami3.datamodels.oifits import read_oifits
+
+    return read_kpfits(path) if is_kpfits(path) else read_oifits(path)
+
+
 class FitStep(Step):
     """Binary (companion) fit of the calibrated observables."""
 
     class_alias = "fit"
     default_suffix = "fit"
     common_defaults = {"skip": True, "save_results": True}
-    input_loader = staticmethod(read_oifits)
+    input_loader = staticmethod(read_calibrated)
     spec = (
         Param("observables", str, "cp,v2", "comma-separated subset of cp,v2,ca",
               validator=observables_problem),
@@ -59,6 +66,7 @@ class FitStep(Step):
     )
 
     def options(self) -> FitOptions:
+        """The FitOptions these parameters ask for."""
         from ami3.modelling import FitOptions
         from ami3.modelling.fit import V2_SCALE_CHOICES
 
@@ -70,14 +78,23 @@ class FitStep(Step):
                           mcmc=self.mcmc, limits=self.limits)
 
     def process(self, product: Any) -> FitResult:
+        """Fit a companion to the calibrated observables ``product`` (an OIFITS product or
+        object); returns the FitResult."""
+        from ami3.datamodels.kpfits import KernelPhaseProduct
         from ami3.modelling import fit_companion, fitdata_from_oifits
+        from ami3.modelling.data import fitdata_from_kpfits
 
-        oif = product.to_oifits() if hasattr(product, "to_oifits") else product
         name = getattr(product, "filename", None) or self.input_name or "caloi"
+        if isinstance(product, KernelPhaseProduct):  # kernel phases: always all of them
+            data = fitdata_from_kpfits(product, name=Path(str(name)).name)
+            return fit_companion([data], self.options())
+        oif = product.to_oifits() if hasattr(product, "to_oifits") else product
         data = fitdata_from_oifits(oif, name=Path(str(name)).name)
         return fit_companion([data], self.options())
 
     def planned_outputs(self, input_name: str) -> list[tuple[Path, str]]:
+        """(path, "steps.fit") of every product the fit would write for ``input_name`` (none when
+        skipped or not saving)."""
         if self.skip or not self.save_results:
             return []
         from ami3.modelling.products import product_names
@@ -86,6 +103,8 @@ class FitStep(Step):
         return [(self.resolved_output_dir / n, "steps.fit") for n in names]
 
     def save_product(self, product: FitResult, suffix: str | None = None) -> Path:
+        """Write the fit's products (``_fit.json``, plots, limits) under the input's stem; returns
+        the first path."""
         from ami3.modelling.products import write_products
 
         stem = product_stem(self.input_name or product.names[0])

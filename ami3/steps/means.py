@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from ami3.core.averaging import channel_cp_covariance, mean_observables
-from ami3.datamodels.observables import MeanObservables, RawObservables, channel_list
+from ami3.datamodels.channels import channel_list
+
+if TYPE_CHECKING:
+    from ami3.datamodels.observables import MeanObservables, RawObservables
 
 
 def mean_product(raw: RawObservables, keep: np.ndarray | None = None) -> MeanObservables:
