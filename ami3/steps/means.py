@@ -17,6 +17,8 @@ def mean_product(raw: RawObservables, keep: np.ndarray | None = None) -> MeanObs
     """``MeanObservables`` of ``raw`` over the integrations ``keep`` (nints,) bool (default
     all), every side channel averaged over the same integrations and, with side channels,
     the joint closure-phase covariance of all channels (``channel_cp_cov``)."""
+    from ami3.datamodels.observables import MeanObservables
+
     def one(r: RawObservables) -> MeanObservables:
         return MeanObservables.from_raw(r, mean_observables(r.vis, r.v2, r.bispectrum,
                                                             keep=keep))
