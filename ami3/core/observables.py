@@ -596,7 +596,8 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
                 device: str = "cpu", chunk: int = 256,
                 dtype: torch.dtype = torch.float32,
                 fixed_window: bool | None = None, threads: int | None = 1,
-                progress: Progress | None = None, basis_builder=None) -> RawMeasurement:
+                progress: Progress | None = None, basis_builder=None,
+                response: bool = True) -> RawMeasurement:
     """Per-integration observables of a cube of cut images.
 
     Parameters
@@ -617,15 +618,18 @@ def extract_raw(images, pixel_scale: tuple[float, float], filter_name: str, *,
         an object with ``basis`` (45, ny, nx), ``gradient`` (2, ny, nx), ``offset``
         (ny, nx, subtracted from every image) and ``point_source`` (padded grid) that
         replace the ideal mask's (an instrument model's, ``ami3.forward.basis``)
+    response : also compute the response maps (``RawMeasurement.response``; None if False)
     """
     with cpu_threads(threads if str(device) == "cpu" else None):
         return _extract_raw(images, pixel_scale, filter_name, centres=centres, options=options,
                             device=device, chunk=chunk, dtype=dtype, fixed_window=fixed_window,
-                            progress=progress, basis_builder=basis_builder)
+                            progress=progress, basis_builder=basis_builder,
+                            want_response=response)
 
 
 def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, chunk, dtype,
-                 fixed_window, progress=None, basis_builder=None) -> RawMeasurement:
+                 fixed_window, progress=None, basis_builder=None,
+                 want_response=True) -> RawMeasurement:
     nints, ny, nx = np.shape(images)
     plan = make_plan((ny, nx), tuple(float(s) for s in pixel_scale), filter_name, options)
     n_iter = options.n_iter if options.n_iter is not None else (2 if centres is not None else 4)
@@ -663,7 +667,7 @@ def _extract_raw(images, pixel_scale, filter_name, *, centres, options, device, 
     response = None
     # undersampled filters (F277W): the maps' band-limited shift aliases, and a table
     # known to be wrong is worse than none
-    if get_filter(filter_name).nyquist:
+    if want_response and get_filter(filter_name).nyquist:
         response = (fringe_response(plan, cat["operator"], cat["point_source"])
                     if options.method == "fringe"
                     else fourier_response(plan, wc if use_fixed else tuple(

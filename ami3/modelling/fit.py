@@ -11,6 +11,7 @@ import numpy as np
 from ami3.instrument.orientation import radec_to_sep_pa
 from ami3.modelling.aliases import (
     AMBIGUOUS_DCHI2,
+    UNAMBIGUOUS_NSIGMA,
     Alternative,
     effective_wave,
     is_ambiguous,
@@ -25,8 +26,10 @@ from ami3.modelling.search import (
     SearchResult,
     Term,
     default_rmax,
+    grid_chi2,
     make_grid,
     make_terms,
+    merge_minima,
     refine,
     refine_multi,
     resolution_mas,
@@ -181,17 +184,70 @@ def _with_companion(terms: list[Term], m: Minimum) -> list[Term]:
     return out
 
 
+#: Minima of a centre-channel search whose all-channel chi2 (flux profiled at the centre
+#: channel's position) is within this multiple of ``AMBIGUOUS_DCHI2`` (scaled) of the
+#: best are refitted on all channels; the others keep that chi2 (an upper bound), and so
+#: do all when the best is below ``UNAMBIGUOUS_NSIGMA`` (the verdict is "ambiguous").
+RESCORE_MARGIN = 4.0
+
+
+def _rescored(terms: list[Term], res: SearchResult, fit_diameter: bool) -> SearchResult:
+    """``res`` (a search of the splodge-centre channels) scored on all channels of
+    ``terms``: every minimum's chi2 with its fluxes profiled at its position, the
+    competitive ones refined again (``RESCORE_MARGIN``), then degrees of freedom and
+    significances."""
+    chi2_single = sum(t.chi2_base() for t in terms)
+    ndof = sum(t.ndof for t in terms)
+    npar = 2 + len(terms) + int(fit_diameter)
+    x = np.array([m.dra for m in res.minima])
+    y = np.array([m.ddec for m in res.minima])
+    chi2, flux = grid_chi2(terms, x, y)
+    k = int(np.argmin(chi2))
+    first = refine(terms, x[k], y[k], flux[k], fit_diameter=fit_diameter)
+    red = max(first.chi2 / max(ndof - npar, 1), 1.0)
+    near = chi2 - first.chi2 < RESCORE_MARGIN * AMBIGUOUS_DCHI2 * red
+    if nsigma(chi2_single, first.chi2, 2 + len(terms), red) < UNAMBIGUOUS_NSIGMA:
+        near[:] = False  # ambiguous whatever the others' exact chi2: no refits
+    kept = []
+    for i, (m, c, f) in enumerate(zip(res.minima, chi2, flux, strict=True)):
+        m = first if i == k else (
+            refine(terms, m.dra, m.ddec, f, fit_diameter=fit_diameter) if near[i] else
+            replace(m, flux=np.asarray(f, float), chi2=float(c), cov=None))
+        if res.grid.contains(m.dra, m.ddec):
+            kept.append(m)
+    minima = sorted(merge_minima(kept, 0.5 * resolution_mas(terms)), key=lambda m: m.chi2)
+    for m in minima:
+        red = m.chi2 / max(ndof - npar, 1)
+        m.nsigma = nsigma(chi2_single, m.chi2, 2 + len(terms), red)
+        m.nsigma_global = nsigma_global(chi2_single, m.chi2, 2 + len(terms), res.n_eff, red)
+    return replace(res, minima=minima, chi2_single=chi2_single, ndof=ndof)
+
+
 def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> FitResult:
-    """Search for one companion jointly in ``datas`` (one position, one flux per file)."""
-    terms = make_terms(datas, set(options.observables), cov_model=options.cov_model,
-                       fit_diameter=options.fit_diameter, smear=options.smear,
-                       v2_scale=options.v2_scale)
+    """Search for one companion jointly in ``datas`` (one position, one flux per file).
+
+    Files with several splodge-scale channels (``FitData.centre_wave``) are searched on
+    their centre channel (the grid, its trials factor, the residual search's grid), and
+    every minimum and lattice alternative is then refitted and scored on all channels.
+    """
+    def make(ds: list[FitData]) -> list[Term]:
+        return make_terms(ds, set(options.observables), cov_model=options.cov_model,
+                          fit_diameter=options.fit_diameter, smear=options.smear,
+                          v2_scale=options.v2_scale)
+
+    terms = make(datas)
+    centre = [d.centre_channel() for d in datas]
+    multi = any(c is not d for c, d in zip(centre, datas, strict=True))
+    search_terms = make(centre) if multi else terms
     fit_d = bool(terms[0].diameter_mas > 0 or options.fit_diameter) and any(
         t.whitener.use_v2 for t in terms)
-    grid = make_grid(terms, sep_range=options.sep_range, step=options.step, box=options.box)
+    grid = make_grid(search_terms, sep_range=options.sep_range, step=options.step,
+                     box=options.box)
     log.info("grid %d x %d (%d cells), step %.3g mas", grid.dra.size, grid.ddec.size,
              int(grid.inside.sum()), grid.step)
-    res = search(terms, grid, nrefine=options.nrefine, fit_diameter=fit_d)
+    res = search(search_terms, grid, nrefine=options.nrefine, fit_diameter=fit_d)
+    if multi and res.minima:
+        res = _rescored(terms, res, fit_d)
     if not res.minima:
         from ami3.errors import ProcessingError
 
@@ -230,7 +286,8 @@ def fit_companion(datas: list[FitData], options: FitOptions = FitOptions()) -> F
     if np.any(np.isfinite(out.v2_scale)):
         log.info("V2 calibration factors (profiled): %s", np.round(out.v2_scale, 5))
     if options.residual_search:
-        out.second = _second_companion(terms, with_comp, grid, res, npar)
+        grid_comp = _with_companion(search_terms, res.minima[0]) if multi else with_comp
+        out.second = _second_companion(terms, grid_comp, grid, res, npar)
     if options.mcmc:
         out.mcmc = run_mcmc(terms, res.minima[0], ndof=res.ndof, fit_diameter=fit_d,
                             nwalkers=options.mcmc_walkers, nsteps=options.mcmc_steps,
@@ -247,8 +304,9 @@ def alternatives(terms: list[Term], res: SearchResult, grid: Grid, chi2_red: flo
 
     The field is the default search annulus or the searched one, whichever reaches
     further: a narrowed search range (a prior) never hides an alias. Lattice vectors come
-    from each file's baselines at its effective wavelength (``aliases``; the union over
-    files: several filters each have their own lattice). A refit that falls back onto
+    from each file's baselines at its effective wavelength (its splodge-centre channel's
+    where it has splodge-scale channels; ``aliases``; the union over files: several
+    filters each have their own lattice). A refit that falls back onto
     the best (within half a resolution element) is dropped.
     """
     best = res.minima[0]
@@ -259,8 +317,9 @@ def alternatives(terms: list[Term], res: SearchResult, grid: Grid, chi2_red: flo
     shifts: list[np.ndarray] = []
     for t in terms:
         u, v, _, _ = t.data.uv_points()
-        wave = effective_wave(np.concatenate([t.data.v2_wave, t.data.cp_wave]),
-                              np.concatenate([t.data.v2_band, t.data.cp_band]))
+        wave = t.data.centre_wave or effective_wave(  # splodge-scale files: the centre's
+            np.concatenate([t.data.v2_wave, t.data.cp_wave]),
+            np.concatenate([t.data.v2_band, t.data.cp_band]))
         for sh in lattice_vectors(u, v, wave, rfield + r_best):
             if all(np.hypot(*(sh - o)) > 0.25 * res_mas for o in shifts):
                 shifts.append(sh)
@@ -293,7 +352,8 @@ def alternatives(terms: list[Term], res: SearchResult, grid: Grid, chi2_red: flo
 
 def _second_companion(terms: list[Term], with_comp: list[Term], grid, res: SearchResult,
                       npar: int) -> Companion | None:
-    """Grid search with the best companion in the scene, then a joint refinement of both."""
+    """Grid search with the best companion in the scene (``with_comp``: may hold only the
+    centre channels), then a joint refinement of both on ``terms``."""
     # the pair's significance comes from the joint refinement below, not the grid's trials
     r2 = search(with_comp, grid, nrefine=3, fit_diameter=False, trials=False)
     if not r2.minima:
