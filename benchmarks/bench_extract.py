@@ -3,7 +3,7 @@
 Usage: ``PYTHONPATH=. python benchmarks/bench_extract.py [--nints 1000] [--repeat 3]
 [--threads 2] [--device cpu]``. Simulates one F480M point-source exposure (1e7 photons,
 0.03 px jitter), tiles it to ``nints`` integrations, centres and cuts 69 x 69 with the
-crop science (``ami3.core.centring``) and times :func:`ami3.core.observables.extract_raw`
+crop science (``ami3.core.centring``) and times :func:`ami3.core.extraction.extract_raw`
 (best of ``--repeat``), reporting ms per integration, the resident-memory growth above
 the post-import footprint for ``nints`` and 4 x ``nints`` (flat = streaming works), and
 the per-integration CP scatter. Timings on a shared machine are noisy: rerun on an idle
@@ -21,7 +21,8 @@ import torch
 from _util import rss_mb  # noqa: E402 (benchmarks/ is on sys.path)
 
 from ami3.core.centring import cut, find_centres, plan_cuts
-from ami3.core.observables import ExtractOptions, extract_raw
+from ami3.core.extraction import extract_raw
+from ami3.core.observables import ExtractOptions
 from ami3.simulate import SimParams, simulate_exposure
 
 PS = (65.3249, 65.7226)

@@ -45,7 +45,8 @@ from vs_amical import (  # noqa: E402  (the pairs' conditions, one definition)
 )
 
 from ami3.core import fringes  # noqa: E402
-from ami3.core.observables import ExtractOptions, fourier_kernels, make_plan  # noqa: E402
+from ami3.core.extraction import fourier_kernels  # noqa: E402
+from ami3.core.observables import ExtractOptions, make_plan  # noqa: E402
 from ami3.instrument import (  # noqa: E402
     PIXEL_SCALE_MAS,
     aperture_pa,

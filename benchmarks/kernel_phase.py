@@ -50,9 +50,9 @@ def speed() -> list[str]:
     from ami3.simulate import SimParams, simulate_exposure
 
     t0 = time.perf_counter()
-    import ami3.core.observables  # noqa: F401 (torch: the thread limits), timed apart
+    import torch  # noqa: F401 (the extraction's), timed apart
 
-    rows = [f"import of the thread-limit helper (torch): {time.perf_counter() - t0:.2f} s"]
+    rows = [f"import of torch: {time.perf_counter() - t0:.2f} s"]
     for f in ("F380M", "F430M", "F480M"):
         t0 = time.perf_counter()
         model = build_kernel(f)

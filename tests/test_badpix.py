@@ -165,7 +165,7 @@ def test_core_bad_pixels_within_3_sigma(sims, corrected):
 # -- closure phases -----------------------------------------------------------------------
 def _extract_cp(images, pixel_scale, filter_name):
     """Closure phases from the pipeline's own extraction (frame-averaged bispectrum)."""
-    observables = pytest.importorskip("ami3.core.observables")
+    observables = pytest.importorskip("ami3.core.extraction")
     bis = observables.extract_raw(images, pixel_scale, filter_name).bispectrum
     mean = bis.mean(0)
     return np.angle(mean), np.std(np.angle(bis * np.conj(mean)), axis=0) / np.sqrt(len(bis))

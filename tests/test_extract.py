@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from ami3.core.averaging import mean_observables
-from ami3.core.observables import ExtractOptions, extract_raw, search_mask
+from ami3.core.extraction import extract_raw, search_mask
+from ami3.core.observables import ExtractOptions
 from ami3.core.splodges import point_source_otf, sky_uv
 from ami3.datamodels.calints import read_calints
 from ami3.instrument import Mask

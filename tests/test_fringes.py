@@ -9,8 +9,9 @@ from test_extract import BINARIES, PS, _direct_model_psf, _noisy, _sim
 
 from ami3.core import fringes
 from ami3.core.averaging import mean_observables
+from ami3.core.extraction import extract_raw
 from ami3.core.mtf import MAS, hexagon_transform
-from ami3.core.observables import ExtractOptions, extract_raw
+from ami3.core.observables import ExtractOptions
 from ami3.core.splodges import model_point_source, splodge_geometry
 from ami3.instrument import baseline_pairs, get_filter
 from ami3.modelling.floor import sigma_cp_photon

@@ -11,15 +11,9 @@ import pytest
 import torch
 from test_extract import PS, _sim
 
-from ami3.core.observables import (
-    ExtractOptions,
-    _dft,
-    _finish,
-    _placed_window,
-    extract_raw,
-    fourier_response,
-    make_plan,
-)
+from ami3.core.extraction import _placed_window, extract_raw, fourier_response
+from ami3.core.observables import ExtractOptions, _finish, make_plan
+from ami3.core.observables import dft as _dft
 from ami3.core.response import (
     RESPONSE_REACH,
     RESPONSE_WAVELENGTHS,
@@ -94,7 +88,7 @@ def test_coarse_band_sampling_of_the_maps():
     plan = make_plan((69, 69), PS, "F480M", ExtractOptions())
     c = (0.2, 0.1)
     coarse = fourier_response(plan, c)
-    from ami3.core.observables import fourier_kernels
+    from ami3.core.extraction import fourier_kernels
 
     fine = response_maps(padded_point_source(plan.geom, n_wavelengths=41),
                          fourier_kernels(plan, c), _placed_window(plan, c), c, plan.geom.freq)

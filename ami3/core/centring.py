@@ -441,7 +441,7 @@ def find_centres(images, *, filter_name: str,
     progress : called with (integrations done, total) after each chunk; a second pass
         (mirror fill) counts on from the first, its total then doubled
     """
-    from ami3.core.observables import cpu_threads
+    from ami3.threads import cpu_threads
 
     with cpu_threads(threads):
         return _find_centres(images, filter_name, pixel_scale_mas, method, window_sigma,

@@ -166,7 +166,7 @@ def build_kernel(filter_name: str, *, pitch: float = 0.3, undersize: float = 1.0
     keep = _nyquist_keep(uv_index, pitch, filt.wl_min, pixel_scale_mas, nyquist_margin)
     keep &= red >= min_redundancy * red.max()
     uv_index, red, a = uv_index[keep], red[keep], a[keep]
-    from ami3.core.observables import cpu_threads
+    from ami3.threads import cpu_threads
 
     with cpu_threads(1):  # one BLAS thread: several spin against each other on shared CPUs
         u, s, _ = np.linalg.svd(a, full_matrices=True)

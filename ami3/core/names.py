@@ -11,7 +11,7 @@ CENTRING_METHODS = ("fourier", "centroid")
 SPLODGE_METHODS = ("dft", "fft", "gauss", "square", "fringe")
 #: Image-plane windows of ``ami3.core.windows``.
 WINDOW_KINDS = ("supergauss", "hanning", "none")
-#: Pixel weights of the fringe fit (``ami3.core.observables``).
+#: Pixel weights of the fringe fit (``ami3.core.observables.ExtractOptions``).
 FRINGE_WEIGHTS = ("noise", "uniform")
 #: Largest ``fringe_reach``, pixels (the moved point sources stay well inside the padding).
 FRINGE_MAX_REACH = 12.0

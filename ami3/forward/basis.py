@@ -120,7 +120,7 @@ def fringe_basis(model: InstrumentModel, n: int, centre: tuple[float, float], *,
 
 
 def exposure_basis_builder(path: str, exposure):
-    """``basis_builder`` for :func:`ami3.core.observables.extract_raw`: the model in
+    """``basis_builder`` for :func:`ami3.core.extraction.extract_raw`: the model in
     ``path`` (refused, one line, when made for another filter, pupil or pixel scale),
     built at the extraction's window centre with the exposure's count level and ramp."""
     from ami3.core.response import padded_shape

@@ -21,7 +21,8 @@ if TYPE_CHECKING:  # the science (torch, scipy) is imported when a step runs
     from astropy.io import fits
     from astropy.table import Table
 
-    from ami3.core.observables import ExtractOptions, RawMeasurement
+    from ami3.core.extraction import RawMeasurement
+    from ami3.core.observables import ExtractOptions
     from ami3.datamodels.calints import Exposure
     from ami3.datamodels.observables import MeanObservables, RawObservables
 
@@ -191,7 +192,8 @@ class ExtractStep(Step):
         return tuple(f"extract_{tag}" for tag in PLOT_TAGS) if self.save_plots else ()
 
     def _options(self, exposure: Exposure) -> ExtractOptions:
-        from ami3.core.observables import ExtractOptions, search_mask
+        from ami3.core.extraction import search_mask
+        from ami3.core.observables import ExtractOptions
 
         opts = ExtractOptions(method=self.method, window=self.window,
                               window_radius=self.window_radius, window_order=self.window_order,
@@ -224,7 +226,7 @@ class ExtractStep(Step):
         """Measure the per-integration observables (visibilities, V2, bispectrum, closure phases
         and amplitudes) of ``exposure``; returns them as RawObservables with the sky (u, v)
         and the response table."""
-        from ami3.core.observables import extract_raw
+        from ami3.core.extraction import extract_raw
         from ami3.core.splodges import sky_uv
         from ami3.datamodels.observables import (
             ObservationInfo,
@@ -304,7 +306,7 @@ class ExtractStep(Step):
         return raw
 
     def _plots(self, exposure: Exposure, m: RawMeasurement, mean: MeanObservables) -> None:
-        from ami3.core.observables import mean_power_spectrum
+        from ami3.core.extraction import mean_power_spectrum
         from ami3.plotting.extract import plot_closure_phases, plot_power_spectrum, plot_v2
 
         power = mean_power_spectrum(exposure.sci, m.centres, m.plan)
