@@ -16,7 +16,8 @@ import time
 import numpy as np
 import torch
 
-from ami3.core.centring import cut, find_centres, plan_cuts
+from ami3.core.centring import find_centres, plan_cuts
+from ami3.datamodels.cutouts import cut
 from ami3.simulate import SimParams, simulate_exposure
 
 

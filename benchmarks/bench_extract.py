@@ -20,9 +20,10 @@ import numpy as np
 import torch
 from _util import rss_mb  # noqa: E402 (benchmarks/ is on sys.path)
 
-from ami3.core.centring import cut, find_centres, plan_cuts
+from ami3.core.centring import find_centres, plan_cuts
 from ami3.core.extraction import extract_raw
 from ami3.core.observables import ExtractOptions
+from ami3.datamodels.cutouts import cut
 from ami3.simulate import SimParams, simulate_exposure
 
 PS = (65.3249, 65.7226)

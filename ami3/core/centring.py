@@ -1,4 +1,5 @@
-"""PSF centres of NRM integrations and square cut-outs around them.
+"""PSF centres of NRM integrations and where to cut square cut-outs around them (the
+cutting itself: ``ami3.datamodels.cutouts``).
 
 The default method (``fourier``) is an iterated, windowed Fourier phase-slope fit. An
 unaberrated NRM point-source PSF is centrosymmetric about its centre ``c``, so the Fourier
@@ -548,15 +549,3 @@ def plan_cuts(x: np.ndarray, y: np.ndarray, size: int, shape: tuple[int, int], *
             f"of the {nx}x{ny} image for a {size}-pixel cut (needs {half} pixels below and "
             f"{size - half - 1} above the centre pixel on each axis)")
     return CutPlan(x0=x0, y0=y0, dx=x - ix, dy=y - iy, size=int(size))
-
-
-def cut(cube: np.ndarray, plan: CutPlan) -> np.ndarray:
-    """Cut-outs (nints, size, size) of a (nints, ny, nx) cube following ``plan``."""
-    s = plan.size
-    if np.all(plan.x0 == plan.x0[0]) and np.all(plan.y0 == plan.y0[0]):
-        x0, y0 = int(plan.x0[0]), int(plan.y0[0])
-        return np.ascontiguousarray(cube[:, y0:y0 + s, x0:x0 + s])
-    out = np.empty((cube.shape[0], s, s), dtype=cube.dtype)
-    for i, (x0, y0) in enumerate(zip(plan.x0, plan.y0, strict=True)):
-        out[i] = cube[i, y0:y0 + s, x0:x0 + s]
-    return out

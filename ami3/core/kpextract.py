@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ami3.core.clipping import clip_columns, clip_offsets
 from ami3.core.kernel import KernelModel
 from ami3.instrument import RAD_PER_MAS
 
@@ -289,3 +290,21 @@ def saturated_core(dq, peak_xy: tuple[float, float], *, radius: float = 2.0,
         block = np.asarray(dq[a:a + chunk])
         out[a:a + len(block)] = ((block & bit) != 0)[:, near].any(axis=1)
     return out
+
+
+def select_kp_frames(kp: np.ndarray, cov: np.ndarray, shifts: np.ndarray, usable: np.ndarray,
+                     n_sigma: float) -> np.ndarray:
+    """Frames (nints,) kept: usable, centring offset and kernel-phase chi2 not outliers.
+
+    The chi2 of each frame about the median (with the per-frame covariance) is clipped on
+    its high side only (``clip_columns`` of -chi2, low side); the re-centring shifts by
+    ``clip_offsets``. ``n_sigma`` <= 0 keeps every usable frame.
+    """
+    keep = usable.copy()
+    if n_sigma <= 0 or keep.sum() < 4:
+        return keep
+    _, z, _ = clip_offsets(shifts[:, 0], shifts[:, 1], keep, n_sigma, floor_px=0.01)
+    keep &= z <= n_sigma
+    chi2 = frame_chi2(kp, cov, keep)
+    keep &= ~clip_columns(-chi2[:, None], keep, n_sigma, side="low").outliers("low")[:, 0]
+    return keep

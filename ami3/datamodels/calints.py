@@ -490,6 +490,16 @@ def check_signal(path: Path, blocks) -> None:
                     "will be rejected", path.name, len(empty), n, shown)
 
 
+def integration_mjd(exposure: Exposure, int_time: float) -> np.ndarray:
+    """Mid-times (nints,) MJD UTC of an exposure's integrations: its INT_TIMES table's,
+    else spaced by ``int_time`` s from the exposure start."""
+    t = exposure.tables.get("INT_TIMES")
+    for col in ("int_mid_MJD_UTC", "INT_MID_MJD_UTC"):
+        if t is not None and col in t.colnames and len(t) == exposure.nints:
+            return np.asarray(t[col], dtype=float)
+    return exposure.meta.mjd + (np.arange(exposure.nints) + 0.5) * int_time / 86400.0
+
+
 def read_calints(path: str | os.PathLike) -> Exposure:
     """Read a NIRISS AMI calints file (either layout) or an ami3 image product.
 

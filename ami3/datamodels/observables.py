@@ -297,3 +297,18 @@ def response_table(offsets: np.ndarray, rho: np.ndarray, gain: np.ndarray,
     t.meta["COMMENT"] = ["ami3 extraction response to off-centre point sources "
                          "(DX, DY pixels; CDi_j mas/pixel; RUnn, RVnn m)"]
     return t
+
+
+def frames_table(m, mjd: np.ndarray) -> Table:
+    """Per-integration metrics (RawObservables.frames, ``FRAME_COLUMNS``) of an extraction
+    ``m`` (``ami3.core.extraction.RawMeasurement``) at the integrations' mid-times ``mjd``
+    (nints,)."""
+    t = Table()
+    t["INT"] = np.arange(len(m.flux), dtype=np.int32)
+    t["MJD"] = mjd
+    t["FLUX"] = m.flux
+    t["FRINGE_POWER"] = np.mean(m.v2, axis=1)
+    t["DX"], t["DY"] = m.centres[:, 0], m.centres[:, 1]
+    t["BADFRAC"] = m.badfrac
+    t["USABLE"] = m.usable
+    return t

@@ -2,97 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ami3._lazy import lazy_function
-from ami3.core.cubes import chunks
 from ami3.core.names import CENTRING_METHODS
-from ami3.datamodels.streaming import IntegrationCube, is_lazy
 from ami3.errors import InputDataError, ProcessingError
 from ami3.stpipe import Param, Step
 
 if TYPE_CHECKING:  # the science (torch) is imported when a step runs
-    from astropy.table import Table
-
-    from ami3.core.centring import CutPlan
     from ami3.datamodels.calints import Exposure
 
 #: How far (pixels) the centres may wander before a single cut is worth a warning.
 DRIFT_WARN_PX = 0.5
-
-
-def centres_table(plan: CutPlan, x: np.ndarray, y: np.ndarray, origin: tuple[int, int],
-                  method: str) -> Table:
-    """The CENTRES table: cut positions and residual offsets per integration.
-
-    INT is the 0-based cube plane; X0, Y0 the SUB80 position of the cut's pixel [0, 0]
-    (= the product's origin); DX, DY the PSF centre minus the cut's centre pixel, which is
-    index ``size // 2`` on each axis; XCEN, YCEN the measured centre in SUB80 pixels.
-    """
-    from astropy.table import Table
-
-    table = Table()
-    table["INT"] = np.arange(len(x), dtype=np.int32)
-    table["X0"] = (plan.x0 + origin[0]).astype(np.int32)
-    table["Y0"] = (plan.y0 + origin[1]).astype(np.int32)
-    table["DX"], table["DY"] = plan.dx, plan.dy
-    table["XCEN"], table["YCEN"] = x + origin[0], y + origin[1]
-    for name in ("X0", "Y0", "DX", "DY", "XCEN", "YCEN"):
-        table[name].unit = "pixel"
-    table.meta.update({"CUTSIZE": plan.size, "CENTPIX": plan.centre_index, "CENTMETH": method})
-    return table
-
-
-class CutCube(IntegrationCube):
-    """The cut-outs of a file-backed cube, cut block by block when read (``cut``)."""
-
-    def __init__(self, cube, plan: CutPlan) -> None:
-        self.cube, self.plan, self.dtype = cube, plan, cube.dtype
-        self.shape = (cube.shape[0], plan.size, plan.size)
-
-    def _read(self, i0: int, i1: int) -> np.ndarray:
-        from ami3.core.centring import CutPlan, cut
-
-        if i1 <= i0:
-            return np.empty((0, self.plan.size, self.plan.size), self.dtype)
-        p, sl = self.plan, slice(i0, i1)
-        x0, y0, s = p.x0[sl], p.y0[sl], p.size
-        if (hasattr(self.cube, "section") and np.all(x0 == x0[0])
-                and np.all(y0 == y0[0])):  # one window for the block: convert only the cut
-            ys, xs = int(y0[0]), int(x0[0])
-            return self.cube.section(i0, i1, slice(ys, ys + s), slice(xs, xs + s))
-        sub = CutPlan(x0=x0, y0=y0, dx=p.dx[sl], dy=p.dy[sl], size=s)
-        return cut(np.asarray(self.cube[sl]), sub)
-
-    def columns(self, p0: int, p1: int) -> np.ndarray:
-        """Pixels ``p0:p1`` of the flattened cut-outs, (nints, p1 - p0), cut 256 integrations at a
-        time."""
-        return np.concatenate([self[sl].reshape(sl.stop - sl.start, -1)[:, p0:p1]
-                               for sl in chunks(self.shape[0], 256)])
-
-
-def _cut(cube, plan: CutPlan):
-    from ami3.core.centring import cut
-
-    return CutCube(cube, plan) if is_lazy(cube) else cut(cube, plan)
-
-
-def cropped_exposure(exposure: Exposure, plan: CutPlan, table: Table) -> Exposure:
-    """A new Exposure holding the cut-outs, with origin, CRPIX and tables updated."""
-    x0, y0 = int(plan.x0[0]), int(plan.y0[0])
-    sci_header = exposure.meta.sci_header.copy()
-    for key, shift in (("CRPIX1", x0), ("CRPIX2", y0)):
-        if key in sci_header and np.all(plan.x0 == plan.x0[0]) and np.all(plan.y0 == plan.y0[0]):
-            sci_header[key] = float(sci_header[key]) - shift
-    meta = replace(exposure.meta, header=exposure.meta.header.copy(), sci_header=sci_header)
-    tables = exposure.tables | {"CENTRES": table}  # a file's unread tables stay unread
-    return exposure.replace(
-        sci=_cut(exposure.sci, plan), dq=_cut(exposure.dq, plan), meta=meta, tables=tables,
-        err=None if exposure.err is None else _cut(exposure.err, plan),
-        origin=(exposure.origin[0] + x0, exposure.origin[1] + y0))
 
 
 class CropStep(Step):
@@ -130,6 +53,7 @@ class CropStep(Step):
         the median centre (each its own with ``per_integration``); returns the cropped
         exposure with its CENTRES table."""
         from ami3.core.centring import find_centres, plan_cuts
+        from ami3.datamodels.cutouts import centres_table, cropped_exposure
 
         name = exposure.meta.filename
         try:

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import replace
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -18,85 +16,10 @@ from ami3.instrument.orientation import exposure_cd
 from ami3.stpipe import Param, Step, torch_device
 
 if TYPE_CHECKING:  # the science (torch, scipy) is imported when a step runs
-    from astropy.io import fits
-    from astropy.table import Table
-
     from ami3.core.extraction import RawMeasurement
     from ami3.core.observables import ExtractOptions
     from ami3.datamodels.calints import Exposure
     from ami3.datamodels.observables import MeanObservables, RawObservables
-
-_STRUCTURAL = re.compile(r"^(SIMPLE|BITPIX|NAXIS\d*|EXTEND|PCOUNT|GCOUNT|XTENSION|CHECKSUM"
-                         r"|DATASUM|EXTNAME|BSCALE|BZERO|BUNIT|COMMENT|HISTORY|)$")
-
-
-def _centres(exposure: Exposure) -> np.ndarray | None:
-    """Crop's CENTRES (DX, DY from index size // 2) -> offsets from ((n - 1) / 2)."""
-    table = exposure.tables.get("CENTRES")
-    if table is None or not {"DX", "DY"} <= set(table.colnames) or len(table) != exposure.nints:
-        return None
-    ny, nx = exposure.sci.shape[1:]
-    return np.column_stack([np.asarray(table["DX"], float) + (nx // 2 - (nx - 1) / 2),
-                            np.asarray(table["DY"], float) + (ny // 2 - (ny - 1) / 2)])
-
-
-def _mjd(exposure: Exposure, int_time: float) -> np.ndarray:
-    t = exposure.tables.get("INT_TIMES")
-    for col in ("int_mid_MJD_UTC", "INT_MID_MJD_UTC"):
-        if t is not None and col in t.colnames and len(t) == exposure.nints:
-            return np.asarray(t[col], dtype=float)
-    return exposure.meta.mjd + (np.arange(exposure.nints) + 0.5) * int_time / 86400.0
-
-
-def frames_table(m: RawMeasurement, mjd: np.ndarray) -> Table:
-    """Per-integration metrics (RawObservables.frames)."""
-    from astropy.table import Table
-
-    t = Table()
-    t["INT"] = np.arange(len(m.flux), dtype=np.int32)
-    t["MJD"] = mjd
-    t["FLUX"] = m.flux
-    t["FRINGE_POWER"] = np.mean(m.v2, axis=1)
-    t["DX"], t["DY"] = m.centres[:, 0], m.centres[:, 1]
-    t["BADFRAC"] = m.badfrac
-    t["USABLE"] = m.usable
-    return t
-
-
-def product_header(exposure: Exposure, opts: ExtractOptions,
-                   read_ratio: float | None = None, instrument_model: str = "") -> fits.Header:
-    """Input's primary cards plus the AMI3* cards describing the extraction (for the
-    fringe fit also its weights' ``read_ratio``, ``ami3.core.fringes.FringeOperator``,
-    and the instrument model file its basis came from)."""
-    from astropy.io import fits
-
-    h = fits.Header()
-    for card in exposure.meta.header.cards:
-        if not _STRUCTURAL.match(card.keyword):
-            h.append(card)
-    scale = float(np.mean(exposure.meta.pixel_scale))
-    fringe = opts.method == "fringe"
-    h["AMI3WTYP"] = ("none" if fringe else opts.window, "image-plane window kind")
-    h["AMI3WSIZ"] = (opts.window_radius, "[pix] window radius (1/e for supergauss)")
-    h["AMI3WRAD"] = (opts.window_radius * scale, "[mas] window radius")
-    h["AMI3WORD"] = (opts.window_order, "super-Gaussian exponent")
-    h["AMI3EXTR"] = (("FRINGEFIT", "extractor: image-plane fringe fit") if fringe else
-                     ("SPLODGE", "extractor: Fourier splodge sampling"))
-    h["AMI3MTHD"] = (opts.method, "extraction method (dft = exact frequencies)")
-    if fringe:
-        h["AMI3FWGT"] = (opts.fringe_weights if read_ratio is not None else "uniform",
-                         "fringe-fit pixel weights")
-        h["AMI3FRCH"] = (opts.fringe_reach, "[pix] fringe fit exact for sources this near")
-        h["AMI3IMOD"] = (Path(instrument_model).name[-44:] if instrument_model else "NONE",
-                         "fringe basis model")
-        if read_ratio is not None:
-            h["AMI3FRDR"] = (min(float(read_ratio), 1e30),
-                             "fringe weights: var ~ PSF fraction + this")
-    h["AMI3SMR"] = (opts.method != "dft", "data band-smeared (F: exact frequencies)")
-    h["AMI3HOLE"] = (opts.flat_to_flat, "[m] hole flat-to-flat")
-    h["AMI3MROT"] = (opts.rotation_deg, "[deg] mask rotation used")
-    h["AMI3MSCL"] = (opts.scale, "mask scale used")
-    return h
 
 
 #: Splodge-sampling scales an extraction accepts (``splodge_scales``).
@@ -113,13 +36,6 @@ def _check_scales(scales: list[float]) -> str | None:
     if any(not lo <= s <= hi for s in scales):
         return f"values must lie in [{lo}, {hi}]"
     return None
-
-
-def scale_header(header: fits.Header, scales: list[float]) -> None:
-    """Record the splodge-sampling scales (card AMI3SPLS) when there are several."""
-    if len(scales) > 1:
-        header["AMI3SPLS"] = (",".join(f"{s:g}" for s in sorted(scales)),
-                              "splodges also sampled at these x centre freq.")
 
 
 #: The diagnostic plots ``save_plots`` writes: ``<stem>_extract_<tag>.png``.
@@ -194,6 +110,7 @@ class ExtractStep(Step):
     def _options(self, exposure: Exposure) -> ExtractOptions:
         from ami3.core.extraction import search_mask
         from ami3.core.observables import ExtractOptions
+        from ami3.datamodels.cutouts import cut_centres
 
         opts = ExtractOptions(method=self.method, window=self.window,
                               window_radius=self.window_radius, window_order=self.window_order,
@@ -204,7 +121,7 @@ class ExtractStep(Step):
         if not self.mask_search:
             return opts
         fit = search_mask(exposure.sci, exposure.meta.pixel_scale, exposure.meta.filter,
-                          centres=_centres(exposure), options=opts, device=self.device,
+                          centres=cut_centres(exposure), options=opts, device=self.device,
                           rotation_range=self.rotation_range, scale_range=self.scale_range)
         self.log.info("%s: mask rotation %.3f deg, scale %.4f (splodge power x%.4f)",
                       exposure.meta.filename, fit.rotation_deg, fit.scale, fit.power_gain)
@@ -228,9 +145,13 @@ class ExtractStep(Step):
         and the response table."""
         from ami3.core.extraction import extract_raw
         from ami3.core.splodges import sky_uv
+        from ami3.datamodels.calints import integration_mjd
+        from ami3.datamodels.cutouts import cut_centres
+        from ami3.datamodels.headers import extraction_header, scale_header
         from ami3.datamodels.observables import (
             ObservationInfo,
             RawObservables,
+            frames_table,
             response_table,
         )
         from ami3.steps.means import mean_product
@@ -253,7 +174,7 @@ class ExtractStep(Step):
             raise ConfigError("steps.extract: splodge_scales needs a Fourier method (dft or "
                               "mft); the fringe fit models the fringes at the splodge centres")
         opts = self._options(exposure)
-        centres = _centres(exposure)
+        centres = cut_centres(exposure)
         if centres is None:
             self.log.info("%s: no CENTRES table; measuring the PSF centres", name)
         builder = self._basis_builder(exposure, opts) if self.instrument_model else None
@@ -279,9 +200,10 @@ class ExtractStep(Step):
                                       cd * MAS_PER_DEG, uv[:, 0], uv[:, 1], smooth_px=r.smooth_px)
         raw = RawObservables(
             vis=m.vis, v2=m.v2, v2_bias=m.v2_bias, bispectrum=m.bispectrum, cp=m.cp, ca=m.ca,
-            frames=frames_table(m, _mjd(exposure, info.int_time)), u=uv[:, 0], v=uv[:, 1],
+            frames=frames_table(m, integration_mjd(exposure, info.int_time)),
+            u=uv[:, 0], v=uv[:, 1],
             wavelength=m.plan.geom.wavelength, bandwidth=filt.bandwidth, info=info,
-            header=product_header(exposure, opts, m.read_ratio, self.instrument_model),
+            header=extraction_header(exposure, opts, m.read_ratio, self.instrument_model),
             filename=name,
             response=response)
         scale_header(raw.header, list(self.splodge_scales))

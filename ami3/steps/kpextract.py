@@ -2,7 +2,7 @@
 averaged, with their covariance (KPFITS ``_kp.fits``).
 
 The science is in :mod:`ami3.core.kernel` (model, cached) and :mod:`ami3.core.kpextract`
-(transform, re-centring, covariance); frame selection uses :mod:`ami3.core.clipping`.
+(transform, re-centring, covariance, frame selection with :mod:`ami3.core.clipping`).
 """
 
 from __future__ import annotations
@@ -15,40 +15,12 @@ from ami3.stpipe import Param, Step
 
 if TYPE_CHECKING:
     import numpy as np
-    from astropy.io import fits
 
     from ami3.datamodels.calints import Exposure
     from ami3.datamodels.kpfits import KernelPhaseProduct
 
 #: Integrations below which the frame selection has nothing to compare against.
 MIN_KP_INTEGRATIONS = 2
-
-
-def _start_shifts(exposure: Exposure) -> np.ndarray | None:
-    from ami3.steps.extract import _centres
-
-    return _centres(exposure)
-
-
-def select_kp_frames(kp: np.ndarray, cov: np.ndarray, shifts: np.ndarray, usable: np.ndarray,
-                     n_sigma: float) -> np.ndarray:
-    """Frames (nints,) kept: usable, centring offset and kernel-phase chi2 not outliers.
-
-    The chi2 of each frame about the median (with the per-frame covariance) is clipped on
-    its high side only (``clip_columns`` of -chi2, low side); the re-centring shifts by
-    ``clip_offsets``. ``n_sigma`` <= 0 keeps every usable frame.
-    """
-    from ami3.core.clipping import clip_columns, clip_offsets
-    from ami3.core.kpextract import frame_chi2
-
-    keep = usable.copy()
-    if n_sigma <= 0 or keep.sum() < 4:
-        return keep
-    _, z, _ = clip_offsets(shifts[:, 0], shifts[:, 1], keep, n_sigma, floor_px=0.01)
-    keep &= z <= n_sigma
-    chi2 = frame_chi2(kp, cov, keep)
-    keep &= ~clip_columns(-chi2[:, None], keep, n_sigma, side="low").outliers("low")[:, 0]
-    return keep
 
 
 class KernelPhaseStep(Step):
@@ -83,7 +55,14 @@ class KernelPhaseStep(Step):
         import numpy as np
 
         from ami3.core.kernel import load_or_build_kernel
-        from ami3.core.kpextract import exposure_kernel_phases, kp_covariance, kp_plan
+        from ami3.core.kpextract import (
+            exposure_kernel_phases,
+            kp_covariance,
+            kp_plan,
+            select_kp_frames,
+        )
+        from ami3.datamodels.cutouts import cut_centres
+        from ami3.datamodels.headers import kernel_phase_header
         from ami3.datamodels.kpfits import KernelPhaseProduct
         from ami3.instrument import get_filter
         from ami3.threads import cpu_threads
@@ -109,7 +88,7 @@ class KernelPhaseStep(Step):
             plan = kp_plan(model, exposure.sci.shape[1:], filt.pivot, scale,
                            window_radius=self.window_radius, window_order=self.window_order)
             m = exposure_kernel_phases(exposure.sci, exposure.err, plan,
-                                       start=_start_shifts(exposure), chunk=self.chunk)
+                                       start=cut_centres(exposure), chunk=self.chunk)
             if not m.usable.any():
                 raise InputDataError(f"{name}: no usable integration (missing pixels under "
                                      "the window in every frame)")
@@ -130,7 +109,7 @@ class KernelPhaseStep(Step):
             kp=m.kp[keep].mean(axis=0), cov=cov1 / n, K=model.K, A=model.A, uv=model.uv,
             redundancy=model.redundancy, xy=model.xy, transmission=model.transmission,
             wavelength=filt.pivot, bandwidth=filt.bandwidth, pa_aper=exposure.meta.pa_aper,
-            cvis=cvis, header=_header(exposure, model, n, self.window_radius,
+            cvis=cvis, header=kernel_phase_header(exposure, model, n, self.window_radius,
                                       self.window_order), filename=name,
             uv_sky=uv_sky)
 
@@ -143,32 +122,6 @@ def _mean_variance(exposure: Exposure, m, name: str) -> np.ndarray:
     if exposure.err is not None and np.any(m.variance_sum > 0):
         return m.variance_sum / n
     raise InputDataError(f"{name}: no ERR extension; kernel-phase errors need it")
-
-
-def _header(exposure: Exposure, model, n_frames: int, radius_px: float,
-            order: float) -> fits.Header:
-    """The kernel-phase product's header: the exposure's cards, the model's and the window's."""
-    import numpy as np
-    from astropy.io import fits
-
-    from ami3.steps.extract import _STRUCTURAL
-
-    h = fits.Header()
-    for card in exposure.meta.header.cards:
-        if not _STRUCTURAL.match(card.keyword):
-            h.append(card)
-    prov = model.provenance
-    h["KPPITCH"] = (prov["pitch_m"], "[m] discrete pupil model grid spacing")
-    h["KPUNDSZ"] = (prov["undersize"], "pupil model undersize")
-    h["KPMINRED"] = (prov["min_redundancy"], "uv points kept above this relative redundancy")
-    h["KPHASH"] = (prov["hash"], "kernel model hash")
-    h["KPNKP"] = (prov["n_kp"], "number of kernel phases")
-    h["KPNFRAME"] = (n_frames, "integrations averaged")
-    h["KPWSIZ"] = (radius_px, "[pix] super-Gaussian window 1/e radius")
-    h["KPWRAD"] = (radius_px * float(np.mean(exposure.meta.pixel_scale)),
-                   "[mas] super-Gaussian window 1/e radius")
-    h["KPWORD"] = (order, "super-Gaussian exponent")
-    return h
 
 
 kpextract = KernelPhaseStep
