@@ -15,8 +15,9 @@ from test_calibrate_step import synthetic
 from ami3.batch.grouping import make_groups, match_calibrators, parse_overrides
 from ami3.batch.inventory import InputRecord, read_record, scan_inputs
 from ami3.cli.run import batch_table
+from ami3.datamodels.calibrators import pointing_status
 from ami3.datamodels.calints import POINTING_TOL_ARCSEC
-from ami3.steps.calibrate import CalibrateStep, pointing_status
+from ami3.steps.calibrate import CalibrateStep
 
 NAN = float("nan")
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "jwst-1093"

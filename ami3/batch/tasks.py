@@ -307,7 +307,7 @@ def _run_group(task: GroupTask, ctx: WorkerContext, adapter) -> TaskResult:
               for (raw, prod), product in zip(task.inputs, shipped, strict=True)]
     header = _header_of(loaded[0][1])
     if task.reason and header is not None:  # the calibrate step keeps it as the reason
-        from ami3.steps.calibrate import REASON_KEY
+        from ami3.datamodels.calibrators import REASON_KEY
 
         header[REASON_KEY] = task.reason
     with stamping(pipe, task.provenance) as written:

@@ -117,7 +117,7 @@ def _step_name(header, key: str) -> str:
 
 
 def _cal_card(header, stem: str, n: int):
-    from ami3.steps.calibrate import calibrator_key
+    from ami3.datamodels.calibrators import calibrator_key
 
     return header.get(calibrator_key(stem, n))
 

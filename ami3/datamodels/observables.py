@@ -312,3 +312,22 @@ def frames_table(m, mjd: np.ndarray) -> Table:
     t["BADFRAC"] = m.badfrac
     t["USABLE"] = m.usable
     return t
+
+
+def clip_table(sel, ints: np.ndarray) -> Table:
+    """The AMI3_CLIP table of a frame selection ``sel`` (``ami3.core.clipping.FrameSelection``)
+    of the integrations ``ints``: one row per integration, KEEP, REASON, the metrics and
+    their robust z-scores."""
+    m = sel.metrics
+    t = Table()
+    t["INT"] = np.asarray(ints, dtype=np.int32)
+    t["KEEP"] = sel.keep
+    t["REASON"] = np.array(sel.reasons(), dtype=str) if len(ints) else np.array([], dtype="U1")
+    t["FLUX"], t["FLUX_Z"] = np.asarray(m.flux, float), sel.flux_z
+    t["FRINGE_POWER"], t["POWER_Z"] = np.asarray(m.fringe_power, float), sel.power_z
+    t["OFFSET"], t["OFFSET_Z"] = sel.offset, sel.offset_z
+    t["BADFRAC"] = np.asarray(m.bad_fraction, float)
+    t["MAX_OBS_Z"], t["N_OUTLIERS"] = sel.max_obs_z, sel.n_outliers.astype(np.int32)
+    t["FLUX"].unit = "DN/s"
+    t["OFFSET"].unit = "pixel"
+    return t

@@ -22,15 +22,12 @@ from ami3.core.clipping import (
     OBSERVABLES,
     ClipOptions,
     FrameMetrics,
-    FrameSelection,
     select_frames,
 )
 from ami3.errors import ConfigError, InputDataError, ProcessingError
 from ami3.stpipe import Param, Step
 
 if TYPE_CHECKING:
-    from astropy.table import Table
-
     from ami3.datamodels.observables import ClippedObservables, RawObservables
 
 def load_raw(source) -> RawObservables:
@@ -60,25 +57,6 @@ def frame_metrics(raw: RawObservables) -> FrameMetrics:
                         dx=np.asarray(f["DX"], float), dy=np.asarray(f["DY"], float),
                         bad_fraction=np.asarray(f["BADFRAC"], float),
                         usable=np.asarray(f["USABLE"], bool))
-
-
-def clip_table(sel: FrameSelection, ints: np.ndarray) -> Table:
-    """One row per integration: KEEP, REASON, the metrics and their robust z-scores."""
-    from astropy.table import Table
-
-    m = sel.metrics
-    t = Table()
-    t["INT"] = np.asarray(ints, dtype=np.int32)
-    t["KEEP"] = sel.keep
-    t["REASON"] = np.array(sel.reasons(), dtype=str) if len(ints) else np.array([], dtype="U1")
-    t["FLUX"], t["FLUX_Z"] = np.asarray(m.flux, float), sel.flux_z
-    t["FRINGE_POWER"], t["POWER_Z"] = np.asarray(m.fringe_power, float), sel.power_z
-    t["OFFSET"], t["OFFSET_Z"] = sel.offset, sel.offset_z
-    t["BADFRAC"] = np.asarray(m.bad_fraction, float)
-    t["MAX_OBS_Z"], t["N_OUTLIERS"] = sel.max_obs_z, sel.n_outliers.astype(np.int32)
-    t["FLUX"].unit = "DN/s"
-    t["OFFSET"].unit = "pixel"
-    return t
 
 
 class ClipStep(Step):
@@ -134,7 +112,7 @@ class ClipStep(Step):
     def process(self, raw: RawObservables) -> ClippedObservables:
         """Select the integrations (flux, fringe power, centring, bad pixels, outlying
         observables) and average the kept ones; ProcessingError when too few survive."""
-        from ami3.datamodels.observables import ClippedObservables
+        from ami3.datamodels.observables import ClippedObservables, clip_table
         from ami3.steps.means import mean_product
 
         name = raw.filename or "input"

@@ -12,8 +12,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ami3._lazy import lazy_function
+from ami3.datamodels.calibrators import REASON_KEY
 from ami3.errors import InputDataError
-from ami3.steps.calibrate import REASON_KEY, CalibrateStep, CalibrationInput
+from ami3.steps.calibrate import CalibrateStep, CalibrationInput
 
 if TYPE_CHECKING:
     from ami3.datamodels.kpfits import KernelPhaseProduct
