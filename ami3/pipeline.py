@@ -141,10 +141,11 @@ class Ami3Pipeline(Pipeline):
 
         product: Any = open_calints(path)
         exposures = [product]
-        self.steps["badpix"].keep_err = any(self.steps[a].save_results
-                                            for a in ("badpix", "crop"))
         try:
             steps = exposure_steps_for(product.meta.pupil)
+            # kernel-phase errors come from ERR; the AMI steps after crop never read it
+            self.steps["badpix"].keep_err = steps is KP_EXPOSURE_STEPS or any(
+                self.steps[a].save_results for a in ("badpix", "crop"))
             if steps is KP_EXPOSURE_STEPS:
                 check_kernel_input(path, product)
             for alias in steps:

@@ -238,4 +238,6 @@ def test_step_never_writes_over_its_input(demo_and_run, tmp_path, capsys):
     assert len(err) == 1 and "input" in err[0] and str(rawoi) in err[0]
     assert rawoi.read_bytes() == before and sorted(tmp_path.iterdir()) == [rawoi]
     assert main(["step", "nosuch", str(rawoi)]) == 2
-    assert "badpix, crop, extract, clip, calibrate" in capsys.readouterr().err
+    names = capsys.readouterr().err.split("steps:")[-1]
+    assert {"badpix", "crop", "extract", "clip", "calibrate", "kpextract", "kpcalibrate",
+            "fit"} == {n.strip() for n in names.split(",")}

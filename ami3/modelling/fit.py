@@ -318,8 +318,8 @@ def alternatives(terms: list[Term], res: SearchResult, grid: Grid, chi2_red: flo
     for t in terms:
         u, v, _, _ = t.data.uv_points()
         wave = t.data.centre_wave or effective_wave(  # splodge-scale files: the centre's
-            np.concatenate([t.data.v2_wave, t.data.cp_wave]),
-            np.concatenate([t.data.v2_band, t.data.cp_band]))
+            np.concatenate([t.data.v2_wave, t.data.cp_wave, t.data.kp_wave]),
+            np.concatenate([t.data.v2_band, t.data.cp_band, t.data.kp_band]))
         for sh in lattice_vectors(u, v, wave, rfield + r_best):
             if all(np.hypot(*(sh - o)) > 0.25 * res_mas for o in shifts):
                 shifts.append(sh)
