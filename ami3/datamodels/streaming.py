@@ -11,7 +11,9 @@ science functions accept such a cube wherever they take an ``(nints, ny, nx)`` a
   converted from there (no memory map: mapped file pages would count in the resident
   size);
 - :class:`SpillCube`: a temporary file a step appends its output chunks to (FITS-encoded,
-  so saving it is a byte copy, and with the running FITS DATASUM).
+  so saving it is a byte copy, and with the running FITS DATASUM);
+- :class:`PatchedCube`: a step's output that differs from its input at a few pixels,
+  read as the input cube with the patches (held in memory) applied: no file at all.
 
 ``columns(p0, p1)`` reads pixels ``p0:p1`` of the flattened frame of every integration,
 for per-pixel statistics over a whole exposure (medians, means) in bounded memory.
@@ -228,6 +230,106 @@ class BandMajor:
     def close(self) -> None:
         """Close (and so delete) the temporary band file."""
         self._fh.close()
+
+
+class PatchedCube(IntegrationCube):
+    """A cube equal to a ``base`` cube except at a few pixels, kept in memory as patches.
+
+    Patches are added block by block, in order (:meth:`add`): per integration, pixels of
+    the flattened frame and their values, set (``mode="set"``) or OR-ed into the base's
+    (``mode="or"``, integer cubes); and integrations whose every pixel is set to (or
+    OR-ed with) ``whole_value``, after the pixel patches. A read is the base's read with
+    the patches applied, so the data are those of a cube written out, without the file;
+    memory grows with the number of patched pixels (a few bytes each), not the cube.
+    """
+
+    def __init__(self, base, mode: str, whole_value) -> None:
+        if mode not in ("set", "or"):
+            raise ValueError(f"mode must be 'set' or 'or', got {mode!r}")
+        self.base, self.mode, self.shape = base, mode, tuple(base.shape)
+        self.dtype = np.dtype(base.dtype)
+        self.whole_value = self.dtype.type(whole_value)
+        self.written = 0
+        self.n_patched = 0
+        self._parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._whole = np.zeros(self.shape[0], bool)
+        self._offsets: np.ndarray | None = None
+
+    def add(self, counts: np.ndarray, pos: np.ndarray, vals: np.ndarray,
+            whole: np.ndarray) -> None:
+        """Patch the next ``len(counts)`` integrations: ``counts[k]`` pixels of
+        integration k, their flat frame indices ``pos`` and values ``vals`` (integration
+        by integration), and ``whole`` (len(counts),) bool, the integrations wholly
+        replaced by (or OR-ed with) ``whole_value``."""
+        n = len(counts)
+        if self.written + n > self.shape[0]:
+            raise ValueError(f"patches beyond the {self.shape[0]} integrations of the cube")
+        self._parts.append((np.asarray(counts, np.int64),
+                            np.asarray(pos, np.int32 if self.shape[1] * self.shape[2] >= 1 << 16
+                                       else np.uint16),
+                            np.asarray(vals, self.dtype)))
+        self._whole[self.written:self.written + n] = whole
+        self.written += n
+        self.n_patched += len(pos)
+        self._offsets = None
+
+    def _joined(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._offsets is None:
+            counts = [c for c, _, _ in self._parts] or [np.zeros(0, np.int64)]
+            self._offsets = np.concatenate([[0], np.cumsum(np.concatenate(counts))])
+            self._pos = np.concatenate([p for _, p, _ in self._parts]) if self._parts \
+                else np.zeros(0, np.int32)
+            self._vals = np.concatenate([v for _, _, v in self._parts]) if self._parts \
+                else np.zeros(0, self.dtype)
+        return self._offsets, self._pos, self._vals
+
+    def _patch(self, out: np.ndarray, i0: int, i1: int, rows: slice, cols: slice) -> None:
+        """Apply the patches of integrations ``i0:i1`` to ``out``, their ``rows, cols``."""
+        if i1 > self.written:
+            raise IndexError(f"integrations {i0}:{i1} not patched yet ({self.written})")
+        off, pos, vals = self._joined()
+        a, b = int(off[i0]), int(off[i1])
+        if b > a:
+            nx = self.shape[2]
+            y0, y1, _ = rows.indices(self.shape[1])
+            x0, x1, _ = cols.indices(self.shape[2])
+            k = np.repeat(np.arange(i1 - i0), np.diff(off[i0:i1 + 1]))
+            y, x = np.divmod(pos[a:b].astype(np.int64), nx)
+            inside = (y >= y0) & (y < y1) & (x >= x0) & (x < x1)
+            k, y, x, v = k[inside], y[inside] - y0, x[inside] - x0, vals[a:b][inside]
+            if self.mode == "set":
+                out[k, y, x] = v
+            else:
+                np.bitwise_or.at(out, (k, y, x), v)
+        whole = self._whole[i0:i1]
+        if whole.any():
+            if self.mode == "set":
+                out[whole] = self.whole_value
+            else:
+                out[whole] |= self.whole_value
+
+    def _read(self, i0: int, i1: int) -> np.ndarray:
+        return self.section(i0, i1, slice(None), slice(None))
+
+    def section(self, i0: int, i1: int, rows: slice, cols: slice) -> np.ndarray:
+        """``cube[i0:i1, rows, cols]`` (step-1 slices) as a new C-contiguous native array:
+        the base's, patched."""
+        if rows.step not in (None, 1) or cols.step not in (None, 1):
+            return np.ascontiguousarray(self._read(i0, i1)[:, rows, cols])
+        i1 = max(i0, i1)
+        if hasattr(self.base, "section"):
+            out = np.array(self.base.section(i0, i1, rows, cols), dtype=self.dtype)
+        else:
+            out = np.array(self.base[i0:i1][:, rows, cols], dtype=self.dtype)
+        self._patch(out, i0, i1, rows, cols)
+        return out
+
+    def columns(self, p0: int, p1: int) -> np.ndarray:
+        """Pixels ``p0:p1`` of the flattened frames, (nints, p1 - p0), read by blocks."""
+        n, npix = self.shape[0], self.shape[1] * self.shape[2]
+        block = max(1, _BLOCK_BYTES // max(1, npix * self.dtype.itemsize))
+        return np.concatenate([self[i:min(n, i + block)].reshape(-1, npix)[:, p0:p1]
+                               for i in range(0, n, block)])
 
 
 #: The names of :class:`SpillCube` files (what a run's start sweeps from its output folder).

@@ -15,9 +15,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ami3._lazy import lazy_function
-from ami3.core.cubes import chunks, nanmedian_frame
-from ami3.core.robust import nanmedian0
-from ami3.datamodels.streaming import SpillCube, is_lazy
+from ami3.core.cubes import band_map, chunks, nanmedian_frame
+from ami3.core.robust import nanmedian0, nanmedian_sq0
+from ami3.datamodels.streaming import PatchedCube, SpillCube, is_lazy
 from ami3.errors import InputDataError
 from ami3.instrument import DQ, GAIN, READ_NOISE_E, SUB80_REFERENCE_ROWS
 from ami3.instrument.detector import AMI_BAD_BITS
@@ -50,22 +50,18 @@ def window_slices(image: np.ndarray, size: int, first_row: int) -> tuple[slice, 
     return slice(y0, y0 + size), slice(x0, x0 + size)
 
 
-def _window_median(cube, win: tuple[slice, slice], transform) -> np.ndarray:
-    """nanmedian0 over integrations of ``transform`` of the window ``win`` of ``cube``
-    (in memory: of the window only; file-backed: band by band, then the window)."""
+def _window_median(cube, win: tuple[slice, slice], median) -> np.ndarray:
+    """``median`` (a per-pixel reduction over integrations, (n, ...) -> (...)) of the
+    window ``win`` of ``cube`` (in memory: of the window only; file-backed: band by band,
+    then the window)."""
     if is_lazy(cube):
-        return nanmedian_frame(cube, transform)[win]
-    return nanmedian0(transform(cube[(slice(None),) + win]))
+        return band_map(cube, lambda b, p0, p1: median(b))[win]
+    return median(cube[(slice(None),) + win])
 
 
-def _finite_positive_sq(err: np.ndarray) -> np.ndarray:
-    err = err.astype(float)
-    return np.where(np.isfinite(err) & (err > 0), err, np.nan) ** 2
-
-
-def _finite(sci: np.ndarray) -> np.ndarray:
-    sci = sci.astype(float)
-    return np.where(np.isfinite(sci), sci, np.nan)
+def _finite_median(sci: np.ndarray) -> np.ndarray:
+    """nanmedian0 of ``sci`` with its non-finite values left out, float64."""
+    return nanmedian0(np.where(np.isfinite(sci), sci, np.nan).astype(sci.dtype, copy=False))
 
 
 def expected_noise(exposure: Exposure, win: tuple[slice, slice]) -> np.ndarray:
@@ -74,10 +70,10 @@ def expected_noise(exposure: Exposure, win: tuple[slice, slice]) -> np.ndarray:
     Missing ERR values (bad pixels) take the largest value of their 5x5 neighbourhood.
     """
     if exposure.err is not None:
-        var = _window_median(exposure.err, win, _finite_positive_sq)
+        var = _window_median(exposure.err, win, nanmedian_sq0)
     else:
         t = max(exposure.meta.ngroups, 1) * exposure.meta.tframe * GAIN
-        level = _window_median(exposure.sci, win, _finite)
+        level = _window_median(exposure.sci, win, _finite_median)
         var = np.maximum(np.nan_to_num(level), 0.0) / t + (READ_NOISE_E / t) ** 2
     sigma = np.sqrt(var)
     missing = ~np.isfinite(sigma)
@@ -149,42 +145,116 @@ def apply_correction(sci: np.ndarray, err: np.ndarray | None, dq: np.ndarray,
         err[~result.usable] = np.nan
 
 
+#: Patched pixels (SCI, ERR and DQ together) a file-backed exposure's corrections may
+#: hold in memory (a few bytes each); beyond, the corrected cubes go to temporary files.
+PATCH_BUDGET = 1 << 20
+
+
 class _Sink:
-    """Where the corrected chunks go: arrays for an in-memory exposure, temporary
-    files (``SpillCube``) for a file-backed one."""
+    """Where the corrected chunks go: arrays for an in-memory exposure; for a file-backed
+    one, patches on the input cubes (``PatchedCube``: the corrections are a few pixels of
+    the window and the unusable integrations, so no cube is written), or temporary files
+    (``SpillCube``) once the patches pass ``PATCH_BUDGET`` pixels."""
 
-    def __init__(self, exposure: Exposure, folder, keep_err: bool = True) -> None:
-        self.lazy = exposure.is_lazy
+    def __init__(self, exposure: Exposure, folder, keep_err: bool = True,
+                 budget: int | None = None) -> None:
+        self.mode = "patch" if exposure.is_lazy else "memory"
+        self.exposure, self.folder = exposure, folder
+        self.budget = PATCH_BUDGET if budget is None else budget
+        self.names = [n for n in ("sci", "err", "dq") if getattr(exposure, n) is not None
+                      and (n != "err" or keep_err)]
+        self.out: dict = {"sci": None, "err": None, "dq": None}
         shape = exposure.sci.shape
-        kinds = {"sci": np.float32, "err": np.float32, "dq": np.uint32}
-        self.out = {}
-        for name, dtype in kinds.items():
-            if getattr(exposure, name) is None or (name == "err" and not keep_err):
-                self.out[name] = None
-            elif self.lazy:
-                self.out[name] = SpillCube(shape, dtype, folder, prefix=f".ami3_badpix_{name}_")
+        for name in self.names:
+            if self.mode == "memory":
+                self.out[name] = np.empty(shape, _KINDS[name])
             else:
-                self.out[name] = np.empty(shape, dtype)
+                self.out[name] = PatchedCube(getattr(exposure, name), "or" if name == "dq"
+                                             else "set", _WHOLE[name])
+        self._arrays: dict[str, np.ndarray | None] = {}
 
-    def read(self, exposure: Exposure, sl: slice) -> dict[str, np.ndarray | None]:
-        """Writable (copied when in memory) SCI, ERR, DQ of integrations ``sl``."""
+    def read(self, sl: slice, win: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
+        """SCI and DQ of the window ``win`` in integrations ``sl`` (views of the whole
+        frames, kept for :meth:`write`, unless patching)."""
+        e = self.exposure
+        if self.mode == "patch":
+            return _section(e.sci, sl, win), _section(e.dq, sl, win)
+
         def get(a):
             if a is None:
                 return None
             return np.asarray(a[sl]) if is_lazy(a) else np.array(a[sl])
-        sci = get(exposure.sci)
-        dq = exposure.dq.block(sl, sci) if hasattr(exposure.dq, "block") else get(exposure.dq)
-        err = get(exposure.err) if self.out["err"] is not None else None
-        return {"sci": sci, "err": err, "dq": dq}
+        sci = get(e.sci)
+        dq = e.dq.block(sl, sci) if hasattr(e.dq, "block") else get(e.dq)
+        err = get(e.err) if self.out["err"] is not None else None
+        self._arrays = {"sci": sci, "err": err, "dq": dq}
+        cube = (slice(None),) + win
+        return sci[cube], dq[cube]
 
-    def write(self, sl: slice, arrays: dict[str, np.ndarray | None]) -> None:
-        for name, out in self.out.items():
-            if out is None:
-                continue
-            if self.lazy:
-                out.append(arrays[name], consume=True)
+    def write(self, sl: slice, window: np.ndarray, result: BadPixResult,
+              win: tuple[slice, slice], sigma: np.ndarray) -> None:
+        """Store the correction ``result`` of integrations ``sl`` (``window``: their input
+        SCI window, as :meth:`read` gave it)."""
+        if self.mode == "patch":
+            self._patch(window, result, win, sigma)
+            if sum(self.out[n].n_patched for n in self.names) > self.budget:
+                self._spill()
+            return
+        a = self._arrays
+        apply_correction(a["sci"], a["err"], a["dq"], result, win, sigma)
+        for name in self.names:
+            if self.mode == "spill":
+                self.out[name].append(a[name], consume=True)
             else:
-                out[sl] = arrays[name]
+                self.out[name][sl] = a[name]
+        self._arrays = {}
+
+    def _patch(self, window: np.ndarray, result: BadPixResult, win: tuple[slice, slice],
+               sigma: np.ndarray) -> None:
+        """The patches of one chunk, as :func:`apply_correction` would change the arrays."""
+        m, nx = len(window), self.exposure.sci.shape[2]
+        usable = result.usable
+        frame_index = ((np.arange(win[0].start, win[0].stop)[:, None] * nx)
+                       + np.arange(win[1].start, win[1].stop)[None, :])
+
+        def patch(name: str, where: np.ndarray, vals: np.ndarray) -> None:
+            ii, yy, xx = np.nonzero(where)
+            self.out[name].add(np.bincount(ii, minlength=m), frame_index[yy, xx],
+                               vals, ~usable)
+
+        changed = result.images.view(np.uint32) != window.view(np.uint32)
+        changed &= usable[:, None, None]
+        patch("sci", changed, result.images[changed])
+        if self.out["err"] is not None:
+            fix = (result.bad | result.new) & usable[:, None, None]
+            ii, yy, xx = np.nonzero(fix)
+            vals = np.empty(len(ii), np.float32)
+            vals[:] = sigma[yy, xx] * result.inflation[ii, yy, xx]  # float64 product
+            patch("err", fix, vals)
+        patch("dq", result.new, np.full(int(result.new.sum()), DQ.OUTLIER, np.uint32))
+
+    def _spill(self) -> None:
+        """Write what is patched so far to temporary files and go on there."""
+        for name in self.names:
+            patched = self.out[name]
+            spill = SpillCube(patched.shape, _KINDS[name], self.folder,
+                              prefix=f".ami3_badpix_{name}_")
+            for sl in chunks(patched.written, 256):
+                spill.append(patched[sl], consume=True)
+            self.out[name] = spill
+        self.mode = "spill"
+
+
+def _section(cube, sl: slice, win: tuple[slice, slice]) -> np.ndarray:
+    """``cube[sl, win]`` as a new array (a file-backed cube reads only the window)."""
+    if hasattr(cube, "section"):
+        return cube.section(sl.start, sl.stop, *win)
+    return np.array(cube[(sl,) + win])
+
+
+_KINDS = {"sci": np.float32, "err": np.float32, "dq": np.uint32}
+#: What an unusable integration's pixels become (DQ: OR-ed in).
+_WHOLE = {"sci": np.nan, "err": np.nan, "dq": int(DQ.DO_NOT_USE)}
 
 
 def _dq_bits(names: list[str]) -> int:
@@ -241,10 +311,15 @@ class BadPixStep(Step):
 
     def process(self, exposure: Exposure) -> Exposure:
         """Find and correct the bad pixels of ``exposure`` in a window around the PSF, block by
-        block; returns the corrected exposure with its BADPIX table."""
+        block; returns the corrected exposure with its BADPIX table.
+
+        On the CPU the correction runs on one torch/BLAS thread: it is many small tensor
+        operations, and several threads spin against each other on a shared machine.
+        """
         import torch
 
         from ami3.core.badpix import BadPixCorrector, BadPixOptions, bad_pixel_mask, null_region
+        from ami3.threads import cpu_threads
 
         name = exposure.meta.filename
         if not exposure.meta.filter:
@@ -264,17 +339,15 @@ class BadPixStep(Step):
         if exposure.is_lazy:
             folder.mkdir(parents=True, exist_ok=True)
         sink, counts, pick = _Sink(exposure, folder, self.keep_err), BadPixCounts(), _PlotPick()
-        cube = (slice(None),) + win
-        for sl in chunks(exposure.nints, self.chunk):
-            arrays = sink.read(exposure, sl)
-            window = arrays["sci"][cube]
-            result = corrector(window, bad_pixel_mask(window, arrays["dq"][cube], bits))
-            counts.add(result)
-            if self.save_plots:
-                pick.offer(sl.start, window, result)
-            apply_correction(arrays["sci"], arrays["err"], arrays["dq"], result, win, sigma)
-            sink.write(sl, arrays)
-            self.progress(sl.stop, exposure.nints)
+        with cpu_threads(1 if torch.device(self.device).type == "cpu" else None):
+            for sl in chunks(exposure.nints, self.chunk):
+                window, dq = sink.read(sl, win)
+                result = corrector(window, bad_pixel_mask(window, dq, bits))
+                counts.add(result)
+                if self.save_plots:
+                    pick.offer(sl.start, window, result)
+                sink.write(sl, window, result, win, sigma)
+                self.progress(sl.stop, exposure.nints)
         meta = replace(exposure.meta, header=exposure.meta.header.copy(),
                        sci_header=exposure.meta.sci_header.copy())
         tables = exposure.tables | {"BADPIX": badpix_table(  # leaves unread tables unread
