@@ -1,7 +1,7 @@
 """``ami3 run`` (default configuration, and with every intermediate saved) against AMICAL.
 
 Usage: ``PYTHONPATH=. python benchmarks/speed_vs_amical.py [--nints 1000] [--files 4]
-[--repeats 3] [--jobs-files 8] [--skip-jobs] [--json PATH]``.
+[--repeats 3] [--jobs-files 8] [--skip-jobs] [--json PATH] [--baseline CHECKOUT]``.
 
 The workload of ``benchmarks/vs_amical.py``: ``--files`` simulated F480M point-source cubes
 of ``--nints`` integrations (made in ``benchmarks/_work`` when missing), the first half
@@ -14,7 +14,9 @@ science, the rest calibrators. Each measurement is one whole process, imports in
 - ``ami3 run`` with every intermediate saved as well (``_badpix``, ``_crop``, ``_rawoi``:
   each step's ``save_results = true``).
 
-The three alternate (the order reverses every repeat); the median of ``--repeats`` is
+With ``--baseline`` (another checkout, e.g. ``/work/main``) both ami3 configurations are
+also run from there, so old and new are measured side by side. All alternate (the order
+reverses every repeat); the median of ``--repeats`` is
 printed, with a per-step table in ms per integration (from each step's ``-v`` log lines:
 processing, and writing its product), the bytes written and the peak resident memory.
 Then ``--jobs-files`` files: ``ami3 run --jobs 2`` against AMICAL in two processes of half
@@ -83,6 +85,11 @@ def run_config(folder: Path, science: list[Path], calibrators: list[Path], extra
 def ami3_cmd(config: Path, jobs: int = 1) -> list[str]:
     return [sys.executable, "-m", "ami3", "run", str(config), "-v", "--no-progress", "--force",
             "--jobs", str(jobs)]
+
+
+def tree_env(root: Path) -> dict:
+    """The environment that runs ami3 from the checkout ``root``."""
+    return {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
 
 
 def ami3_run(config: Path, jobs: int, env: dict) -> dict:
@@ -171,22 +178,29 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--jobs-files", type=int, default=8)
     ap.add_argument("--skip-jobs", action="store_true")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--baseline", type=Path, help="also run both configurations from this "
+                    "checkout (e.g. the main branch), alternating with the others")
     return ap.parse_args(argv)
 
 
 def compare(python: Path, cubes: list[Path], repeats: int, jobs: int, tmp: Path,
-            env: dict) -> dict[str, dict]:
+            env: dict, baseline: Path | None = None) -> dict[str, dict]:
     half = len(cubes) // 2
-    configs = {"ami3 default": run_config(tmp / "default", cubes[:half], cubes[half:], ""),
-               "ami3 all saved": run_config(tmp / "all", cubes[:half], cubes[half:],
-                                            ALL_INTERMEDIATES)}
+    extras = {"ami3 default": "", "ami3 all saved": ALL_INTERMEDIATES}
+    roots = {"": env} if baseline is None else {"": env, " (base)": tree_env(baseline)}
+    configs, envs = {}, {}
+    for tag, tree in roots.items():  # the baseline checkout runs the same configurations
+        for name, extra in extras.items():
+            configs[name + tag] = run_config(tmp / f"{name[5:]}{tag}".replace(" ", "-"),
+                                             cubes[:half], cubes[half:], extra)
+            envs[name + tag] = tree
     groups = [cubes[i::jobs] for i in range(jobs)]
     runs: dict[str, list[dict]] = {"AMICAL": [], **{k: [] for k in configs}}
     for rep in range(repeats):
         order = list(runs) if rep % 2 == 0 else list(runs)[::-1]
         for name in order:
             res = (amical_run(python, groups) if name == "AMICAL"
-                   else ami3_run(configs[name], jobs, env))
+                   else ami3_run(configs[name], jobs, envs[name]))
             runs[name].append(res)
             print(f"  repeat {rep + 1} {name:15s} {res['wall_s']:7.2f} s  ({res['load']})",
                   flush=True)
@@ -198,23 +212,25 @@ def main() -> None:
     python = ensure_amical()
     n_all = max(args.files, 0 if args.skip_jobs else args.jobs_files)
     cubes = speed_cubes(args.nints, n_all)
-    env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    env = tree_env(ROOT)
     report = {}
     with tempfile.TemporaryDirectory(prefix="ami3-speed-") as tmp:
         print(f"{args.files} files x {args.nints} integrations, one process ({load()})")
-        serial = compare(python, cubes[:args.files], args.repeats, 1, Path(tmp), env)
+        serial = compare(python, cubes[:args.files], args.repeats, 1, Path(tmp), env,
+                         args.baseline)
         print_table(serial, args.files * args.nints)
         report["serial"] = serial
         if not args.skip_jobs:
             print(f"\n{args.jobs_files} files, ami3 run --jobs 2 against AMICAL in 2 "
                   f"processes ({load()})")
-            jobs = compare(python, cubes[:args.jobs_files], args.repeats, 2, Path(tmp), env)
+            jobs = compare(python, cubes[:args.jobs_files], args.repeats, 2, Path(tmp), env,
+                           args.baseline)
             print_table(jobs, args.jobs_files * args.nints)
             report["jobs2"] = jobs
     for key, res in report.items():
         base = res["AMICAL"]["wall_s"]
-        print(f"{key}: AMICAL / ami3 default = {base / res['ami3 default']['wall_s']:.2f}x, "
-              f"AMICAL / ami3 all saved = {base / res['ami3 all saved']['wall_s']:.2f}x")
+        print(f"{key}: " + ", ".join(f"AMICAL / {name} = {base / r['wall_s']:.2f}x"
+                                     for name, r in res.items() if name != "AMICAL"))
     print(f"finished ({load()}); timings on a shared machine are indicative")
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))

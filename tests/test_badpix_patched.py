@@ -11,7 +11,7 @@ import torch
 import ami3.steps.badpix as badpix_step
 from ami3.core.badpix import BadPixCorrector
 from ami3.datamodels.calints import open_calints, read_calints
-from ami3.datamodels.streaming import PatchedCube
+from ami3.datamodels.streaming import PatchedCube, WindowCube
 from ami3.instrument import DQ
 from ami3.simulate import SimParams, simulate_exposure
 from ami3.steps.badpix import BadPixStep
@@ -120,3 +120,14 @@ def test_patched_cube_applies_its_patches():
     with pytest.raises(ValueError, match="beyond"):
         flags.add(np.array([0]), np.array([], np.uint16), np.array([], np.uint32),
                   np.array([False]))
+
+
+def test_window_cube_reads_the_window():
+    base = np.arange(4 * 6 * 7, dtype=np.float32).reshape(4, 6, 7)
+    patched = PatchedCube(base, "set", np.nan)  # a cube with section(), nothing patched
+    patched.add(np.zeros(4, int), np.array([], np.uint16), np.array([], np.float32),
+                np.zeros(4, bool))
+    cube = WindowCube(patched, slice(1, 5), slice(2, 6))
+    assert cube.shape == (4, 4, 4)
+    assert _bits(cube[1:3]) == _bits(base[1:3, 1:5, 2:6])
+    assert _bits(np.asarray(cube)) == _bits(base[:, 1:5, 2:6])

@@ -232,6 +232,20 @@ class BandMajor:
         self._fh.close()
 
 
+class WindowCube(IntegrationCube):
+    """The window ``rows, cols`` (step-1 slices) of every integration of a cube, read
+    through the cube's ``section`` (only the window is converted)."""
+
+    def __init__(self, cube, rows: slice, cols: slice) -> None:
+        self.cube, self.rows, self.cols, self.dtype = cube, rows, cols, np.dtype(cube.dtype)
+        ny = len(range(*rows.indices(cube.shape[1])))
+        nx = len(range(*cols.indices(cube.shape[2])))
+        self.shape = (cube.shape[0], ny, nx)
+
+    def _read(self, i0: int, i1: int) -> np.ndarray:
+        return self.cube.section(i0, max(i0, i1), self.rows, self.cols)
+
+
 class PatchedCube(IntegrationCube):
     """A cube equal to a ``base`` cube except at a few pixels, kept in memory as patches.
 

@@ -17,7 +17,7 @@ import numpy as np
 from ami3._lazy import lazy_function
 from ami3.core.cubes import band_map, chunks, nanmedian_frame
 from ami3.core.robust import nanmedian0, nanmedian_sq0
-from ami3.datamodels.streaming import PatchedCube, SpillCube, is_lazy
+from ami3.datamodels.streaming import PatchedCube, SpillCube, WindowCube, is_lazy
 from ami3.errors import InputDataError
 from ami3.instrument import DQ, GAIN, READ_NOISE_E, SUB80_REFERENCE_ROWS
 from ami3.instrument.detector import AMI_BAD_BITS
@@ -52,10 +52,9 @@ def window_slices(image: np.ndarray, size: int, first_row: int) -> tuple[slice, 
 
 def _window_median(cube, win: tuple[slice, slice], median) -> np.ndarray:
     """``median`` (a per-pixel reduction over integrations, (n, ...) -> (...)) of the
-    window ``win`` of ``cube`` (in memory: of the window only; file-backed: band by band,
-    then the window)."""
+    window ``win`` of ``cube``, (wy, wx) (file-backed: band by band)."""
     if is_lazy(cube):
-        return band_map(cube, lambda b, p0, p1: median(b))[win]
+        return band_map(WindowCube(cube, *win), lambda b, p0, p1: median(b))
     return median(cube[(slice(None),) + win])
 
 
@@ -215,23 +214,27 @@ class _Sink:
         m, nx = len(window), self.exposure.sci.shape[2]
         usable = result.usable
         frame_index = ((np.arange(win[0].start, win[0].stop)[:, None] * nx)
-                       + np.arange(win[1].start, win[1].stop)[None, :])
+                       + np.arange(win[1].start, win[1].stop)[None, :]).ravel()
+        per_frame = frame_index.size
 
-        def patch(name: str, where: np.ndarray, vals: np.ndarray) -> None:
-            ii, yy, xx = np.nonzero(where)
-            self.out[name].add(np.bincount(ii, minlength=m), frame_index[yy, xx],
-                               vals, ~usable)
+        def where(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """(integration, window pixel) of the True values of ``mask`` (m, wy, wx)."""
+            return np.divmod(np.flatnonzero(mask), per_frame)
+
+        def patch(name: str, ii: np.ndarray, pp: np.ndarray, vals: np.ndarray) -> None:
+            self.out[name].add(np.bincount(ii, minlength=m), frame_index[pp], vals, ~usable)
 
         changed = result.images.view(np.uint32) != window.view(np.uint32)
         changed &= usable[:, None, None]
-        patch("sci", changed, result.images[changed])
+        ii, pp = where(changed)
+        patch("sci", ii, pp, result.images.reshape(m, -1)[ii, pp])
         if self.out["err"] is not None:
-            fix = (result.bad | result.new) & usable[:, None, None]
-            ii, yy, xx = np.nonzero(fix)
+            ii, pp = where((result.bad | result.new) & usable[:, None, None])
             vals = np.empty(len(ii), np.float32)
-            vals[:] = sigma[yy, xx] * result.inflation[ii, yy, xx]  # float64 product
-            patch("err", fix, vals)
-        patch("dq", result.new, np.full(int(result.new.sum()), DQ.OUTLIER, np.uint32))
+            vals[:] = sigma.ravel()[pp] * result.inflation.reshape(m, -1)[ii, pp]  # float64
+            patch("err", ii, pp, vals)
+        ii, pp = where(result.new)
+        patch("dq", ii, pp, np.full(len(ii), DQ.OUTLIER, np.uint32))
 
     def _spill(self) -> None:
         """Write what is patched so far to temporary files and go on there."""
