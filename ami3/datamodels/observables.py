@@ -297,3 +297,37 @@ def response_table(offsets: np.ndarray, rho: np.ndarray, gain: np.ndarray,
     t.meta["COMMENT"] = ["ami3 extraction response to off-centre point sources "
                          "(DX, DY pixels; CDi_j mas/pixel; RUnn, RVnn m)"]
     return t
+
+
+def frames_table(m, mjd: np.ndarray) -> Table:
+    """Per-integration metrics (RawObservables.frames, ``FRAME_COLUMNS``) of an extraction
+    ``m`` (``ami3.core.extraction.RawMeasurement``) at the integrations' mid-times ``mjd``
+    (nints,)."""
+    t = Table()
+    t["INT"] = np.arange(len(m.flux), dtype=np.int32)
+    t["MJD"] = mjd
+    t["FLUX"] = m.flux
+    t["FRINGE_POWER"] = np.mean(m.v2, axis=1)
+    t["DX"], t["DY"] = m.centres[:, 0], m.centres[:, 1]
+    t["BADFRAC"] = m.badfrac
+    t["USABLE"] = m.usable
+    return t
+
+
+def clip_table(sel, ints: np.ndarray) -> Table:
+    """The AMI3_CLIP table of a frame selection ``sel`` (``ami3.core.clipping.FrameSelection``)
+    of the integrations ``ints``: one row per integration, KEEP, REASON, the metrics and
+    their robust z-scores."""
+    m = sel.metrics
+    t = Table()
+    t["INT"] = np.asarray(ints, dtype=np.int32)
+    t["KEEP"] = sel.keep
+    t["REASON"] = np.array(sel.reasons(), dtype=str) if len(ints) else np.array([], dtype="U1")
+    t["FLUX"], t["FLUX_Z"] = np.asarray(m.flux, float), sel.flux_z
+    t["FRINGE_POWER"], t["POWER_Z"] = np.asarray(m.fringe_power, float), sel.power_z
+    t["OFFSET"], t["OFFSET_Z"] = sel.offset, sel.offset_z
+    t["BADFRAC"] = np.asarray(m.bad_fraction, float)
+    t["MAX_OBS_Z"], t["N_OUTLIERS"] = sel.max_obs_z, sel.n_outliers.astype(np.int32)
+    t["FLUX"].unit = "DN/s"
+    t["OFFSET"].unit = "pixel"
+    return t
