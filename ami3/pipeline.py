@@ -143,9 +143,10 @@ class Ami3Pipeline(Pipeline):
         exposures = [product]
         try:
             steps = exposure_steps_for(product.meta.pupil)
-            # kernel-phase errors come from ERR; the AMI steps after crop never read it
-            self.steps["badpix"].keep_err = steps is KP_EXPOSURE_STEPS or any(
-                self.steps[a].save_results for a in ("badpix", "crop"))
+            # ERR is kept only where a saved image product or a later step reads it
+            self.steps["badpix"].keep_err = any(
+                self.steps[a].save_results for a in ("badpix", "crop")) or any(
+                getattr(self.steps[a], "reads_err", False) for a in steps)
             if steps is KP_EXPOSURE_STEPS:
                 check_kernel_input(path, product)
             for alias in steps:

@@ -36,11 +36,11 @@ from ami3.batch.tasks import (
     progress_sink,
     set_env,
     set_progress_sink,
-    set_threads,
     warm_up,
 )
 from ami3.errors import ConfigError
 from ami3.runconfig import BACKENDS
+from ami3.threads import set_torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -249,7 +249,7 @@ class Engine:
 
     def __exit__(self, exc_type, *exc) -> None:
         self.close(abort=exc_type is not None)
-        set_threads(self._threads_before)  # tasks run here may have pinned torch's threads
+        set_torch_threads(self._threads_before)  # tasks run here may have pinned torch's threads
 
     def start(self) -> None:
         """Start the workers now, ahead of the first :meth:`run` (this engine has none)."""

@@ -33,8 +33,7 @@ from typing import Any
 from ami3.batch.provenance import Provenance
 from ami3.errors import Ami3Error, os_error
 from ami3.stpipe.progress import StepProgress, progress_hook
-from ami3.threads import cpu_threads
-from ami3.threads import set_torch_threads as set_threads
+from ami3.threads import cpu_threads, set_torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +200,7 @@ def _pipeline(ctx: WorkerContext):
         cache = _local.pipelines = {}
     if ctx.key not in cache:
         cache[ctx.key] = load_adapter(ctx.adapter).build_pipeline(ctx.pipeline_config)
-    set_threads(ctx.threads)
+    set_torch_threads(ctx.threads)
     return cache[ctx.key]
 
 

@@ -283,8 +283,7 @@ class BadPixStep(Step):
     default_suffix = "badpix"
     input_loader = staticmethod(lazy_function("ami3.datamodels.calints:read_calints"))
     #: Whether the product keeps the corrected ERR. The pipeline drops it when neither
-    #: this product nor the crop's is saved: nothing after them reads ERR, and a streamed
-    #: exposure then writes one temporary cube less.
+    #: this product nor the crop's is saved and no later step declares ``reads_err``.
     keep_err = True
     spec = (
         Param("dq_bits", list, [m.name for m in DQ if m & AMI_BAD_BITS], "JWST DQ flag "

@@ -28,6 +28,8 @@ class KernelPhaseStep(Step):
 
     class_alias = "kpextract"
     default_suffix = "kp"
+    #: The kernel-phase errors come from ERR (the pipeline keeps it through badpix).
+    reads_err = True
     input_loader = staticmethod(lazy_function("ami3.datamodels.calints:read_calints"))
     spec = (
         Param("pitch", float, 0.3, "grid spacing of the discrete pupil model, m",
