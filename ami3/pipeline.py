@@ -44,19 +44,19 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+#: The road of an aperture-masking exposure: per-exposure steps, then per science group.
 EXPOSURE_STEPS = ("badpix", "crop", "extract", "clip")
-#: Exposure steps of full-pupil (CLEARP) exposures: kernel phase.
+GROUP_STEPS = ("calibrate", "fit")
+#: The kernel-phase road of full-pupil (CLEARP) exposures.
 KP_EXPOSURE_STEPS = ("badpix", "crop", "kpextract")
+KP_GROUP_STEPS = ("kpcalibrate", "fit")
 
 
-def exposure_steps_for(pupil: str) -> tuple[str, ...]:
-    """The exposure steps of an exposure whose PUPIL is ``pupil`` (CLEARP: kernel phase)."""
-    return KP_EXPOSURE_STEPS if str(pupil).strip().upper() == "CLEARP" else EXPOSURE_STEPS
-
-
-def calibrate_step_for(pupil: str) -> str:
-    """The calibration step of a science exposure whose PUPIL is ``pupil``."""
-    return "kpcalibrate" if str(pupil).strip().upper() == "CLEARP" else "calibrate"
+def steps_for(pupil: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(exposure steps, group steps) of an exposure whose PUPIL is ``pupil``."""
+    if str(pupil).strip().upper() == "CLEARP":
+        return KP_EXPOSURE_STEPS, KP_GROUP_STEPS
+    return EXPOSURE_STEPS, GROUP_STEPS
 
 
 #: The steps whose products the shipped configuration saves: the per-exposure ``_oi``
@@ -142,7 +142,7 @@ class Ami3Pipeline(Pipeline):
         product: Any = open_calints(path)
         exposures = [product]
         try:
-            steps = exposure_steps_for(product.meta.pupil)
+            steps = steps_for(product.meta.pupil)[0]
             # ERR is kept only where a saved image product or a later step reads it
             self.steps["badpix"].keep_err = any(
                 self.steps[a].save_results for a in ("badpix", "crop")) or any(

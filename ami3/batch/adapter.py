@@ -22,19 +22,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-EXPOSURE_STEPS = ("badpix", "crop", "extract", "clip")
-GROUP_STEPS = ("calibrate", "fit")
-#: The kernel-phase road of full-pupil (CLEARP) exposures.
-KP_EXPOSURE_STEPS = ("badpix", "crop", "kpextract")
-KP_GROUP_STEPS = ("kpcalibrate", "fit")
+# the adapter protocol's names for the pipeline's roads (defined once, in ami3.pipeline)
+from ami3.pipeline import EXPOSURE_STEPS, GROUP_STEPS, steps_for  # noqa: F401
+
+#: The other road's steps (kernel phase), beside the aperture-masking ones.
 OTHER_STEPS = ("kpextract", "kpcalibrate")
 
-
-def steps_for(pupil: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """(exposure steps, group steps) of an exposure whose PUPIL is ``pupil``."""
-    if str(pupil).strip().upper() == "CLEARP":
-        return KP_EXPOSURE_STEPS, KP_GROUP_STEPS
-    return EXPOSURE_STEPS, GROUP_STEPS
 #: Imported once by the local engine's fork server, so workers start without re-importing
 #: (scipy.special: imported by the clip step's first call).
 PRELOAD = ("ami3.pipeline", "scipy.special")
